@@ -1,0 +1,184 @@
+"""The decentralized control law (Theorem 1, Eq. 11-14), generalised to m, J.
+
+For each robot: the synthesized force F (structural + target + one-sided obstacle forces,
+from what that robot perceives only), its angle phi as the desired heading, estimates of
+dphi and ddphi, then
+
+    u   = F . h - k_v v                                   (Eq. 13, NOTES.md sign)
+    tau = J (-k_p e - k_d (omega - dphi) + ddphi)           (Eq. 14)
+
+and wheel forces by Eq. 2-3, clipped to the motor limit. All functions work on a batch
+of robots (one in an agent, N in ``formation sim``) with identical arithmetic per robot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..bus.scenario import Scenario
+from .perception import OMEGA, THETA, V, X, Y, PerceptionBatch
+from .potential import FloatArray, IntArray, accumulate, edge_forces
+from . import wheels
+
+
+def wrap_angle(a: FloatArray) -> FloatArray:
+    """Wrap angles into (-pi, pi]."""
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerConfig:
+    """What each robot of a batch knows about itself and its formation (arrays of B rows)."""
+
+    robots: IntArray          # 0-based robot indices (B,)
+    d: FloatArray             # (B, N) desired distances to every robot
+    K: FloatArray             # (B, N) structural gains
+    target: FloatArray        # (B, 2) goal position (unused where K_target == 0)
+    K_target: FloatArray      # (B,)
+    K_obstacle: FloatArray    # (B,)
+    d_safe: FloatArray        # (B,)
+    k_v: FloatArray
+    k_p: FloatArray
+    k_d: FloatArray
+    inertia: FloatArray
+    wheel_base: FloatArray
+    force_limit: FloatArray
+    phi_hold_force: FloatArray
+    dphi_alpha: FloatArray    # low-pass coefficient dt / (T + dt)
+    dphi_limit: FloatArray
+    ddphi_alpha: FloatArray
+    ddphi_limit: FloatArray
+    use_ddphi: bool
+    saturation: str           # "translation_first" or "clip" (agent.wheels.command)
+    dt: float
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario, robots: IntArray | None = None) -> "ControllerConfig":
+        """Configuration for the robots ``robots`` (0-based; default all) of a scenario."""
+        idx = np.arange(sc.n) if robots is None else np.asarray(robots, dtype=np.intp)
+        b = len(idx)
+        g, c = sc.gains, sc.controller
+        K_target = np.zeros(b)
+        target = np.zeros((b, 2))
+        if sc.target is not None and sc.leader_index is not None:
+            lead = idx == sc.leader_index
+            K_target[lead] = g.K_target
+            target[:] = sc.target.position
+
+        def full(value: float) -> FloatArray:
+            return np.full(b, float(value))
+
+        return cls(
+            robots=idx,
+            d=sc.distance_matrix()[idx],
+            K=sc.gain_matrix()[idx],
+            target=target,
+            K_target=K_target,
+            K_obstacle=full(g.K_obstacle),
+            d_safe=full(g.d_safe),
+            k_v=full(g.k_v),
+            k_p=full(g.k_p),
+            k_d=full(g.k_d),
+            inertia=sc.robot_param("inertia")[idx],
+            wheel_base=sc.robot_param("wheel_base")[idx],
+            force_limit=sc.robot_param("force_limit")[idx],
+            phi_hold_force=full(c.phi_hold_force),
+            dphi_alpha=full(sc.dt / (c.dphi_filter + sc.dt)),
+            dphi_limit=full(c.dphi_limit),
+            ddphi_alpha=full(sc.dt / (c.ddphi_filter + sc.dt)),
+            ddphi_limit=full(c.ddphi_limit),
+            use_ddphi=c.ddphi == "filtered",
+            saturation=c.saturation,
+            dt=sc.dt,
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerState:
+    """Memory of the heading estimator, per robot: last phi, dphi, ddphi and validity."""
+
+    phi: FloatArray
+    dphi: FloatArray
+    ddphi: FloatArray
+    tracking: np.ndarray      # bool: phi was defined (not held) at the last step
+
+    @classmethod
+    def initial(cls, size: int) -> "ControllerState":
+        """Fresh state: no previous phi known."""
+        return cls(np.full(size, np.nan), np.zeros(size), np.zeros(size), np.zeros(size, dtype=bool))
+
+
+@dataclass(frozen=True, slots=True)
+class ControlOutput:
+    """Everything the control law computed at one step, per robot."""
+
+    force: FloatArray         # (B, 2) synthesized force F
+    phi: FloatArray
+    phi_held: np.ndarray      # bool: |F| below phi_hold_force, phi kept from before
+    dphi: FloatArray
+    ddphi: FloatArray
+    e: FloatArray
+    u: FloatArray
+    tau: FloatArray
+    f1: FloatArray            # commanded wheel forces after clipping
+    f2: FloatArray
+    saturated: np.ndarray     # bool: a wheel force was clipped
+
+
+def synthesized_force(cfg: ControllerConfig, p: PerceptionBatch) -> FloatArray:
+    """F_i = -grad U_i over perceived neighbours, the leader's target and obstacle projections."""
+    b = p.size
+    r = p.state[:, [X, Y]]
+    own = r[p.nb_owner]
+    F = accumulate(p.nb_owner, edge_forces(p.nb_pos - own, cfg.d[p.nb_owner, p.nb_robot],
+                                           cfg.K[p.nb_owner, p.nb_robot]), b)
+    F_target = edge_forces(cfg.target - r, np.zeros(b), cfg.K_target)
+    F_obstacle = accumulate(
+        p.ob_owner,
+        edge_forces(p.ob_pos - r[p.ob_owner], cfg.d_safe[p.ob_owner], cfg.K_obstacle[p.ob_owner], one_sided=True),
+        b,
+    )
+    return F + F_target + F_obstacle
+
+
+def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatArray,
+                     theta: FloatArray) -> tuple[FloatArray, np.ndarray, FloatArray, FloatArray, ControllerState]:
+    """Desired heading phi and its derivatives, with gating of phi where |F| is near zero.
+
+    Below ``phi_hold_force`` the angle of F is noise: phi is held (or set to the heading if
+    no phi was known yet) and its derivatives are zero. dphi is a low-passed, clipped finite
+    difference; ddphi a low-passed, clipped difference of dphi (or zero), both restarted
+    whenever tracking restarts, so that jumps of phi do not become torque spikes.
+    """
+    held = np.hypot(force[:, 0], force[:, 1]) < cfg.phi_hold_force
+    raw = np.arctan2(force[:, 1], force[:, 0])
+    fallback = np.where(np.isnan(mem.phi), theta, mem.phi)
+    phi = np.where(held, fallback, raw)
+    tracking = ~held
+    continuing = tracking & mem.tracking
+    rate = wrap_angle(phi - fallback) / cfg.dt
+    dphi = np.where(continuing, mem.dphi + cfg.dphi_alpha * (rate - mem.dphi), 0.0)
+    dphi = np.clip(dphi, -cfg.dphi_limit, cfg.dphi_limit)
+    if cfg.use_ddphi:
+        accel = (dphi - mem.dphi) / cfg.dt
+        ddphi = np.where(continuing, mem.ddphi + cfg.ddphi_alpha * (accel - mem.ddphi), 0.0)
+        ddphi = np.clip(ddphi, -cfg.ddphi_limit, cfg.ddphi_limit)
+    else:
+        ddphi = np.zeros_like(dphi)
+    return phi, held, dphi, ddphi, ControllerState(phi, dphi, ddphi, tracking)
+
+
+def control_step(cfg: ControllerConfig, mem: ControllerState,
+                 p: PerceptionBatch) -> tuple[ControlOutput, ControllerState]:
+    """One control step for a batch of robots: perception in, wheel forces out."""
+    force = synthesized_force(cfg, p)
+    theta, v, omega = p.state[:, THETA], p.state[:, V], p.state[:, OMEGA]
+    phi, held, dphi, ddphi, mem = estimate_heading(cfg, mem, force, theta)
+    e = wrap_angle(theta - phi)
+    u = force[:, 0] * np.cos(theta) + force[:, 1] * np.sin(theta) - cfg.k_v * v
+    tau = cfg.inertia * (-cfg.k_p * e - cfg.k_d * (omega - dphi) + ddphi)
+    f1, f2, saturated = wheels.command(u, tau, cfg.wheel_base, cfg.force_limit, cfg.saturation)
+    out = ControlOutput(force, phi, held, dphi, ddphi, e, u, tau, f1, f2, saturated)
+    return out, mem

@@ -1,0 +1,66 @@
+"""Artificial potentials of the paper (Eq. 6-10, Sec. IV) and the forces they exert.
+
+Every interaction is an *edge*: an owner robot at ``r`` and a point ``p`` it perceives
+(a neighbour, the leader's target, or its projection onto an obstacle) with a desired
+distance ``d`` and a gain ``K``. With ``q = |p - r| - d`` the potential is
+``V = K ln cosh(q)`` and the force on the owner is its negative gradient
+``f = K tanh(q) (p - r)/|p - r|`` (NOTES.md: the paper's "gradient" is the negative one).
+Obstacle edges are one-sided: ``q`` is replaced by ``min(q, 0)`` so they only repel.
+
+Forces are accumulated per owner with :func:`numpy.bincount`, which adds the edges in
+the order given; callers pass edges sorted by (owner, neighbour) so that a batch of N
+robots and N batches of one robot sum in the same order and give the same bits.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+_LOG2 = float(np.log(2.0))
+
+
+def log_cosh(q: FloatArray) -> FloatArray:
+    """ln(cosh(q)) without overflow for large |q|."""
+    a = np.abs(q)
+    return a + np.log1p(np.exp(-2.0 * a)) - _LOG2
+
+
+def edge_error(diff: FloatArray, d: FloatArray, one_sided: bool = False) -> tuple[FloatArray, FloatArray]:
+    """Distance ``|diff|`` and distance error ``q`` (clipped at 0 from above if one-sided)."""
+    dist = np.hypot(diff[:, 0], diff[:, 1])
+    q = dist - d
+    if one_sided:
+        q = np.minimum(q, 0.0)
+    return dist, q
+
+
+def edge_forces(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: bool = False) -> FloatArray:
+    """Force on each edge's owner, shape (E, 2); zero for coincident points (no direction)."""
+    dist, q = edge_error(diff, d, one_sided)
+    mag = K * np.tanh(q)
+    nonzero = dist > 0.0
+    scale = np.where(nonzero, mag / np.where(nonzero, dist, 1.0), 0.0)
+    return diff * scale[:, None]
+
+
+def edge_potentials(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: bool = False) -> FloatArray:
+    """Potential energy of each edge, shape (E,)."""
+    _, q = edge_error(diff, d, one_sided)
+    return K * log_cosh(q)
+
+
+def accumulate(owner: IntArray, values: FloatArray, n_owners: int) -> FloatArray:
+    """Sum per-edge 2-vectors into per-owner 2-vectors, in edge order."""
+    out = np.empty((n_owners, 2))
+    out[:, 0] = np.bincount(owner, weights=values[:, 0], minlength=n_owners)
+    out[:, 1] = np.bincount(owner, weights=values[:, 1], minlength=n_owners)
+    return out
+
+
+def accumulate_scalar(owner: IntArray, values: FloatArray, n_owners: int) -> FloatArray:
+    """Sum per-edge scalars into per-owner scalars, in edge order."""
+    return np.bincount(owner, weights=values, minlength=n_owners)

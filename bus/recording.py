@@ -1,0 +1,164 @@
+"""MCAP recordings of a run: msgpack messages with a JSON Schema per channel, scenario attached.
+
+A recording is self-contained: the resolved scenario travels in it as the attachment
+``scenario.json`` (and the source file, where there is one, as ``scenario.toml``), and
+metadata ``formation`` names the project version and how the run was made. Everything
+that analyses a run (report, plots) needs nothing but this file.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from types import TracebackType
+from typing import IO
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from .scenario import Scenario, parse_scenario
+from .schemas import SCHEMAS, Message, MessageError, decode, encode, json_schema_bytes, schema_name
+
+MESSAGE_ENCODING = "msgpack"
+SCHEMA_ENCODING = "jsonschema"
+SCENARIO_ATTACHMENT = "scenario.json"
+SOURCE_ATTACHMENT = "scenario.toml"
+METADATA_NAME = "formation"
+
+TRUTH_TOPIC = "plant/truth"
+
+
+def perception_topic(robot_id: int) -> str:
+    """Topic of robot ``robot_id``'s perception (1-based id)."""
+    return f"robot/{robot_id}/perception"
+
+
+def control_topic(robot_id: int) -> str:
+    """Topic of robot ``robot_id``'s control telemetry (1-based id)."""
+    return f"robot/{robot_id}/control"
+
+
+def project_version() -> str:
+    """Installed version of this project."""
+    try:
+        return version("formation")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+class RecordingError(ValueError):
+    """A file that is not a usable recording of this project; the message says why."""
+
+
+class Recorder:
+    """Writes one run to an MCAP file. Use as a context manager so the file is finalized."""
+
+    def __init__(self, path: str | Path, scenario: Scenario, *, source_text: str | None = None,
+                 metadata: dict[str, str] | None = None, chunk_size: int = 1 << 20) -> None:
+        self.path = Path(path)
+        self._file: IO[bytes] = open(self.path, "wb")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library=f"formation {project_version()}")
+        self._schemas: dict[type[Message], int] = {}
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[str, int] = {}
+        now = time.time_ns()
+        self._writer.add_attachment(now, now, SCENARIO_ATTACHMENT, "application/json",
+                                    json.dumps(scenario.to_dict(), indent=1).encode())
+        if source_text is not None:
+            self._writer.add_attachment(now, now, SOURCE_ATTACHMENT, "application/toml", source_text.encode())
+        meta = {"version": project_version(), "scenario": scenario.name}
+        meta.update(metadata or {})
+        self._writer.add_metadata(METADATA_NAME, meta)
+        self._closed = False
+
+    def _channel(self, topic: str, cls: type[Message]) -> int:
+        channel = self._channels.get(topic)
+        if channel is None:
+            schema = self._schemas.get(cls)
+            if schema is None:
+                schema = self._writer.register_schema(schema_name(cls), SCHEMA_ENCODING, json_schema_bytes(cls))
+                self._schemas[cls] = schema
+            channel = self._writer.register_channel(topic, MESSAGE_ENCODING, schema)
+            self._channels[topic] = channel
+            self._sequence[topic] = 0
+        return channel
+
+    def write(self, topic: str, msg: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Append one message on ``topic`` (its channel and schema are registered on first use)."""
+        channel = self._channel(topic, type(msg))
+        seq = self._sequence[topic]
+        self._sequence[topic] = seq + 1
+        self._writer.add_message(channel, log_time_ns, encode(msg),
+                                 log_time_ns if publish_time_ns is None else publish_time_ns, seq)
+
+    def close(self) -> None:
+        """Finish the file (summary, index) and close it."""
+        if not self._closed:
+            self._closed = True
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+@dataclass(frozen=True, slots=True)
+class Record:
+    """One decoded message of a recording."""
+
+    topic: str
+    log_time_ns: int
+    publish_time_ns: int
+    message: Message
+
+
+class Recording:
+    """Read access to a finished recording."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if self.path.is_dir():
+            self.path = self.path / "run.mcap"
+        if not self.path.is_file():
+            raise RecordingError(f"{self.path}: no such recording")
+        try:
+            with open(self.path, "rb") as f:
+                reader = make_reader(f)
+                summary = reader.get_summary()
+                attachments = {a.name: a.data for a in reader.iter_attachments()}
+                self.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        except Exception as err:  # the mcap reader raises many types for damaged files
+            raise RecordingError(f"{self.path}: not a readable MCAP file ({err})") from None
+        if summary is None:
+            raise RecordingError(f"{self.path}: MCAP file has no summary (unfinished recording?)")
+        self.topics = sorted(c.topic for c in summary.channels.values())
+        self.message_count = summary.statistics.message_count if summary.statistics else None
+        if SCENARIO_ATTACHMENT not in attachments:
+            raise RecordingError(f"{self.path}: no {SCENARIO_ATTACHMENT} attachment: not a formation recording")
+        self.scenario = parse_scenario(json.loads(attachments[SCENARIO_ATTACHMENT]), f"{self.path}:{SCENARIO_ATTACHMENT}")
+        self.source_text = attachments.get(SOURCE_ATTACHMENT, b"").decode() or None
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[Record]:
+        """Decoded messages in log-time order, optionally only on ``topics``."""
+        with open(self.path, "rb") as f:
+            reader = make_reader(f)
+            for schema, channel, msg in reader.iter_messages(topics=list(topics) if topics else None):
+                cls = SCHEMAS.get(schema.name) if schema else None
+                if cls is None or channel.message_encoding != MESSAGE_ENCODING:
+                    continue
+                try:
+                    decoded = decode(msg.data, cls)
+                except MessageError as err:
+                    raise RecordingError(f"{self.path}: {channel.topic} message {msg.sequence}: {err}") from None
+                yield Record(channel.topic, msg.log_time, msg.publish_time, decoded)

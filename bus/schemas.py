@@ -1,0 +1,159 @@
+"""Message schemas, declared once: msgpack encoding, validation and JSON Schema derive from here.
+
+Each message is a msgspec struct carrying ``ver`` (the schema version). On the wire and in
+recordings a message is the msgpack encoding of its plain-data form; :func:`decode`
+validates before anything uses it and raises :class:`MessageError` naming what is wrong.
+Robots and obstacles are numbered from 1 on the wire, as in the paper.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Literal, TypeVar
+
+import msgpack
+import msgspec
+
+SCHEMA_VERSION = 1
+
+Real = Annotated[float, msgspec.Meta(ge=-1e12, le=1e12, description="finite real number")]
+Step = Annotated[int, msgspec.Meta(ge=0, description="control step index")]
+RobotId = Annotated[int, msgspec.Meta(ge=1, le=65535, description="robot number, 1-based")]
+Version = Literal[1]
+
+
+class Message(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Base of every wire message."""
+
+    ver: Version = SCHEMA_VERSION
+
+
+class RobotState(msgspec.Struct, forbid_unknown_fields=True):
+    """State of one robot (Eq. 1): position, heading, speed and turn rate."""
+
+    x: Real
+    y: Real
+    theta: Real
+    v: Real
+    omega: Real
+
+
+class Point(msgspec.Struct, forbid_unknown_fields=True):
+    """A perceived point: a neighbour robot, or a robot's projection onto an obstacle."""
+
+    id: RobotId
+    x: Real
+    y: Real
+
+
+class Contact(msgspec.Struct, forbid_unknown_fields=True):
+    """An overlap: robot ``a`` with robot or obstacle ``b`` by ``depth`` metres."""
+
+    a: RobotId
+    b: RobotId
+    kind: Literal["robot", "obstacle"]
+    depth: Real
+
+
+class Perception(Message):
+    """Plant to agent: a robot's own state and what its sensors see within range (Eq. 4)."""
+
+    step: Step
+    t: Real
+    id: RobotId
+    state: RobotState
+    neighbours: list[Point]
+    obstacles: list[Point]
+
+
+class Control(Message):
+    """Agent telemetry: what the control law computed and the wheel forces it commanded."""
+
+    step: Step
+    t: Real
+    id: RobotId
+    fx: Real
+    fy: Real
+    phi: Real
+    phi_held: bool
+    dphi: Real
+    ddphi: Real
+    e: Real
+    u: Real
+    tau: Real
+    f1: Real
+    f2: Real
+    saturated: bool
+
+
+class WorldState(Message):
+    """Plant truth at one step: every robot's state, the wheel forces applied, overlaps."""
+
+    step: Step
+    t: Real
+    x: list[Real]
+    y: list[Real]
+    theta: list[Real]
+    v: list[Real]
+    omega: list[Real]
+    f1: list[Real]
+    f2: list[Real]
+    contacts: list[Contact]
+
+
+SCHEMAS: dict[str, type[Message]] = {
+    "formation.Perception": Perception,
+    "formation.Control": Control,
+    "formation.WorldState": WorldState,
+}
+
+M = TypeVar("M", bound=Message)
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected schema."""
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind
+        self.detail = detail
+
+
+def schema_name(cls: type[Message]) -> str:
+    """The schema's registered name, e.g. ``formation.Perception``."""
+    return f"formation.{cls.__name__}"
+
+
+def json_schema(cls: type[Message]) -> dict:
+    """JSON Schema (draft 2020-12) of a message type, self-contained."""
+    schema = msgspec.json.schema(cls)
+    root = schema["$defs"][cls.__name__]
+    out = {"$schema": "https://json-schema.org/draft/2020-12/schema", **root, "title": schema_name(cls)}
+    defs = {k: v for k, v in schema["$defs"].items() if k != cls.__name__}
+    if defs:
+        out["$defs"] = defs
+    return out
+
+
+def json_schema_bytes(cls: type[Message]) -> bytes:
+    """The JSON Schema as UTF-8 bytes (for MCAP schema records)."""
+    return json.dumps(json_schema(cls), sort_keys=True).encode()
+
+
+def encode(msg: Message) -> bytes:
+    """msgpack bytes of a message."""
+    return msgpack.packb(msgspec.to_builtins(msg), use_bin_type=True)
+
+
+def decode(data: bytes, cls: type[M]) -> M:
+    """Validate msgpack bytes as a message of type ``cls``; raise MessageError otherwise."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as err:  # msgpack raises several unrelated types for bad bytes
+        raise MessageError("undecodable", f"not msgpack: {err}") from None
+    if isinstance(obj, dict) and obj.get("ver", SCHEMA_VERSION) != SCHEMA_VERSION:
+        raise MessageError("version", f"schema version {obj.get('ver')!r}, expected {SCHEMA_VERSION}")
+    try:
+        return msgspec.convert(obj, cls)
+    except msgspec.ValidationError as err:
+        raise MessageError("invalid", f"not a valid {schema_name(cls)}: {err}") from None

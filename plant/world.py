@@ -1,0 +1,52 @@
+"""The world emulator: robots as discs under Eq. 1, obstacles, range-limited sensing, contacts."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..agent.perception import PerceptionBatch
+from ..agent.potential import FloatArray
+from ..bus.scenario import Scenario
+from . import contacts, dynamics, motor, sensing
+
+
+class World:
+    """Ground truth of a run: the state of every robot, advanced one control step at a time."""
+
+    def __init__(self, sc: Scenario) -> None:
+        self.scenario = sc
+        self.dt = sc.dt
+        self.mass = sc.robot_param("mass")
+        self.inertia = sc.robot_param("inertia")
+        self.wheel_base = sc.robot_param("wheel_base")
+        self.radius = sc.robot_param("radius")
+        self.force_limit = sc.robot_param("force_limit")
+        self.force_resolution = sc.robot_param("force_resolution")
+        self.sensing_radius = float(sc.sensing.radius)
+        self.obstacle_centers = np.array([o.center for o in sc.obstacles], dtype=float).reshape(-1, 2)
+        self.obstacle_radii = np.array([o.radius for o in sc.obstacles], dtype=float)
+        self.state = np.zeros((sc.n, 5))
+        self.state[:, :3] = sc.initial_poses()
+        self.step_index = 0
+
+    @property
+    def time(self) -> float:
+        """Simulated time of the current state, in seconds."""
+        return self.step_index * self.dt
+
+    def sense(self) -> PerceptionBatch:
+        """What every robot perceives in the current state."""
+        return sensing.sense(self.state, self.sensing_radius, self.obstacle_centers, self.obstacle_radii)
+
+    def contacts(self) -> contacts.Contacts:
+        """Overlaps in the current state."""
+        return contacts.detect(self.state[:, :2], self.radius, self.obstacle_centers, self.obstacle_radii)
+
+    def apply_commands(self, f1: FloatArray, f2: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """What the motor drivers make of commanded wheel forces (clip to limit, quantize)."""
+        return motor.apply(f1, f2, self.force_limit, self.force_resolution)
+
+    def advance(self, f1: FloatArray, f2: FloatArray) -> None:
+        """Integrate one step with the applied wheel forces held."""
+        self.state = dynamics.step(self.state, f1, f2, self.dt, self.mass, self.inertia, self.wheel_base)
+        self.step_index += 1
