@@ -118,7 +118,7 @@ class Metrics(_Table):
     """Thresholds the report uses."""
 
     formation_threshold: Positive = 0.05
-    rest_speed: Positive = 0.005
+    rest_speed: Positive = 0.01
     rest_window: Positive = 1.0
 
 
