@@ -12,6 +12,7 @@ inside the program are indexed 0..N-1.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -119,6 +120,7 @@ class Metrics(_Table):
 
     formation_threshold: Positive = 0.05
     rest_speed: Positive = 0.01
+    rest_turn_rate: Positive = 0.05
     rest_window: Positive = 1.0
 
 
@@ -201,8 +203,9 @@ def _fail(key: str, problem: str) -> None:
 
 def _check_matrix(key: str, m: list[list[float]], n: int) -> None:
     if len(m) != n or any(len(row) != n for row in m):
-        _fail(key, f"must be {n} x {n} (one row and column per robot), got "
-              f"{len(m)} rows of lengths {sorted({len(r) for r in m})}")
+        lengths = sorted({len(r) for r in m})
+        _fail(key, f"must be {n} x {n} (one row and column per robot), got {len(m)} rows "
+              f"of {' or '.join(map(str, lengths)) if lengths else 0} entries")
     a = np.asarray(m, dtype=float)
     if np.any(a < 0):
         i, j = np.argwhere(a < 0)[0]
@@ -217,7 +220,7 @@ def _check_matrix(key: str, m: list[list[float]], n: int) -> None:
 
 
 def _check(s: Scenario) -> None:
-    n = len(s.formation.d)
+    n = len(s.robots) if s.robots else len(s.formation.d)
     if n < 1:
         _fail("formation.d", "needs at least one robot")
     _check_matrix("formation.d", s.formation.d, n)
@@ -227,8 +230,6 @@ def _check(s: Scenario) -> None:
         _fail("initial", "give either [[robots]] poses or [initial] box, not both")
     if not s.robots and s.initial is None:
         _fail("robots", "no robots: give [[robots]] with poses or an [initial] box")
-    if s.robots and len(s.robots) != n:
-        _fail("robots", f"{len(s.robots)} robots listed but formation.d is {n} x {n}")
     if s.initial is not None:
         xmin, ymin, xmax, ymax = s.initial.box
         if not (xmin < xmax and ymin < ymax):
@@ -250,6 +251,17 @@ def _path_of(err: msgspec.ValidationError) -> tuple[str, str]:
     return "", text
 
 
+def _value_at(data: object, where: str) -> object:
+    """The value at a msgspec path such as ``obstacles[0].radius`` (``...`` if absent)."""
+    node = data
+    for part in re.findall(r"[^.\[\]]+|\[\d+\]", where):
+        try:
+            node = node[int(part[1:-1])] if part.startswith("[") else node[part]  # type: ignore[index]
+        except (KeyError, IndexError, TypeError):
+            return ...
+    return node
+
+
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     """Validate plain data as a Scenario; raise ScenarioError naming key and problem."""
     try:
@@ -264,8 +276,12 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
             field = problem.split("`")[1]
             where = f"{where}.{field}" if where else field
             problem = "required key is missing"
+        elif problem.startswith(("Expected", "Invalid enum")):
+            value = _value_at(data, where)
+            if value is not ... and "got" not in problem:
+                problem = f"{problem}, got {value!r}"
         # Cross-checks raised from __post_init__ already carry "key: problem".
-        if ": " in problem and not problem.startswith("Expected"):
+        if ": " in problem and not problem.startswith(("Expected", "Invalid enum")):
             key, _, rest = problem.partition(": ")
             if where:
                 key = f"{where}.{key}" if not key.startswith(where) else key
@@ -273,8 +289,28 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         raise ScenarioError(f"{source}: {where or '(top level)'}: {problem}") from None
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario TOML file."""
+def apply_override(data: dict, assignment: str) -> None:
+    """Apply ``dotted.key=TOML-value`` (e.g. ``gains.k_v=0.5``, ``initial.box=[0,0,4,4]``) in place."""
+    key, sep, text = assignment.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ScenarioError(f"--set {assignment!r}: expected KEY=VALUE, e.g. gains.k_v=0.5")
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()  # a bare word is taken as a string
+    node = data
+    parts = key.split(".")
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ScenarioError(f"--set {assignment!r}: {part} is not a table")
+        node = child
+    node[parts[-1]] = value
+
+
+def read_scenario(path: str | Path, overrides: list[str] = ()) -> tuple[Scenario, str]:
+    """Read, override and validate a scenario TOML file; also return its source text."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -284,4 +320,11 @@ def load_scenario(path: str | Path) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"{path}: not valid TOML: {err}") from None
-    return parse_scenario(data, str(path))
+    for assignment in overrides:
+        apply_override(data, assignment)
+    return parse_scenario(data, str(path)), text
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file."""
+    return read_scenario(path)[0]

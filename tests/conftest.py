@@ -1,0 +1,37 @@
+"""Shared fixtures: the shipped scenarios and small scenario builders."""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from formation.bus.scenario import Scenario, parse_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+
+
+def scenario_data(name: str) -> dict:
+    """Plain data of a shipped scenario, to modify in a test."""
+    with open(SCENARIOS / f"{name}.toml", "rb") as f:
+        return tomllib.load(f)
+
+
+def make_scenario(name: str, **changes: dict) -> Scenario:
+    """A shipped scenario with some tables updated, e.g. robot={"force_limit": 1e3}."""
+    data = copy.deepcopy(scenario_data(name))
+    for table, values in changes.items():
+        if isinstance(values, dict):
+            data.setdefault(table, {}).update(values)
+        else:
+            data[table] = values
+    return parse_scenario(data, f"{name}(modified)")
+
+
+@pytest.fixture
+def star() -> Scenario:
+    """The Sec. V-A scenario as shipped."""
+    return make_scenario("formation")

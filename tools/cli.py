@@ -1,0 +1,182 @@
+"""The ``formation`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from ..bus.recording import RecordingError, project_version
+from ..bus.scenario import ScenarioError, read_scenario
+from ..bus.schemas import SCHEMAS, json_schema
+
+err_console = Console(stderr=True)
+
+
+class UsageError(ValueError):
+    """A command line that cannot be carried out as given."""
+
+
+def _progress(console: Console, quiet: bool) -> Progress:
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("steps"), TimeElapsedColumn(), TimeRemainingColumn(),
+                    console=console, disable=quiet, transient=False)
+
+
+def _run_dir(out: Path | None, name: str, force: bool) -> Path:
+    run_dir = out or Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if (run_dir / "run.mcap").exists() and not force:
+        raise FileExistsError(f"{run_dir} already holds a run (run.mcap): choose another --out or pass --force")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return run_dir
+
+
+def _finish(console: Console, analysis, run_dir: Path | None, plots: bool, quiet: bool) -> None:
+    """Write report.json and plots for a recorded run and show the table."""
+    from .report import outcome_note, report_table, write_report
+
+    if run_dir is not None:
+        write_report(analysis.report, run_dir / "report.json")
+    if plots and run_dir is not None:
+        from .plots import make_plots
+
+        make_plots(analysis.series, run_dir / "plots", formation_error=analysis.errors, lyapunov=analysis.lyapunov)
+    if not quiet:
+        console.print(report_table(analysis.report))
+    note = outcome_note(analysis.report)
+    if note:
+        err_console.print(f"[yellow]note:[/] {escape(note)}")
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    """Run a scenario in one process and write a run directory."""
+    from .report import analyse
+    from .sim import run_sim
+
+    console = Console()
+    sc, text = read_scenario(args.scenario, args.set)
+    run_dir = _run_dir(args.out, sc.name, args.force)
+    mcap_path = run_dir / "run.mcap"
+    with _progress(console, args.quiet) as bar:
+        task = bar.add_task(f"sim {sc.name}", total=sc.steps + 1)
+        every = max(1, (sc.steps + 1) // 200)
+
+        def tick(k: int) -> None:
+            if k % every == 0 or k == sc.steps:
+                bar.update(task, completed=k + 1)
+
+        run_sim(sc, mcap_path, source_text=text, progress=tick)
+    _finish(console, analyse(mcap_path), run_dir, plots=not args.no_plots, quiet=args.quiet)
+    if not args.quiet:
+        console.print(f"run directory: [bold]{run_dir}[/]")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """Recompute the report of a recording."""
+    from .metrics import report_keys
+    from .report import analyse, report_dict, write_report
+
+    if args.keys:
+        for key, meaning in report_keys().items():
+            print(f"{key}\t{meaning}")
+        return 0
+    if args.run is None:
+        raise UsageError("report needs a RUN (run directory or .mcap file), or --keys")
+    analysis = analyse(args.run)
+    if args.output:
+        write_report(analysis.report, args.output)
+    if args.json:
+        print(json.dumps(report_dict(analysis.report), indent=2))
+    else:
+        _finish(Console(), analysis, None, plots=False, quiet=False)
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    """Draw the figures of a recording."""
+    from .plots import make_plots
+    from .report import analyse
+
+    analysis = analyse(args.run)
+    run = Path(args.run)
+    out = args.out or ((run if run.is_dir() else run.parent) / "plots")
+    for path in make_plots(analysis.series, out, formation_error=analysis.errors, lyapunov=analysis.lyapunov):
+        print(path)
+    return 0
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    """Print the JSON Schema of the wire messages (and of report.json)."""
+    import msgspec
+
+    from .metrics import Report
+
+    schemas = {name: json_schema(cls) for name, cls in SCHEMAS.items()}
+    schemas["formation.Report"] = msgspec.json.schema(Report)
+    if args.name:
+        if args.name not in schemas:
+            raise UsageError(f"unknown schema {args.name!r}; known: {', '.join(schemas)}")
+        schemas = {args.name: schemas[args.name]}
+    print(json.dumps(schemas if len(schemas) > 1 else next(iter(schemas.values())), indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every subcommand."""
+    parser = argparse.ArgumentParser(prog="formation", description=__doc__.strip() + " "
+                                     "Decentralized formation control of unicycle robots (Liang & Lee).")
+    parser.add_argument("--version", action="version", version=f"formation {project_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("sim", help="run a scenario in one process; write run.mcap, report.json and plots")
+    p.add_argument("scenario", type=Path, help="scenario TOML file (see scenarios/)")
+    p.add_argument("-o", "--out", type=Path, help="run directory (default runs/<scenario>-<time>/)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario value, TOML syntax, e.g. --set gains.k_v=0.5 "
+                        "--set 'initial.box=[0,0,4,4]' --set robots=[] --set seed=3 (repeatable)")
+    p.add_argument("--force", action="store_true", help="overwrite a run already in --out")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("report", help="recompute the metrics of a run from its recording alone")
+    p.add_argument("run", type=Path, nargs="?", help="run directory or .mcap file")
+    p.add_argument("--json", action="store_true", help="print report.json instead of a table")
+    p.add_argument("-o", "--output", type=Path, help="also write the report to this JSON file")
+    p.add_argument("--keys", action="store_true", help="list the report keys and their meaning")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("plot", help="draw the paper's figures from a recording")
+    p.add_argument("run", type=Path, help="run directory or .mcap file")
+    p.add_argument("-o", "--out", type=Path, help="directory for the PNGs (default: plots/ beside the recording)")
+    p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("schema", help="print the JSON Schema of the messages and of report.json")
+    p.add_argument("name", nargs="?", help=f"one of {', '.join([*SCHEMAS, 'formation.Report'])}")
+    p.set_defaults(func=cmd_schema)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``formation`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ScenarioError, RecordingError, FileExistsError, UsageError) as err:
+        err_console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
+        return 2
+    except KeyboardInterrupt:
+        err_console.print("[red]interrupted[/]")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,208 @@
+"""Metrics of a run, computed from its recording alone, and the ``report.json`` they fill.
+
+The report is declared once as :class:`Report`: its field descriptions are the
+documentation of ``report.json`` (``formation report --keys`` prints them, the README
+table is checked against them) and its JSON Schema comes from the same declaration.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import msgspec
+import numpy as np
+
+from ..agent.potential import edge_potentials
+from ..bus.scenario import Scenario
+from ..plant.sensing import obstacle_projections
+from .timeseries import RunSeries
+
+# A rise of W_trans smaller than this share of its initial value is integration round-off
+# of the 5 ms zero-order hold (measured: below 1e-9 relative in an unsaturated run).
+LYAPUNOV_RISE_TOLERANCE = 1e-8
+
+
+def _f(description: str) -> object:
+    return msgspec.Meta(description=description)
+
+
+Outcome = Literal["formed", "reached", "reached_not_formed", "local_minimum", "not_settled"]
+
+
+class Report(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Metrics of one run. Quantities that do not apply (no target, no obstacle) are null."""
+
+    scenario: Annotated[str, _f("scenario name")]
+    robots: Annotated[int, _f("number of robots")]
+    duration: Annotated[float, _f("simulated time covered by the recording, s")]
+    steps: Annotated[int, _f("number of recorded plant steps")]
+    outcome: Annotated[Outcome, _f(
+        "formed / reached (target reached, formation held) / reached_not_formed / "
+        "local_minimum (ended at rest, goal not met) / not_settled (still moving, goal not met)")]
+    local_minimum: Annotated[bool, _f("ended at rest with the formation (or target) not reached")]
+    ended_at_rest: Annotated[bool, _f("all |v| < rest_speed and |omega| < rest_turn_rate over the last rest_window")]
+    formation_threshold: Annotated[float, _f("max |q_ij| below which the formation counts as formed, m")]
+    formation_error_final: Annotated[float | None, _f("max |q_ij| over linked pairs at the end, m")]
+    formation_error_max: Annotated[float | None, _f("largest max |q_ij| over the run, m")]
+    formation_error_mean: Annotated[float | None, _f("mean |q_ij| over linked pairs and time, m")]
+    time_first_formed: Annotated[float | None, _f("first time max |q_ij| < threshold, s")]
+    time_to_form: Annotated[float | None, _f("first time after which max |q_ij| stays < threshold, s")]
+    formation_error_max_after_formed: Annotated[float | None, _f(
+        "largest max |q_ij| after time_first_formed (e.g. while travelling), m")]
+    min_robot_distance: Annotated[float | None, _f("smallest centre-to-centre distance of any two robots, m")]
+    min_obstacle_clearance: Annotated[float | None, _f("smallest robot-surface to obstacle-surface gap, m")]
+    contacts: Annotated[int, _f("number of contact onsets (robot-robot and robot-obstacle overlaps)")]
+    contact_steps: Annotated[int, _f("number of (pair, step) samples in overlap")]
+    leader_target_distance_final: Annotated[float | None, _f("leader's distance to the target at the end, m")]
+    time_to_reach: Annotated[float | None, _f("first time the leader is within the target tolerance, s")]
+    lyapunov_initial: Annotated[float, _f("W_trans at the start, J")]
+    lyapunov_final: Annotated[float, _f("W_trans at the end, J")]
+    lyapunov_rises: Annotated[int, _f(
+        f"steps where W_trans rose by more than {LYAPUNOV_RISE_TOLERANCE:g} of its initial value")]
+    saturated_fraction: Annotated[float | None, _f("share of robot-steps whose wheel command hit the force limit")]
+
+
+def report_keys() -> dict[str, str]:
+    """Each report key with its description, in declaration order."""
+    props = msgspec.json.schema(Report)["$defs"]["Report"]["properties"]
+    return {k: v.get("description", "") for k, v in props.items()}
+
+
+def linked_pairs(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs i < j joined in the formation (K_ij > 0)."""
+    K = sc.gain_matrix()
+    i, j = np.triu_indices(sc.n, 1)
+    keep = K[i, j] > 0
+    return i[keep], j[keep]
+
+
+def formation_errors(s: RunSeries) -> np.ndarray:
+    """(T, 2): max and mean |q_ij| over linked pairs at every step (NaN without pairs)."""
+    i, j = linked_pairs(s.scenario)
+    if len(i) == 0:
+        return np.full((len(s.t), 2), np.nan)
+    pos = s.positions
+    dist = np.hypot(*(pos[:, j] - pos[:, i]).transpose(2, 0, 1))
+    q = np.abs(dist - s.scenario.distance_matrix()[i, j])
+    return np.stack([q.max(axis=1), q.mean(axis=1)], axis=1)
+
+
+def lyapunov(s: RunSeries) -> np.ndarray:
+    """W_trans(t): potentials of the pairs in range, target and visible obstacles, plus kinetic energy."""
+    sc = s.scenario
+    T, n = s.x.shape
+    pos = s.positions
+    radius = sc.sensing.radius
+    i, j = np.triu_indices(n, 1)
+    K = sc.gain_matrix()[i, j]
+    d = sc.distance_matrix()[i, j]
+    diff = (pos[:, j] - pos[:, i]).reshape(-1, 2)
+    in_range = (np.hypot(diff[:, 0], diff[:, 1]) <= radius).reshape(T, -1)
+    V = edge_potentials(diff, np.tile(d, T), np.tile(K, T)).reshape(T, -1)
+    W = np.where(in_range, V, 0.0).sum(axis=1)
+    lead = sc.leader_index
+    if sc.target is not None and lead is not None:
+        g = np.asarray(sc.target.position)
+        W += edge_potentials(g - pos[:, lead], np.zeros(T), np.full(T, sc.gains.K_target))
+    if sc.obstacles:
+        centers = np.array([o.center for o in sc.obstacles], dtype=float)
+        radii = np.array([o.radius for o in sc.obstacles], dtype=float)
+        flat = pos.reshape(-1, 2)
+        proj, gap = obstacle_projections(flat, centers, radii)
+        m = len(radii)
+        rel = (proj - flat[:, None, :]).reshape(-1, 2)
+        Vo = edge_potentials(rel, np.full(len(rel), sc.gains.d_safe), np.full(len(rel), sc.gains.K_obstacle),
+                             one_sided=True).reshape(-1, m)
+        W += np.where(gap <= radius, Vo, 0.0).sum(axis=1).reshape(T, n).sum(axis=1)
+    W += 0.5 * (sc.robot_param("mass")[None, :] * s.v**2).sum(axis=1)
+    return W
+
+
+def _first(mask: np.ndarray, t: np.ndarray) -> float | None:
+    idx = np.flatnonzero(mask)
+    return float(t[idx[0]]) if len(idx) else None
+
+
+def _stays_from(mask: np.ndarray, t: np.ndarray) -> float | None:
+    """First time after which ``mask`` holds to the end."""
+    if not len(mask) or not mask[-1]:
+        return None
+    bad = np.flatnonzero(~mask)
+    return float(t[bad[-1] + 1]) if len(bad) else float(t[0])
+
+
+def _count_contacts(s: RunSeries) -> tuple[int, int]:
+    onsets, samples, before = 0, 0, set()
+    for hits in s.contacts:
+        now = {(c.kind, c.a, c.b) for c in hits}
+        onsets += len(now - before)
+        samples += len(now)
+        before = now
+    return onsets, samples
+
+
+def _none(x: float) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def compute_report(s: RunSeries, *, errors: np.ndarray | None = None, W: np.ndarray | None = None) -> Report:
+    """All metrics of a run (``errors`` and ``W`` may be passed in when already computed)."""
+    sc = s.scenario
+    t, m = s.t, sc.metrics
+    thr = m.formation_threshold
+    errors = formation_errors(s) if errors is None else errors
+    W = lyapunov(s) if W is None else W
+    has_pairs = bool(np.isfinite(errors[:, 0]).all()) and len(errors) > 0
+    formed = errors[:, 0] < thr if has_pairs else np.zeros(len(t), dtype=bool)
+    t_first = _first(formed, t) if has_pairs else None
+    after = errors[t >= t_first, 0] if t_first is not None else np.zeros(0)
+
+    pos = s.positions
+    n = sc.n
+    if n >= 2:
+        i, j = np.triu_indices(n, 1)
+        min_dist = float(np.hypot(*(pos[:, j] - pos[:, i]).transpose(2, 0, 1)).min())
+    else:
+        min_dist = None
+    clearance = None
+    if sc.obstacles:
+        centers = np.array([o.center for o in sc.obstacles], dtype=float)
+        radii = np.array([o.radius for o in sc.obstacles], dtype=float)
+        gap = np.hypot(*(pos[:, :, None, :] - centers[None, None]).transpose(3, 0, 1, 2))
+        clearance = float((gap - radii - sc.robot_param("radius")[None, :, None]).min())
+
+    lead_final = t_reach = None
+    reached = True
+    if sc.target is not None and sc.leader_index is not None:
+        dist = np.hypot(*(pos[:, sc.leader_index] - np.asarray(sc.target.position)).T)
+        lead_final = float(dist[-1])
+        t_reach = _first(dist <= sc.target.tolerance, t)
+        reached = lead_final <= sc.target.tolerance
+
+    window = t >= t[-1] - m.rest_window
+    at_rest = bool((np.abs(s.v[window]) < m.rest_speed).all() and (np.abs(s.omega[window]) < m.rest_turn_rate).all())
+    formed_final = bool(formed[-1]) if has_pairs else True
+    if sc.target is not None:
+        goal = reached and formed_final
+        outcome = "reached" if goal else ("reached_not_formed" if reached and at_rest else None)
+    else:
+        goal = formed_final
+        outcome = "formed" if goal else None
+    if outcome is None:
+        outcome = "local_minimum" if at_rest else "not_settled"
+    contacts, contact_steps = _count_contacts(s)
+    rises = int((np.diff(W) > LYAPUNOV_RISE_TOLERANCE * max(float(W[0]), 1e-12)).sum())
+    return Report(
+        scenario=sc.name, robots=n, duration=float(t[-1] - t[0]), steps=len(t), outcome=outcome,
+        local_minimum=outcome == "local_minimum", ended_at_rest=at_rest, formation_threshold=thr,
+        formation_error_final=_none(errors[-1, 0]) if has_pairs else None,
+        formation_error_max=_none(errors[:, 0].max()) if has_pairs else None,
+        formation_error_mean=_none(errors[:, 1].mean()) if has_pairs else None,
+        time_first_formed=t_first, time_to_form=_stays_from(formed, t) if has_pairs else None,
+        formation_error_max_after_formed=_none(after.max()) if len(after) else None,
+        min_robot_distance=min_dist, min_obstacle_clearance=clearance,
+        contacts=contacts, contact_steps=contact_steps,
+        leader_target_distance_final=lead_final, time_to_reach=t_reach,
+        lyapunov_initial=float(W[0]), lyapunov_final=float(W[-1]), lyapunov_rises=rises,
+        saturated_fraction=float(s.saturated.mean()) if s.saturated is not None else None,
+    )

@@ -1,0 +1,77 @@
+"""From a recording to its report: metrics, ``report.json`` and the terminal table."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgspec
+import numpy as np
+from rich.table import Table
+
+from ..bus.recording import Recording
+from .metrics import Report, compute_report, formation_errors, lyapunov
+from .timeseries import RunSeries, load_series
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """A recording's series with the derived curves and the report built from them."""
+
+    series: RunSeries
+    errors: np.ndarray     # (T, 2) max and mean |q_ij|
+    lyapunov: np.ndarray   # (T,) W_trans
+    report: Report
+
+
+def analyse(path: str | Path) -> Analysis:
+    """Read a recording (file or run directory) and compute everything from it alone."""
+    series = load_series(Recording(path))
+    errors = formation_errors(series)
+    W = lyapunov(series)
+    return Analysis(series, errors, W, compute_report(series, errors=errors, W=W))
+
+
+def report_dict(report: Report) -> dict:
+    """The report as plain data, keys in declaration order."""
+    return msgspec.to_builtins(report)
+
+
+def write_report(report: Report, path: Path) -> None:
+    """Write ``report.json``."""
+    path.write_text(json.dumps(report_dict(report), indent=2) + "\n")
+
+
+def _fmt(value: object) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def report_table(report: Report) -> Table:
+    """The report as a rich table of keys and values (``formation report --keys`` explains them)."""
+    table = Table(title=f"report: {report.scenario}")
+    table.add_column("key", style="bold")
+    table.add_column("value", justify="right")
+    for key, value in report_dict(report).items():
+        style = "red" if key == "outcome" and value in ("local_minimum", "not_settled") else None
+        table.add_row(key, _fmt(value), style=style)
+    return table
+
+
+def outcome_note(report: Report) -> str | None:
+    """A sentence for outcomes a reader must not miss (local minima, unfinished runs)."""
+    if report.outcome == "local_minimum":
+        return ("ended at rest with the goal not reached: a local minimum of the potential "
+                f"(largest |q_ij| {report.formation_error_final:.3g} m)" if report.formation_error_final is not None
+                else "ended at rest with the goal not reached: a local minimum of the potential")
+    if report.outcome == "not_settled":
+        return "still moving at the end with the goal not reached: a longer duration may be needed"
+    if report.outcome == "reached_not_formed":
+        return "the leader reached the target but the formation is not within the threshold"
+    return None
