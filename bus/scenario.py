@@ -73,7 +73,7 @@ class Gains(_Table):
 class Controller(_Table):
     """How the agent estimates phi, dphi and ddphi (NOTES.md: gating and filtering)."""
 
-    phi_hold_force: NonNegative = 1e-3
+    phi_hold_force: NonNegative = 0.05
     dphi_filter: NonNegative = 0.0
     dphi_limit: Positive = 10.0
     ddphi: Literal["filtered", "zero"] = "zero"

@@ -17,16 +17,16 @@ from ..bus.recording import RecordingError, project_version
 from ..bus.scenario import ScenarioError, read_scenario
 from ..bus.schemas import SCHEMAS, json_schema
 
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)
 
 
 class UsageError(ValueError):
     """A command line that cannot be carried out as given."""
 
 
-def _progress(console: Console, quiet: bool) -> Progress:
+def _progress(console: Console, quiet: bool, unit: str = "steps") -> Progress:
     return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("steps"), TimeElapsedColumn(), TimeRemainingColumn(),
+                    TextColumn(unit), TimeElapsedColumn(), TimeRemainingColumn(),
                     console=console, disable=quiet, transient=False)
 
 
@@ -113,6 +113,46 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Run a scenario over many seeds and summarise the outcomes."""
+    from rich.table import Table
+
+    from .sweep import parse_seeds, summary, sweep, write_sweep
+
+    console = Console()
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    sc, _ = read_scenario(args.scenario, args.set)
+    if sc.initial is None:
+        err_console.print("[yellow]note:[/] the scenario lists fixed poses, so every seed starts the same; "
+                          "for random starts add --set robots=[] --set 'initial.box=[xmin,ymin,xmax,ymax]'")
+    out = args.out or Path("runs") / f"{sc.name}-sweep-{time.strftime('%Y%m%d-%H%M%S')}"
+    out.mkdir(parents=True, exist_ok=True)
+    with _progress(console, args.quiet, "runs") as bar:
+        task = bar.add_task(f"sweep {sc.name}", total=len(seeds))
+        rows = sweep(str(args.scenario), args.set, seeds, jobs=args.jobs,
+                     keep_dir=out if args.keep_runs else None, on_done=lambda _: bar.advance(task))
+    write_sweep(rows, out / "sweep.json")
+    if not args.quiet:
+        table = Table(title=f"sweep: {sc.name}")
+        cols = ["seed", "outcome", "time_to_form", "formation_error_final", "leader_target_distance_final",
+                "min_robot_distance", "contacts"]
+        for c in cols:
+            table.add_column(c, justify="right")
+        from .report import fmt
+
+        for r in rows:
+            table.add_row(*(fmt(r[c]) for c in cols))
+        console.print(table)
+        s = summary(rows)
+        console.print(f"{s['runs']} runs: " + ", ".join(f"{k} {v}" for k, v in sorted(s["outcomes"].items()))
+                      + f"; success rate {s['success_rate']:.0%}")
+        console.print(f"results: [bold]{out / 'sweep.json'}[/]")
+    return 0
+
+
 def cmd_schema(args: argparse.Namespace) -> int:
     """Print the JSON Schema of the wire messages (and of report.json)."""
     import msgspec
@@ -158,6 +198,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", type=Path, help="run directory or .mcap file")
     p.add_argument("-o", "--out", type=Path, help="directory for the PNGs (default: plots/ beside the recording)")
     p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("sweep", help="run a scenario over many seeds (random starts) and count the outcomes")
+    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    p.add_argument("--seeds", default="0-9", help="seeds, e.g. 0-19 or 1,4,7 (default 0-9)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, as for sim")
+    p.add_argument("-j", "--jobs", type=int, default=2, help="parallel runs (default 2)")
+    p.add_argument("-o", "--out", type=Path, help="directory for sweep.json (default runs/<scenario>-sweep-<time>/)")
+    p.add_argument("--keep-runs", action="store_true", help="keep every seed's run directory under --out")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("schema", help="print the JSON Schema of the messages and of report.json")
     p.add_argument("name", nargs="?", help=f"one of {', '.join([*SCHEMAS, 'formation.Report'])}")

@@ -194,7 +194,7 @@ def compute_report(s: RunSeries, *, errors: np.ndarray | None = None, W: np.ndar
     rises = int((np.diff(W) > LYAPUNOV_RISE_TOLERANCE * max(float(W[0]), 1e-12)).sum())
     return Report(
         scenario=sc.name, robots=n, duration=float(t[-1] - t[0]), steps=len(t), outcome=outcome,
-        local_minimum=outcome == "local_minimum", ended_at_rest=at_rest, formation_threshold=thr,
+        local_minimum=at_rest and not goal, ended_at_rest=at_rest, formation_threshold=thr,
         formation_error_final=_none(errors[-1, 0]) if has_pairs else None,
         formation_error_max=_none(errors[:, 0].max()) if has_pairs else None,
         formation_error_mean=_none(errors[:, 1].mean()) if has_pairs else None,

@@ -17,6 +17,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
 from ..bus.scenario import Scenario  # noqa: E402
+from .metrics import formation_errors, linked_pairs  # noqa: E402
 from .timeseries import RunSeries  # noqa: E402
 
 DPI = 120
@@ -37,23 +38,6 @@ def robot_colors(n: int) -> list:
 def robot_labels(sc: Scenario) -> list[str]:
     """Legend labels "robot 1".."robot N", the leader marked."""
     return [f"robot {i + 1}" + (" (leader)" if i == sc.leader_index else "") for i in range(sc.n)]
-
-
-def linked_pairs(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """Index arrays (i, j), i < j, of the pairs with K_ij > 0."""
-    i, j = np.triu_indices(sc.n, 1)
-    linked = sc.gain_matrix()[i, j] > 0
-    return i[linked], j[linked]
-
-
-def formation_error_series(series: RunSeries) -> np.ndarray:
-    """(T, 2) array of [max, mean] of |q_ij| = ||r_j - r_i| - d_ij| over linked pairs (NaN if none)."""
-    i, j = linked_pairs(series.scenario)
-    if len(i) == 0:
-        return np.full((len(series.t), 2), np.nan)
-    p = series.positions
-    q = np.abs(np.linalg.norm(p[:, j] - p[:, i], axis=-1) - series.scenario.distance_matrix()[i, j])
-    return np.stack([q.max(axis=1), q.mean(axis=1)], axis=1)
 
 
 def _stride(t: np.ndarray) -> np.ndarray:
@@ -178,7 +162,8 @@ def _trajectories(series: RunSeries, path: Path) -> Path:
     ax.set_aspect("equal", adjustable="box")
     ax.margins(0.06)
     _unstack(ax, labels)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", borderaxespad=0.0)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", borderaxespad=0.0,
+              ncol=1 + (sc.n + 4) // 16)
     return _save(fig, path)
 
 
@@ -207,7 +192,7 @@ def make_plots(series: RunSeries, out_dir: Path, *, formation_error: np.ndarray 
     out_dir.mkdir(parents=True, exist_ok=True)
     steps = len(series.t)
     if formation_error is None:
-        formation_error = formation_error_series(series)
+        formation_error = formation_errors(series)
     formation_error = np.asarray(formation_error, dtype=float)
     if formation_error.shape != (steps, 2):
         raise ValueError(f"formation_error must have shape ({steps}, 2), got {formation_error.shape}")

@@ -43,7 +43,8 @@ def write_report(report: Report, path: Path) -> None:
     path.write_text(json.dumps(report_dict(report), indent=2) + "\n")
 
 
-def _fmt(value: object) -> str:
+def fmt(value: object) -> str:
+    """A report value as short text."""
     if value is None:
         return "-"
     if isinstance(value, bool):
@@ -60,7 +61,7 @@ def report_table(report: Report) -> Table:
     table.add_column("value", justify="right")
     for key, value in report_dict(report).items():
         style = "red" if key == "outcome" and value in ("local_minimum", "not_settled") else None
-        table.add_row(key, _fmt(value), style=style)
+        table.add_row(key, fmt(value), style=style)
     return table
 
 

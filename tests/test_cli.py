@@ -1,0 +1,62 @@
+"""The command line: clear one-line errors, no data loss, and the console script installed."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+from formation.tools.cli import main
+from formation.tools.metrics import report_keys
+
+from conftest import ROOT, SCENARIOS
+
+
+def test_bad_scenario_exits_2_with_one_clear_line(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text((SCENARIOS / "formation.toml").read_text().replace("k_v = 2.0", "k_v = -2.0"))
+    assert main(["sim", str(bad), "-o", str(tmp_path / "run"), "-q"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"error: {bad}: gains.k_v: Expected `float` > 0.0, got -2.0"
+    assert not (tmp_path / "run").exists()
+
+
+def test_existing_run_is_not_overwritten(tmp_path: Path, capsys) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.mcap").write_bytes(b"precious")
+    assert main(["sim", str(SCENARIOS / "formation.toml"), "-o", str(run), "-q", "--no-plots"]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert (run / "run.mcap").read_bytes() == b"precious"
+
+
+def test_report_of_a_non_recording_is_a_clear_error(tmp_path: Path, capsys) -> None:
+    assert main(["report", str(tmp_path)]) == 2
+    assert "no such recording" in capsys.readouterr().err
+
+
+def test_report_keys_and_schema(capsys) -> None:
+    assert main(["report", "--keys"]) == 0
+    keys = [line.split("\t")[0] for line in capsys.readouterr().out.splitlines()]
+    required = ["formation_error_final", "formation_error_max_after_formed", "time_to_form", "min_robot_distance",
+                "min_obstacle_clearance", "contacts", "leader_target_distance_final", "time_to_reach",
+                "lyapunov_rises"]
+    assert set(required) <= set(keys) and keys == list(report_keys())
+    assert main(["schema", "formation.Perception"]) == 0
+    assert json.loads(capsys.readouterr().out)["title"] == "formation.Perception"
+
+
+def test_readme_documents_every_report_key() -> None:
+    readme = (ROOT / "README.md").read_text()
+    for key, meaning in report_keys().items():
+        cell = meaning.replace("|", "\\|")
+        assert f"| `{key}` | {cell} |" in readme, key
+
+
+def test_console_script_runs(tmp_path: Path) -> None:
+    exe = shutil.which("formation") or str(Path(__import__("sys").executable).parent / "formation")
+    out = subprocess.run([exe, "sim", str(SCENARIOS / "formation.toml"), "-o", str(tmp_path), "--no-plots",
+                          "--set", "duration=0.2"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "report: formation" in out.stdout and (tmp_path / "report.json").exists()
