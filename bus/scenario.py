@@ -43,7 +43,6 @@ class RobotParams(_Table):
     wheel_base: Positive = 0.5
     radius: NonNegative = 0.1
     force_limit: Positive = 10.0
-    force_resolution: NonNegative = 0.001
 
 
 class Robot(_Table):
@@ -55,7 +54,6 @@ class Robot(_Table):
     wheel_base: Positive | None = None
     radius: NonNegative | None = None
     force_limit: Positive | None = None
-    force_resolution: NonNegative | None = None
 
 
 class Gains(_Table):

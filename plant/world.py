@@ -21,7 +21,6 @@ class World:
         self.wheel_base = sc.robot_param("wheel_base")
         self.radius = sc.robot_param("radius")
         self.force_limit = sc.robot_param("force_limit")
-        self.force_resolution = sc.robot_param("force_resolution")
         self.sensing_radius = float(sc.sensing.radius)
         self.obstacle_centers = np.array([o.center for o in sc.obstacles], dtype=float).reshape(-1, 2)
         self.obstacle_radii = np.array([o.radius for o in sc.obstacles], dtype=float)
@@ -43,8 +42,8 @@ class World:
         return contacts.detect(self.state[:, :2], self.radius, self.obstacle_centers, self.obstacle_radii)
 
     def apply_commands(self, f1: FloatArray, f2: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """What the motor drivers make of commanded wheel forces (clip to limit, quantize)."""
-        return motor.apply(f1, f2, self.force_limit, self.force_resolution)
+        """What the motor drivers apply of the wheel forces they received (clipped to the limit)."""
+        return motor.apply(f1, f2, self.force_limit)
 
     def advance(self, f1: FloatArray, f2: FloatArray) -> None:
         """Integrate one step with the applied wheel forces held."""

@@ -20,7 +20,7 @@ def _lyapunov(tmp_path: Path, **changes) -> tuple[np.ndarray, object]:
 
 
 def test_lyapunov_never_rises_unsaturated_with_symmetric_gains(tmp_path: Path) -> None:
-    W, report = _lyapunov(tmp_path, robot={"force_limit": 1e4, "force_resolution": 0.0}, duration=12.0)
+    W, report = _lyapunov(tmp_path, robot={"force_limit": 1e4}, duration=12.0)
     assert report.saturated_fraction == 0.0
     rises = np.diff(W) > 1e-8 * W[0]
     assert not rises.any(), f"W_trans rose at steps {np.flatnonzero(rises)[:5]}"
@@ -37,6 +37,6 @@ def test_lyapunov_rises_are_detected_when_saturation_clips_damping(tmp_path: Pat
 
 def test_translation_first_keeps_lyapunov_decrease_under_saturation(tmp_path: Path) -> None:
     """Giving u precedence over tau keeps the translational law, so W_trans still never rises."""
-    W, report = _lyapunov(tmp_path, robot={"force_limit": 1.0, "force_resolution": 0.0}, duration=12.0)
+    W, report = _lyapunov(tmp_path, robot={"force_limit": 1.0}, duration=12.0)
     assert report.saturated_fraction > 0.05
     assert report.lyapunov_rises == 0

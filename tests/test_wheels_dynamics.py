@@ -36,11 +36,9 @@ def test_clip_mode_clips_each_wheel() -> None:
     assert (f1[0], f2[0], sat[0]) == (10.0, 10.0, True)
 
 
-def test_motor_quantizes_to_resolution_and_clips() -> None:
-    f1, f2 = motor.apply(np.array([0.12345, 99.0]), np.array([-0.00049, -99.0]),
-                         np.array([20.0, 20.0]), np.array([0.001, 0.001]))
-    assert np.allclose(f1, [0.123, 20.0]) and np.allclose(f2, [-0.0, -20.0])
-    assert np.array_equal(motor.quantize(np.array([0.12345]), np.array([0.0])), np.array([0.12345]))
+def test_motor_clips_to_its_limit() -> None:
+    f1, f2 = motor.apply(np.array([0.12345, 99.0]), np.array([-0.00049, -99.0]), np.array([20.0, 20.0]))
+    assert f1.tolist() == [0.12345, 20.0] and f2.tolist() == [-0.00049, -20.0]
 
 
 def test_rk4_exact_for_speed_heading_and_matches_fine_integration() -> None:

@@ -1,0 +1,72 @@
+"""Zenoh sessions, always configured explicitly: no multicast scouting, no gossip, fixed endpoints.
+
+Zenoh's default configuration multicasts scouting packets on every interface and listens
+on all addresses. Every session of this project is opened through :func:`open_session`,
+which switches both off whatever a user's config file says, and takes its endpoints
+from the command line (default: loopback only).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+Mode = Literal["router", "peer", "client"]
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a process joins the run's Zenoh network.
+
+    The plant is a router that listens (``listen``); every other process is a client that
+    connects to it (``connect``). ``config_file`` is a JSON5 Zenoh config used as the base
+    (for TLS, access control, ...); scouting and gossip stay off regardless.
+    """
+
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    listen: tuple[str, ...] = ()
+    mode: Mode = "client"
+    config_file: Path | None = None
+    connect_timeout_ms: int = 10_000
+    extra: dict[str, object] = field(default_factory=dict)
+
+
+SAFETY = {
+    "scouting/multicast/enabled": False,
+    "scouting/gossip/enabled": False,
+}
+
+
+def build_config(opts: ZenohOptions) -> zenoh.Config:
+    """A Zenoh config from the options, with multicast scouting and gossip forced off."""
+    conf = zenoh.Config.from_file(str(opts.config_file)) if opts.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(opts.mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    if opts.mode == "client":
+        # Wait for the plant instead of failing at once when it is not listening yet.
+        conf.insert_json5("connect/timeout_ms", json.dumps(opts.connect_timeout_ms))
+        conf.insert_json5("connect/exit_on_failure", "true")
+    for key, value in {**SAFETY, **opts.extra}.items():
+        conf.insert_json5(key, json.dumps(value))
+    return conf
+
+
+def open_session(opts: ZenohOptions) -> zenoh.Session:
+    """Open a session; the caller closes it (use ``with`` or ``finally``)."""
+    return zenoh.open(build_config(opts))
+
+
+def router_options(listen: str = DEFAULT_ENDPOINT, config_file: Path | None = None) -> ZenohOptions:
+    """Options of the plant: a router listening on ``listen``, connecting nowhere."""
+    return ZenohOptions(connect=(), listen=(listen,), mode="router", config_file=config_file)
+
+
+def client_options(connect: str = DEFAULT_ENDPOINT, config_file: Path | None = None) -> ZenohOptions:
+    """Options of an agent, recorder or launcher: a client of the plant's router."""
+    return ZenohOptions(connect=(connect,), listen=(), mode="client", config_file=config_file)
