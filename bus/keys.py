@@ -5,6 +5,7 @@
     formation/<run>/robot/<id>/status       agent -> all     formation.AgentStatus
     formation/<run>/plant/truth             plant -> all     formation.WorldState
     formation/<run>/plant/status            plant -> all     formation.PlantStatus
+    formation/<run>/plant/stats             plant -> all     formation.PlantStats (once, at the end)
     formation/<run>/scenario                plant queryable  the resolved scenario (JSON)
     formation/<run>/can/<channel>           CAN frames of the fallback transport (bus.zenoh_can)
     formation/<run>/alive/<role>/<name>     liveliness token of every process
@@ -64,6 +65,10 @@ class Keys:
     @property
     def plant_status(self) -> str:
         return f"{self.root}/plant/status"
+
+    @property
+    def plant_stats(self) -> str:
+        return f"{self.root}/plant/stats"
 
     @property
     def scenario(self) -> str:

@@ -30,6 +30,7 @@ SOURCE_ATTACHMENT = "scenario.toml"
 METADATA_NAME = "formation"
 
 TRUTH_TOPIC = "plant/truth"
+STATS_TOPIC = "plant/stats"
 
 
 def perception_topic(robot_id: int) -> str:

@@ -20,6 +20,7 @@ Real = Annotated[float, msgspec.Meta(ge=-1e12, le=1e12, description="finite real
 Step = Annotated[int, msgspec.Meta(ge=0, description="control step index")]
 RobotId = Annotated[int, msgspec.Meta(ge=1, le=65535, description="robot number, 1-based")]
 Version = Literal[1]
+Byte = Annotated[int, msgspec.Meta(ge=0, le=255)]
 
 
 class Message(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -101,10 +102,92 @@ class WorldState(Message):
     contacts: list[Contact]
 
 
+AgentState = Literal["booting", "waiting", "running", "safe_stop", "stopped"]
+
+
+class AgentStatus(Message):
+    """An agent's state machine, published on every change and periodically."""
+
+    id: RobotId
+    state: AgentState
+    reason: str
+    step: int
+    perceptions: int
+    commands: int
+    rejected: dict[str, int]
+
+
+class PlantStatus(Message):
+    """The plant's progress, published periodically and on every change of state."""
+
+    state: Literal["waiting", "running", "finished", "stopped"]
+    mode: Literal["lockstep", "realtime"]
+    step: Step
+    steps: Step
+    t: Real
+    live_agents: list[RobotId]
+
+
+class RobotTiming(msgspec.Struct, forbid_unknown_fields=True):
+    """Per robot: perception-to-command latency and how commands kept up with the steps."""
+
+    id: RobotId
+    commands: int
+    latency_p50_ms: Real | None
+    latency_p99_ms: Real | None
+    latency_max_ms: Real | None
+    late: int
+    missed: int
+    timeouts: int
+
+
+class ChannelLoad(msgspec.Struct, forbid_unknown_fields=True):
+    """Frames a run put on one CAN channel and the share of a classic CAN bus they take."""
+
+    channel: str
+    transport: str
+    bitrate: int
+    frames: int
+    frames_per_s: Real
+    load_min: Real
+    load_max: Real
+
+
+class PlantStats(Message):
+    """End-of-run statistics of the plant: timing per robot, driver rejections, bus load."""
+
+    mode: Literal["lockstep", "realtime"]
+    steps: Step
+    wall_s: Real
+    overruns: int
+    robots: list[RobotTiming]
+    rejected: dict[str, int]
+    can: list[ChannelLoad]
+
+
+class CanFrame(Message):
+    """A CAN frame seen on a channel, raw and as decoded through the DBC (empty if unknown)."""
+
+    t: Real
+    channel: str
+    arbitration_id: int
+    extended: bool
+    remote: bool
+    error: bool
+    dlc: int
+    data: list[Byte]
+    name: str
+    signals: dict[str, Real]
+
+
 SCHEMAS: dict[str, type[Message]] = {
     "formation.Perception": Perception,
     "formation.Control": Control,
     "formation.WorldState": WorldState,
+    "formation.AgentStatus": AgentStatus,
+    "formation.PlantStatus": PlantStatus,
+    "formation.PlantStats": PlantStats,
+    "formation.CanFrame": CanFrame,
 }
 
 M = TypeVar("M", bound=Message)

@@ -9,11 +9,16 @@ from the command line (default: loopback only).
 from __future__ import annotations
 
 import json
+import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
 import zenoh
+
+from .keys import Keys
+from .scenario import Scenario, parse_scenario
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 Mode = Literal["router", "peer", "client"]
@@ -67,6 +72,21 @@ def router_options(listen: str = DEFAULT_ENDPOINT, config_file: Path | None = No
     return ZenohOptions(connect=(), listen=(listen,), mode="router", config_file=config_file)
 
 
-def client_options(connect: str = DEFAULT_ENDPOINT, config_file: Path | None = None) -> ZenohOptions:
-    """Options of an agent, recorder or launcher: a client of the plant's router."""
-    return ZenohOptions(connect=(connect,), listen=(), mode="client", config_file=config_file)
+def client_options(connect: str = DEFAULT_ENDPOINT, config_file: Path | None = None,
+                   timeout: float = 60.0) -> ZenohOptions:
+    """Options of an agent, recorder or launcher: a client of the plant's router (waits ``timeout`` s for it)."""
+    return ZenohOptions(connect=(connect,), listen=(), mode="client", config_file=config_file,
+                        connect_timeout_ms=int(timeout * 1000))
+
+
+def fetch_scenario(session: zenoh.Session, keys: Keys, timeout: float, stop: threading.Event) -> Scenario:
+    """Ask the plant for the run's scenario, retrying until it answers or ``timeout`` passes."""
+    deadline = time.monotonic() + timeout
+    while not stop.is_set():
+        for reply in session.get(keys.scenario, timeout=1.0):
+            if reply.ok is not None:
+                return parse_scenario(json.loads(reply.ok.payload.to_bytes()), f"plant {keys.scenario}")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"no plant answered {keys.scenario} within {timeout:.0f} s")
+        stop.wait(0.2)
+    raise InterruptedError("stopped while waiting for the plant")

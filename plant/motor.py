@@ -1,12 +1,132 @@
-"""Motor-driver stand-in: what a driver does to a received wheel force before applying it."""
+"""Motor-driver stand-in: what a driver does to a received wheel force before applying it.
+
+`apply` clips to the limit (the in-process simulator uses it); `DriverBank` is the drivers of
+a fleet on one CAN bus, as the plant process runs them. Its alive-counter check follows
+AUTOSAR E2E: delta 1 (mod 16) is ok, 2-3 accepted and counted as alive_skip, 0 rejected
+(alive_repeat), 4-15 rejected (alive_jump); the reference is the last counter received with
+a good checksum, and the first command, or the first after the watchdog fired,
+resynchronizes counter and Step. A Step older than the applied one (mod 65536, half range)
+is rejected (stale). Rejections and skips are counted by kind in `counts` (every frame) and
+`robot_counts[node - 1]` (frames with that robot's WheelCommand ID); the error flags they
+raise stay in the robot's faults until the next `status_frames`.
+"""
 
 from __future__ import annotations
 
+from collections import Counter
+
+import can
 import numpy as np
+from numpy.typing import NDArray
 
 from ..agent.potential import FloatArray
+from ..bus.can_frames import DriverStatus, Fault, FrameError, WheelCommand, decode_frame, encode_status, node_of
 
 
 def apply(f1: FloatArray, f2: FloatArray, limit: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Applied wheel forces: the received ones, clipped to the driver's limit."""
     return np.clip(f1, -limit, limit), np.clip(f2, -limit, limit)
+
+
+_FAULT_OF_REJECTION: dict[str, Fault] = {
+    "checksum": Fault.CHECKSUM_ERROR,
+    "dlc": Fault.DLC_ERROR,
+    "alive_repeat": Fault.ALIVE_ERROR,
+    "alive_jump": Fault.ALIVE_ERROR,
+    "alive_skip": Fault.ALIVE_SKIP,
+    "stale": Fault.STALE_COMMAND,
+}
+
+
+class DriverBank:
+    """The motor drivers of robots 1..n on one CAN bus: check each WheelCommand frame, apply the latest valid one."""
+
+    def __init__(self, n: int, force_limit: FloatArray, watchdog: float = 0.05) -> None:
+        self.n = n
+        self.force_limit = np.broadcast_to(np.asarray(force_limit, dtype=np.float64), (n,)).copy()
+        self.watchdog = watchdog
+        self.f1 = np.zeros(n)
+        self.f2 = np.zeros(n)
+        self.enable = np.zeros(n, dtype=bool)
+        self.received = np.full(n, -np.inf)  # receive time of the latest valid command, -inf before the first
+        self.step = np.zeros(n, dtype=np.int64)  # its Step
+        self.alive = np.zeros(n, dtype=np.int64)  # the last alive counter received
+        self.events = np.zeros(n, dtype=np.int64)  # error flags seen since the last status
+        self.counts: Counter[str] = Counter()
+        self.robot_counts: list[Counter[str]] = [Counter() for _ in range(n)]
+
+    def _robot_of(self, frame: can.Message) -> int | None:
+        """Index of the robot whose WheelCommand ID the frame has, for blame."""
+        if frame.is_extended_id:
+            return None
+        try:
+            kind, node = node_of(frame.arbitration_id)
+        except FrameError:
+            return None
+        return node - 1 if kind == "command" and node <= self.n else None
+
+    def _count(self, kind: str, robot: int | None) -> None:
+        self.counts[kind] += 1
+        if robot is not None:
+            self.robot_counts[robot][kind] += 1
+            self.events[robot] |= int(_FAULT_OF_REJECTION.get(kind, 0))
+
+    def accept(self, frame: can.Message, now: float) -> WheelCommand | None:
+        """The command of a frame received at `now` if it passes every check (then it is applied), else None."""
+        try:
+            cmd = decode_frame(frame)
+        except FrameError as e:
+            self._count(e.kind, self._robot_of(frame))
+            return None
+        if not isinstance(cmd, WheelCommand):
+            self._count("not_command", None)
+            return None
+        if not 1 <= cmd.node <= self.n:
+            self._count("node", None)
+            return None
+        i = cmd.node - 1
+        if now - self.received[i] <= self.watchdog:
+            delta, self.alive[i] = (cmd.alive - self.alive[i]) % 16, cmd.alive
+            problem = "alive_repeat" if delta == 0 else "alive_jump" if delta > 3 else None
+            if problem is None and (cmd.step - self.step[i]) % 65536 >= 32768:
+                problem = "stale"
+            if problem is not None:
+                self._count(problem, i)
+                return None
+            if delta > 1:
+                self._count("alive_skip", i)
+        self.alive[i], self.step[i], self.received[i] = cmd.alive, cmd.step, now
+        self.f1[i], self.f2[i], self.enable[i] = cmd.f1, cmd.f2, cmd.enable
+        return cmd
+
+    def last_step(self, robot: int) -> int | None:
+        """Step of the latest valid command of robot index `robot` (node - 1), None before the first."""
+        return int(self.step[robot]) if np.isfinite(self.received[robot]) else None
+
+    def rejected_counts(self) -> dict[str, int]:
+        """Rejected frames by kind over all robots (counts also holds alive_skip, which is accepted)."""
+        return {kind: c for kind, c in self.counts.items() if kind != "alive_skip"}
+
+    def applied(self, now: float) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
+        """Forces the drivers apply at `now` and each robot's Fault bits (DriverStatus layout)."""
+        fresh = now - self.received <= self.watchdog
+        on = fresh & self.enable
+        f1, f2 = apply(np.where(on, self.f1, 0.0), np.where(on, self.f2, 0.0), self.force_limit)
+        clipped = on & ((np.abs(self.f1) > self.force_limit) | (np.abs(self.f2) > self.force_limit))
+        faults = (
+            self.events
+            | np.where(fresh, 0, int(Fault.WATCHDOG))
+            | np.where(fresh & ~self.enable, int(Fault.DISABLED), 0)
+            | np.where(clipped, int(Fault.CLIPPED), 0)
+        )
+        return f1, f2, faults.astype(np.int64)
+
+    def status_frames(self, now: float, step: int) -> list[can.Message]:
+        """One DriverStatus frame per robot for plant step `step` (its Alive is step mod 16); clears the error flags."""
+        f1, f2, faults = self.applied(now)
+        frames = [
+            encode_status(DriverStatus(i + 1, float(f1[i]), float(f2[i]), int(self.step[i]), step, Fault(int(faults[i]))))
+            for i in range(self.n)
+        ]
+        self.events[:] = 0
+        return frames

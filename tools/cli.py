@@ -40,7 +40,7 @@ def _run_dir(out: Path | None, name: str, force: bool) -> Path:
 
 def _finish(console: Console, analysis, run_dir: Path | None, plots: bool, quiet: bool) -> None:
     """Write report.json and plots for a recorded run and show the table."""
-    from .report import outcome_note, report_table, write_report
+    from .report import outcome_note, report_table, runtime_table, write_report
 
     if run_dir is not None:
         write_report(analysis.report, run_dir / "report.json")
@@ -50,6 +50,8 @@ def _finish(console: Console, analysis, run_dir: Path | None, plots: bool, quiet
         make_plots(analysis.series, run_dir / "plots", formation_error=analysis.errors, lyapunov=analysis.lyapunov)
     if not quiet:
         console.print(report_table(analysis.report))
+        if analysis.report.runtime is not None:
+            console.print(runtime_table(analysis.report.runtime))
     note = outcome_note(analysis.report)
     if note:
         err_console.print(f"[yellow]note:[/] {escape(note)}")
@@ -153,6 +155,106 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _setup_logging(verbose: bool = False) -> None:
+    import logging
+
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s.%(msecs)03d %(name)s %(levelname)s %(message)s", datefmt="%H:%M:%S")
+
+
+def _zenoh_options(args: argparse.Namespace, role: str):
+    from ..bus.session import client_options, router_options
+
+    if role == "plant":
+        return router_options(args.listen, args.zenoh_config)
+    return client_options(args.connect, args.zenoh_config, timeout=args.boot_timeout)
+
+
+def cmd_plant(args: argparse.Namespace) -> int:
+    """Run the plant process of a distributed run."""
+    from ..agent.runtime import install_signal_handlers
+    from ..plant.runtime import Plant, PlantOptions
+
+    _setup_logging()
+    sc, _ = read_scenario(args.scenario, args.set)
+    opts = PlantOptions(scenario=sc, run=args.run, zenoh=_zenoh_options(args, "plant"), mode=args.mode,
+                        can=args.can, bitrate=args.bitrate, watchdog=args.watchdog,
+                        lockstep_timeout=args.lockstep_timeout, boot_timeout=args.boot_timeout)
+    install_signal_handlers(opts.stop)
+    return Plant(opts).run()
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    """Run one robot's agent process."""
+    from ..agent.runtime import Agent, AgentOptions, install_signal_handlers
+
+    _setup_logging()
+    sc = read_scenario(args.scenario, args.set)[0] if args.scenario else None
+    opts = AgentOptions(robot_id=args.id, run=args.run, zenoh=_zenoh_options(args, "agent"), can=args.can,
+                        perception_timeout=args.perception_timeout, scenario=sc, boot_timeout=args.boot_timeout)
+    install_signal_handlers(opts.stop)
+    return Agent(opts).run()
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    """Run the recorder process of a distributed run."""
+    from ..agent.runtime import install_signal_handlers
+    from ..bus.recorder import RecorderNode, RecorderOptions
+
+    _setup_logging()
+    if args.output.exists() and not args.force:
+        raise FileExistsError(f"{args.output} exists: choose another -o or pass --force")
+    opts = RecorderOptions(run=args.run, out=args.output, zenoh=_zenoh_options(args, "recorder"), can=args.can,
+                           boot_timeout=args.boot_timeout)
+    install_signal_handlers(opts.stop)
+    return RecorderNode(opts).run()
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run a scenario distributed: plant, recorder and one agent process per robot."""
+    from .launcher import ChildFailed, Launcher
+    from .report import analyse
+
+    console = Console()
+    sc, _ = read_scenario(args.scenario, args.set)
+    run_dir = _run_dir(args.out, sc.name, args.force)
+    launcher = Launcher(args.scenario, sc, args.set, run_dir, mode=args.mode, can=args.can)
+    if not args.quiet:
+        console.print(f"run [bold]{launcher.run_id}[/]: {sc.n} agents, {args.mode}, plant at {launcher.endpoint}")
+    try:
+        launcher.start()
+        with _progress(console, args.quiet) as bar:
+            task = bar.add_task(f"{args.mode} {sc.name}", total=sc.steps + 1)
+            launcher.supervise(lambda st: bar.update(task, completed=st.step + (st.state == "finished")))
+    except ChildFailed as err:
+        launcher.stop_all()
+        err_console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
+        return 1
+    except KeyboardInterrupt:
+        launcher.stop_all()
+        err_console.print(f"[red]interrupted[/]: processes stopped; partial run in {run_dir}")
+        return 130
+    finally:
+        launcher.stop_all()
+    transport = _transport_line(run_dir)
+    if transport and not args.quiet:
+        console.print(f"CAN transport: {transport}")
+    _finish(console, analyse(run_dir / "run.mcap"), run_dir, plots=not args.no_plots, quiet=args.quiet)
+    if not args.quiet:
+        console.print(f"run directory: [bold]{run_dir}[/]")
+    return 0
+
+
+def _transport_line(run_dir: Path) -> str | None:
+    try:
+        for line in (run_dir / "logs" / "plant.log").read_text().splitlines():
+            if "CAN " in line and "plant: run" in line:
+                return line.rsplit("CAN ", 1)[-1]
+    except OSError:
+        pass
+    return None
+
+
 def cmd_schema(args: argparse.Namespace) -> int:
     """Print the JSON Schema of the wire messages (and of report.json)."""
     import msgspec
@@ -208,6 +310,57 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-runs", action="store_true", help="keep every seed's run directory under --out")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
     p.set_defaults(func=cmd_sweep)
+
+    def runtime_args(p: argparse.ArgumentParser, role: str) -> None:
+        from ..bus.session import DEFAULT_ENDPOINT
+
+        p.add_argument("--run", default="run", help="run id: the key space formation/<run>/ (default 'run')")
+        p.add_argument("--can", default="auto", help="CAN bus: auto (vcan0 if SocketCAN works, else the Zenoh "
+                                                     "transport), socketcan:IFACE, zenoh:CHANNEL, virtual:CHANNEL")
+        if role == "plant":
+            p.add_argument("--listen", default=DEFAULT_ENDPOINT, help=f"Zenoh endpoint to listen on ({DEFAULT_ENDPOINT})")
+        else:
+            p.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"the plant's Zenoh endpoint ({DEFAULT_ENDPOINT})")
+        p.add_argument("--zenoh-config", type=Path, help="JSON5 Zenoh config to start from (TLS, access control); "
+                                                         "multicast scouting and gossip stay off")
+        p.add_argument("--boot-timeout", type=float, default=60.0, help="seconds to wait for the other processes")
+
+    p = sub.add_parser("run", help="run a scenario distributed: plant, recorder and one agent process per robot")
+    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
+                   help="lockstep: deterministic, equals formation sim; realtime: 5 ms wall-clock steps")
+    p.add_argument("--can", default="auto", help="CAN bus for the wheel-force frames (see formation agent --help)")
+    p.add_argument("-o", "--out", type=Path, help="run directory (default runs/<scenario>-<time>/)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, as for sim")
+    p.add_argument("--force", action="store_true", help="overwrite a run already in --out")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("plant", help="the plant process alone (world, sensors, motor drivers; Zenoh router)")
+    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, as for sim")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--bitrate", type=int, default=500_000, help="CAN bitrate for the bus-load figures (bit/s)")
+    p.add_argument("--watchdog", type=float, default=0.05, help="motor-driver watchdog, s without a valid command")
+    p.add_argument("--lockstep-timeout", type=float, default=1.0, help="lockstep: s to wait for a step's commands")
+    runtime_args(p, "plant")
+    p.set_defaults(func=cmd_plant)
+
+    p = sub.add_parser("agent", help="one robot's agent process alone")
+    p.add_argument("--id", type=int, required=True, help="robot number, 1-based")
+    p.add_argument("--scenario", type=Path, help="scenario TOML (default: ask the plant)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, with --scenario")
+    p.add_argument("--perception-timeout", type=float, default=0.25,
+                   help="s without perception before safe stop (zero force)")
+    runtime_args(p, "agent")
+    p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("record", help="the recorder process alone: the run's messages and CAN frames to MCAP")
+    p.add_argument("-o", "--output", type=Path, required=True, help="MCAP file to write")
+    p.add_argument("--force", action="store_true", help="overwrite --output")
+    runtime_args(p, "recorder")
+    p.set_defaults(func=cmd_record)
 
     p = sub.add_parser("schema", help="print the JSON Schema of the messages and of report.json")
     p.add_argument("name", nargs="?", help=f"one of {', '.join([*SCHEMAS, 'formation.Report'])}")

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..agent.potential import edge_potentials
 from ..bus.scenario import Scenario
+from ..bus.schemas import PlantStats
 from ..plant.sensing import obstacle_projections
 from .timeseries import RunSeries
 
@@ -60,6 +61,9 @@ class Report(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     lyapunov_rises: Annotated[int, _f(
         f"steps where W_trans rose by more than {LYAPUNOV_RISE_TOLERANCE:g} of its initial value")]
     saturated_fraction: Annotated[float | None, _f("share of robot-steps whose wheel command hit the force limit")]
+    runtime: Annotated[PlantStats | None, _f(
+        "distributed runs: the plant's statistics (per-robot latency p50/p99/max, late, missed, timeouts; "
+        "motor-driver rejections; CAN frames and bus load); null for formation sim")] = None
 
 
 def report_keys() -> dict[str, str]:
@@ -205,4 +209,5 @@ def compute_report(s: RunSeries, *, errors: np.ndarray | None = None, W: np.ndar
         leader_target_distance_final=lead_final, time_to_reach=t_reach,
         lyapunov_initial=float(W[0]), lyapunov_final=float(W[-1]), lyapunov_rises=rises,
         saturated_fraction=float(s.saturated.mean()) if s.saturated is not None else None,
+        runtime=s.plant_stats,
     )

@@ -11,6 +11,7 @@ import numpy as np
 from rich.table import Table
 
 from ..bus.recording import Recording
+from ..bus.schemas import PlantStats
 from .metrics import Report, compute_report, formation_errors, lyapunov
 from .timeseries import RunSeries, load_series
 
@@ -60,8 +61,26 @@ def report_table(report: Report) -> Table:
     table.add_column("key", style="bold")
     table.add_column("value", justify="right")
     for key, value in report_dict(report).items():
+        if key == "runtime":
+            continue
         style = "red" if key == "outcome" and value in ("local_minimum", "not_settled") else None
         table.add_row(key, fmt(value), style=style)
+    return table
+
+
+def runtime_table(stats: PlantStats) -> Table:
+    """Per-robot timing of a distributed run and the CAN load, as a rich table."""
+    table = Table(title=f"runtime: {stats.mode}, {stats.steps} steps in {stats.wall_s:.1f} s, "
+                        f"{stats.overruns} overruns")
+    for col in ["robot", "commands", "p50 ms", "p99 ms", "max ms", "late", "missed", "timeouts"]:
+        table.add_column(col, justify="right")
+    for r in stats.robots:
+        table.add_row(str(r.id), str(r.commands), fmt(r.latency_p50_ms), fmt(r.latency_p99_ms),
+                      fmt(r.latency_max_ms), str(r.late), str(r.missed), str(r.timeouts))
+    for ch in stats.can:
+        table.caption = (f"CAN {ch.transport}: {ch.frames} frames, {ch.frames_per_s:.0f}/s = "
+                         f"{ch.load_min:.0%}-{ch.load_max:.0%} of {ch.bitrate // 1000} kbit/s; "
+                         f"driver rejections: {dict(stats.rejected) or 'none'}")
     return table
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..bus import schemas
-from ..bus.recording import TRUTH_TOPIC, Recording, RecordingError
+from ..bus.recording import STATS_TOPIC, TRUTH_TOPIC, Recording, RecordingError
 from ..bus.scenario import Scenario
 
 
@@ -27,6 +27,7 @@ class RunSeries:
     f2: np.ndarray
     contacts: list[list[schemas.Contact]]
     saturated: np.ndarray | None   # (T, N) bool, from control telemetry where recorded
+    plant_stats: schemas.PlantStats | None = None  # distributed runs only
 
     @property
     def positions(self) -> np.ndarray:
@@ -63,8 +64,12 @@ def load_series(rec: Recording) -> RunSeries:
             i = index.get(m.step)
             if i is not None and 1 <= m.id <= n:
                 saturated[i, m.id - 1] = m.saturated
+    stats = None
+    if STATS_TOPIC in rec.topics:
+        for r in rec.messages([STATS_TOPIC]):
+            stats = r.message
     return RunSeries(
         scenario=rec.scenario, step=step, t=col("t"), x=col("x"), y=col("y"), theta=col("theta"),
         v=col("v"), omega=col("omega"), f1=col("f1"), f2=col("f2"),
-        contacts=[m.contacts for m in rows], saturated=saturated,
+        contacts=[m.contacts for m in rows], saturated=saturated, plant_stats=stats,
     )

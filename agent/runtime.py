@@ -1,0 +1,178 @@
+"""The agent as an embedded program: one robot's controller between Zenoh perception and CAN.
+
+States: booting (session, scenario) -> waiting (for the plant's first perception) ->
+running <-> safe_stop (no perception for ``perception_timeout``: zero force, Enable=0,
+said on the status key) -> stopped (SIGTERM/Ctrl-C, or the plant finished).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from ..bus import schemas
+from ..bus.can_bus import open_can_bus
+from ..bus.can_frames import WheelCommand, encode_command
+from ..bus.keys import Keys
+from ..bus.scenario import Scenario
+from ..bus.session import ZenohOptions, fetch_scenario, open_session
+from ..bus.wire import control_messages, perception_batch
+from .controller import ControllerConfig, ControllerState, control_step
+
+log = logging.getLogger("formation.agent")
+
+
+@dataclass
+class AgentOptions:
+    """What an agent process needs to know to join a run."""
+
+    robot_id: int
+    run: str
+    zenoh: ZenohOptions
+    can: str = "auto"
+    perception_timeout: float = 0.25
+    safe_stop_period: float = 0.02
+    status_period: float = 0.5
+    scenario: Scenario | None = None
+    boot_timeout: float = 30.0
+    stop: threading.Event = field(default_factory=threading.Event)
+
+
+class Agent:
+    """One robot's program. ``run()`` blocks until stopped; it always cleans up."""
+
+    def __init__(self, opts: AgentOptions) -> None:
+        self.opts = opts
+        self.keys = Keys(opts.run)
+        self.id = opts.robot_id
+        self.state: schemas.AgentState = "booting"
+        self.reason = "starting"
+        self.step = -1
+        self.perceptions = 0
+        self.commands = 0
+        self.rejected: dict[str, int] = {}
+        self.alive = 0
+        self._inbox: queue.Queue[tuple[bytes, float]] = queue.Queue()
+        self._session: zenoh.Session | None = None
+
+    # -- helpers -------------------------------------------------------------------------
+
+    def _reject(self, kind: str, detail: str) -> None:
+        n = self.rejected.get(kind, 0)
+        self.rejected[kind] = n + 1
+        if n == 0:
+            log.warning("robot %d: rejected perception (%s): %s", self.id, kind, detail)
+
+    def _set_state(self, state: schemas.AgentState, reason: str) -> None:
+        if state != self.state:
+            log.info("robot %d: %s -> %s (%s)", self.id, self.state, state, reason)
+            self.state, self.reason = state, reason
+            self._publish_status()
+
+    def _publish_status(self) -> None:
+        if self._session is None:
+            return
+        msg = schemas.AgentStatus(id=self.id, state=self.state, reason=self.reason, step=max(self.step, 0),
+                                  perceptions=self.perceptions, commands=self.commands, rejected=dict(self.rejected))
+        self._session.put(self.keys.agent_status(self.id), schemas.encode(msg))
+
+    def _send(self, bus, f1: float, f2: float, step: int, enable: bool) -> None:
+        self.alive = (self.alive + 1) % 16
+        bus.send(encode_command(WheelCommand(node=self.id, f1=f1, f2=f2, step=step % 65536,
+                                             alive=self.alive, enable=enable)))
+        self.commands += 1
+
+    def _on_perception(self, sample: zenoh.Sample) -> None:
+        self._inbox.put((sample.payload.to_bytes(), time.monotonic()))
+
+    # -- main loop -----------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Boot, serve perceptions until stopped, clean up. Returns a process exit code."""
+        o = self.opts
+        bus = None
+        try:
+            log.info("robot %d: starting in run %s, connecting to %s", self.id, o.run, ", ".join(o.zenoh.connect))
+            self._session = session = open_session(o.zenoh)
+            self._publish_status()
+            sc = o.scenario or fetch_scenario(session, self.keys, o.boot_timeout, o.stop)
+            if not 1 <= self.id <= sc.n:
+                raise ValueError(f"--id {self.id}: the scenario has robots 1..{sc.n}")
+            cfg = ControllerConfig.from_scenario(sc, [self.id - 1])
+            mem = ControllerState.initial(1)
+            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
+            log.info("robot %d: CAN transport %s", self.id, transport)
+            sub = session.declare_subscriber(self.keys.perception(self.id), self._on_perception)
+            telemetry = session.declare_publisher(self.keys.control(self.id),
+                                                  congestion_control=zenoh.CongestionControl.BLOCK)
+            # Announced only once it can hear its perception: the plant starts on these tokens.
+            token = session.liveliness().declare_token(self.keys.alive("agent", self.id))
+            self._set_state("waiting", "waiting for the plant's first perception")
+            last_seen = time.monotonic()
+            next_status = last_seen + o.status_period
+            while not o.stop.is_set():
+                try:
+                    payload, _ = self._inbox.get(timeout=o.safe_stop_period)
+                except queue.Empty:
+                    now = time.monotonic()
+                    if self.state in ("running", "safe_stop") and now - last_seen > o.perception_timeout:
+                        self._set_state("safe_stop", f"no perception for {now - last_seen:.2f} s: zero force")
+                        self._send(bus, 0.0, 0.0, self.step, enable=False)
+                    if now >= next_status:
+                        self._publish_status()
+                        next_status = now + o.status_period
+                    continue
+                while not self._inbox.empty():  # act on the newest perception only
+                    self._reject("superseded", "a newer perception arrived before this one was used")
+                    payload, _ = self._inbox.get_nowait()
+                try:
+                    msg = schemas.decode(payload, schemas.Perception)
+                    self._check(msg, sc.n)
+                except schemas.MessageError as err:
+                    self._reject(err.kind, err.detail)
+                    continue
+                if msg.step <= self.step:
+                    self._reject("old_step", f"step {msg.step} after step {self.step}")
+                    continue
+                out, mem = control_step(cfg, mem, perception_batch(msg))
+                self.step = msg.step
+                self.perceptions += 1
+                last_seen = time.monotonic()
+                self._send(bus, float(out.f1[0]), float(out.f2[0]), msg.step, enable=True)
+                telemetry.put(schemas.encode(control_messages(msg.step, msg.t, cfg.robots, out)[0]))
+                if self.state != "running":
+                    self._set_state("running", "perception flowing")
+            self._set_state("stopped", "stop requested")
+            if self.step >= 0:
+                self._send(bus, 0.0, 0.0, self.step, enable=False)
+            sub.undeclare()
+            token.undeclare()
+            return 0
+        finally:
+            if bus is not None:
+                bus.shutdown()
+            if self._session is not None:
+                self._session.close()
+
+    def _check(self, msg: schemas.Perception, n: int) -> None:
+        """Reject perceptions that are valid messages but not about this robot or this scenario."""
+        if msg.id != self.id:
+            raise schemas.MessageError("wrong_robot", f"perception for robot {msg.id} on robot {self.id}'s key")
+        for p in msg.neighbours:
+            if not 1 <= p.id <= n or p.id == self.id:
+                raise schemas.MessageError("bad_neighbour", f"neighbour id {p.id} (robots 1..{n}, self {self.id})")
+
+
+def install_signal_handlers(stop: threading.Event) -> None:
+    """SIGTERM and SIGINT end the program cleanly through ``stop``."""
+    def handler(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)

@@ -1,0 +1,372 @@
+"""The CAN layer between each robot's agent and its motor driver: DBC, codec, checksum, bus load.
+
+One declaration below generates ``formation.dbc`` (``python -m formation.bus.can_frames``
+rewrites it); the codec encodes and decodes through that file with cantools. IDs are
+CANopen-style 11-bit standard IDs, function code + node id, node id = robot number 1..64.
+All signals are little-endian (Intel); bit n is bit n % 8 of data byte n // 8.
+
+``WheelCommand_<n>``, ID 0x200 + n (like RPDO1), agent n -> driver n, DLC 8::
+
+    bits  0-15  F1        int16, 0.001 N   wheel 1 force
+    bits 16-31  F2        int16, 0.001 N   wheel 2 force
+    bits 32-47  Step      uint16           control step the command answers, mod 65536
+    bits 48-51  Alive     uint4            +1 per frame, mod 16
+    bit  52     Enable    1 bit            0 = safe stop: the driver applies zero force
+    bits 53-55  reserved, sent as 0
+    bits 56-63  Checksum  uint8            CRC-8 SAE J1850 of the ID (2 bytes LE) + bytes 0-6
+
+``DriverStatus_<n>``, ID 0x180 + n (like TPDO1), driver n -> agent n, DLC 8. ``Step`` is
+cut to 12 bits so that an 8-bit fault byte fits::
+
+    bits  0-15  F1Applied  int16, 0.001 N  force applied to wheel 1
+    bits 16-31  F2Applied  int16, 0.001 N  force applied to wheel 2
+    bits 32-43  Step       uint12          Step of the command applied, mod 4096
+    bits 44-47  Alive      uint4           plant step of this status, mod 16
+    bits 48-55  one 1-bit signal per Fault flag, bit 48 + log2(flag) (see Fault)
+    bits 56-63  Checksum   uint8           as above
+
+Forces are clipped to +-FORCE_MAX before encoding (raw -32768 is never sent); cantools
+turns a force f into round((f - 0) / 0.001) with Python's round (half to even on the
+float quotient) and back into raw * 0.001 + 0, which ``quantize_force`` mirrors exactly.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from enum import IntFlag
+from pathlib import Path
+from typing import Literal
+
+import can
+import cantools
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ..agent.potential import FloatArray
+
+DBC_PATH = Path(__file__).with_name("formation.dbc")
+NODES = 64
+BAUDRATE = 500_000
+COMMAND_BASE = 0x200
+STATUS_BASE = 0x180
+DLC = 8
+FrameKind = Literal["command", "status"]
+_BASES: dict[FrameKind, int] = {"command": COMMAND_BASE, "status": STATUS_BASE}
+_MESSAGES: dict[FrameKind, str] = {"command": "WheelCommand", "status": "DriverStatus"}
+
+
+class Fault(IntFlag):
+    """DriverStatus fault bits: the first three describe the output now, the rest errors seen since the last status."""
+
+    WATCHDOG = 1 << 0
+    DISABLED = 1 << 1
+    CLIPPED = 1 << 2
+    CHECKSUM_ERROR = 1 << 3
+    ALIVE_ERROR = 1 << 4
+    ALIVE_SKIP = 1 << 5
+    DLC_ERROR = 1 << 6
+    STALE_COMMAND = 1 << 7
+
+
+_FAULT_COMMENTS: dict[Fault, str] = {
+    Fault.WATCHDOG: "no valid command within the watchdog time: force zeroed",
+    Fault.DISABLED: "the valid command has Enable = 0: force zeroed",
+    Fault.CLIPPED: "the commanded force exceeds the driver's limit and is clipped",
+    Fault.CHECKSUM_ERROR: "a command with a bad checksum was rejected since the last status",
+    Fault.ALIVE_ERROR: "a command with a repeated or jumping alive counter was rejected since the last status",
+    Fault.ALIVE_SKIP: "the alive counter skipped 1-2 frames (accepted) since the last status",
+    Fault.DLC_ERROR: "a command with DLC != 8 was rejected since the last status",
+    Fault.STALE_COMMAND: "a command older than the applied one was rejected since the last status",
+}
+
+
+def fault_signal(flag: Fault) -> str:
+    """DBC signal name of a fault flag, e.g. ALIVE_SKIP -> AliveSkip."""
+    return "".join(word.capitalize() for word in (flag.name or "").split("_"))
+
+
+@dataclass(frozen=True)
+class _Signal:
+    """One DBC signal: Intel byte order, integer raw value."""
+
+    name: str
+    start: int
+    length: int
+    comment: str
+    signed: bool = False
+    scale: float = 1
+    unit: str = ""
+    values: tuple[tuple[int, str], ...] = ()
+
+    @property
+    def raw_range(self) -> tuple[int, int]:
+        """Raw values sent; signed ones symmetric (the most negative raw value is never sent)."""
+        top = (1 << (self.length - 1 if self.signed else self.length)) - 1
+        return (-top if self.signed else 0), top
+
+
+def _force(name: str, start: int, what: str) -> _Signal:
+    return _Signal(name, start, 16, what, signed=True, scale=0.001, unit="N")
+
+
+_CHECKSUM = _Signal("Checksum", 56, 8, "CRC-8 SAE J1850 over the frame ID (2 bytes, little-endian) and data bytes 0-6")
+_COMMAND = (
+    _force("F1", 0, "wheel 1 force commanded"),
+    _force("F2", 16, "wheel 2 force commanded"),
+    _Signal("Step", 32, 16, "control step this command answers, mod 65536"),
+    _Signal("Alive", 48, 4, "alive counter, +1 per frame, mod 16"),
+    _Signal("Enable", 52, 1, "0 = safe stop: the driver applies zero force", values=((0, "SafeStop"), (1, "Enabled"))),
+    _CHECKSUM,
+)
+_STATUS = (
+    _force("F1Applied", 0, "force applied to wheel 1"),
+    _force("F2Applied", 16, "force applied to wheel 2"),
+    _Signal("Step", 32, 12, "Step of the command applied, mod 4096"),
+    _Signal("Alive", 44, 4, "plant step of this status, mod 16"),
+    *(
+        _Signal(fault_signal(f), 48 + i, 1, _FAULT_COMMENTS[f], values=((0, "Ok"), (1, "Set")))
+        for i, f in enumerate(Fault)
+    ),
+    _CHECKSUM,
+)
+_LAYOUTS: dict[FrameKind, tuple[_Signal, ...]] = {"command": _COMMAND, "status": _STATUS}
+_SENDERS: dict[FrameKind, tuple[str, str]] = {"command": ("Agent", "Driver"), "status": ("Driver", "Agent")}
+_MESSAGE_COMMENTS: dict[FrameKind, str] = {
+    "command": "wheel forces of robot {n} for its motor driver, one frame per control step",
+    "status": "what motor driver {n} applies, sent by the plant once per control step",
+}
+
+
+def _num(x: float) -> str:
+    return f"{x:.10g}"
+
+
+def _signal_line(s: _Signal, receiver: str) -> str:
+    lo, hi = s.raw_range
+    return (
+        f' SG_ {s.name} : {s.start}|{s.length}@1{"-" if s.signed else "+"} ({_num(s.scale)},0) '
+        f'[{_num(lo * s.scale)}|{_num(hi * s.scale)}] "{s.unit}" {receiver}'
+    )
+
+
+def generate_dbc(nodes: int = NODES) -> str:
+    """The DBC text of a bus with robots 1..nodes: the one declaration of every frame."""
+    if not 1 <= nodes <= 0x7F:
+        raise ValueError(f"nodes: {nodes} is not in 1..127")
+    agents = [f"Agent_{n}" for n in range(1, nodes + 1)]
+    drivers = [f"Driver_{n}" for n in range(1, nodes + 1)]
+    head = [
+        'VERSION ""', "", "", "NS_ :", "\tCM_", "\tBA_DEF_", "\tBA_DEF_DEF_", "\tBA_", "\tVAL_", "",
+        "BS_:", "", "BU_: " + " ".join(agents + drivers), "", "",
+    ]
+    messages, comments, values = [], [f'CM_ "formation: wheel commands and driver status of {nodes} robots";'], []
+    for n in range(1, nodes + 1):
+        for kind, layout in _LAYOUTS.items():
+            fid, name = _BASES[kind] + n, f"{_MESSAGES[kind]}_{n}"
+            sender, receiver = (f"{role}_{n}" for role in _SENDERS[kind])
+            messages += [f"BO_ {fid} {name}: {DLC} {sender}", *(_signal_line(s, receiver) for s in layout), ""]
+            comments.append(f'CM_ BO_ {fid} "{_MESSAGE_COMMENTS[kind].format(n=n)}";')
+            for s in layout:
+                comments.append(f'CM_ SG_ {fid} {s.name} "{s.comment}";')
+                if s.values:
+                    values.append(f"VAL_ {fid} {s.name} " + " ".join(f'{v} "{t}"' for v, t in s.values) + " ;")
+    attributes = [
+        'BA_DEF_  "BusType" STRING ;',
+        'BA_DEF_  "Baudrate" INT 0 1000000;',
+        'BA_DEF_  "DBName" STRING ;',
+        'BA_DEF_DEF_  "BusType" "CAN";',
+        'BA_DEF_DEF_  "Baudrate" 500000;',
+        'BA_DEF_DEF_  "DBName" "";',
+        'BA_ "BusType" "CAN";',
+        f'BA_ "Baudrate" {BAUDRATE};',
+        'BA_ "DBName" "formation";',
+    ]
+    return "\n".join(head + messages + ["", *comments, *attributes, *values, ""])
+
+
+def write_dbc(path: Path = DBC_PATH) -> Path:
+    """Rewrite the DBC file from the declaration."""
+    path.write_text(generate_dbc(), encoding="ascii", newline="\n")
+    return path
+
+
+@functools.cache
+def database() -> cantools.database.can.Database:
+    """The checked-in DBC, loaded once."""
+    db = cantools.database.load_file(DBC_PATH, database_format="dbc")
+    assert isinstance(db, cantools.database.can.Database)
+    return db
+
+
+def _message(fid: int) -> cantools.database.can.Message:
+    return database().get_message_by_frame_id(fid)
+
+
+FORCE_SCALE: float  # N per count of F1/F2, read from the DBC on first use (module __getattr__)
+FORCE_MAX: float  # largest force sent, N (32767 counts)
+
+
+@functools.cache
+def _force_range() -> tuple[float, float]:
+    signal = _message(COMMAND_BASE + 1).get_signal_by_name("F1")
+    return float(signal.scale), float(signal.conversion.raw_to_scaled(_COMMAND[0].raw_range[1]))
+
+
+def __getattr__(name: str) -> float:
+    if name == "FORCE_SCALE":
+        return _force_range()[0]
+    if name == "FORCE_MAX":
+        return _force_range()[1]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def quantize_force(f: ArrayLike) -> FloatArray:
+    """The force f becomes on the wire (clip to +-FORCE_MAX, cantools encode + decode), bit for bit."""
+    conv = _message(COMMAND_BASE + 1).get_signal_by_name("F1").conversion
+    top = _force_range()[1]
+    x = np.clip(np.asarray(f, dtype=np.float64), -top, top)
+    # cantools: raw = round((x - offset) / scale) with Python's round (half to even, as np.rint)
+    return np.asarray(np.rint((x - conv.offset) / conv.scale) * conv.scale + conv.offset)
+
+
+def crc8_j1850(data: bytes) -> int:
+    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF, not reflected): the frames' checksum."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def _checksum(fid: int, data: bytes) -> int:
+    return crc8_j1850(fid.to_bytes(2, "little") + data[:7])
+
+
+class FrameError(ValueError):
+    """A frame that is not a valid frame of this bus; kind is unknown_id, dlc, checksum or frame_type."""
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class WheelCommand:
+    """Agent n's wheel forces (N) for the control step `step`, with its alive counter."""
+
+    node: int
+    f1: float
+    f2: float
+    step: int
+    alive: int
+    enable: bool = True
+
+
+@dataclass(frozen=True)
+class DriverStatus:
+    """What driver n applies (N), the Step of that command (mod 4096) and its fault flags."""
+
+    node: int
+    f1: float
+    f2: float
+    step: int
+    alive: int
+    faults: Fault = Fault(0)
+
+
+def node_of(arbitration_id: int) -> tuple[FrameKind, int]:
+    """Kind and node of a standard ID of this bus (function code << 7 | node id), else FrameError unknown_id."""
+    function, node = arbitration_id >> 7, arbitration_id & 0x7F
+    for kind, base in _BASES.items():
+        if 0 <= arbitration_id <= 0x7FF and function == base >> 7 and 1 <= node <= NODES:
+            return kind, node
+    raise FrameError("unknown_id", f"0x{arbitration_id:X} is no WheelCommand or DriverStatus ID")
+
+
+def _encode(kind: FrameKind, node: int, values: dict[str, float | int]) -> can.Message:
+    if not 1 <= node <= NODES:
+        raise ValueError(f"node: {node} is not in 1..{NODES}")
+    fid = _BASES[kind] + node
+    msg = _message(fid)
+    data = msg.encode({**values, "Checksum": 0}, padding=False)
+    data = msg.encode({**values, "Checksum": _checksum(fid, data)}, padding=False)
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=False, dlc=DLC)
+
+
+def _forces(f1: float, f2: float) -> tuple[float, float]:
+    if math.isnan(f1) or math.isnan(f2):
+        raise ValueError(f"forces must not be NaN: f1={f1}, f2={f2}")
+    top = _force_range()[1]
+    return min(max(float(f1), -top), top), min(max(float(f2), -top), top)
+
+
+def encode_command(cmd: WheelCommand) -> can.Message:
+    """The WheelCommand frame (forces clipped to +-FORCE_MAX, step mod 65536, alive mod 16); ValueError on NaN."""
+    f1, f2 = _forces(cmd.f1, cmd.f2)
+    values = {"F1": f1, "F2": f2, "Step": cmd.step % 65536, "Alive": cmd.alive % 16, "Enable": int(bool(cmd.enable))}
+    return _encode("command", cmd.node, values)
+
+
+def encode_status(st: DriverStatus) -> can.Message:
+    """The DriverStatus frame (forces clipped to +-FORCE_MAX, step mod 4096, alive mod 16); ValueError on NaN."""
+    f1, f2 = _forces(st.f1, st.f2)
+    flags = {fault_signal(f): int(f in Fault(st.faults)) for f in Fault}
+    values = {"F1Applied": f1, "F2Applied": f2, "Step": st.step % 4096, "Alive": st.alive % 16, **flags}
+    return _encode("status", st.node, values)
+
+
+def _signals(msg: can.Message) -> tuple[FrameKind, int, cantools.database.can.Message, dict[str, float]]:
+    """Kind, node, DBC message and signal values of a frame of this bus, its checksum not yet checked."""
+    if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+        raise FrameError("frame_type", f"0x{msg.arbitration_id:X}: not a classic standard data frame")
+    kind, node = node_of(msg.arbitration_id)
+    data = bytes(msg.data or b"")
+    if msg.dlc != DLC or len(data) != DLC:
+        raise FrameError("dlc", f"0x{msg.arbitration_id:X}: DLC {msg.dlc} with {len(data)} data bytes, expected {DLC}")
+    message = _message(msg.arbitration_id)
+    return kind, node, message, message.decode(data, decode_choices=False)  # type: ignore[return-value]
+
+
+def decode_frame(msg: can.Message) -> WheelCommand | DriverStatus:
+    """The command or status a frame carries; FrameError (unknown_id, dlc, checksum, frame_type) for anything else."""
+    kind, node, _, v = _signals(msg)
+    if v["Checksum"] != _checksum(msg.arbitration_id, bytes(msg.data)):
+        raise FrameError("checksum", f"0x{msg.arbitration_id:X}: checksum 0x{int(v['Checksum']):02X} does not match")
+    if kind == "command":
+        return WheelCommand(node, v["F1"], v["F2"], int(v["Step"]), int(v["Alive"]), bool(v["Enable"]))
+    faults = Fault(sum(f for f in Fault if v[fault_signal(f)]))
+    return DriverStatus(node, v["F1Applied"], v["F2Applied"], int(v["Step"]), int(v["Alive"]), faults)
+
+
+def describe_frame(msg: can.Message) -> tuple[str, dict[str, float]]:
+    """DBC message name and signal values of a frame, checksum unchecked, for recordings; ("", {}) if not of this bus."""
+    try:
+        _, _, message, values = _signals(msg)
+    except FrameError:
+        return "", {}
+    return message.name, {name: float(v) for name, v in values.items()}
+
+
+def frame_bits(dlc: int = DLC, extended: bool = False) -> tuple[int, int]:
+    """Bits a classic CAN data frame occupies incl. the 3-bit interframe space: unstuffed and worst-case stuffed."""
+    if not 0 <= dlc <= 8:
+        raise ValueError(f"dlc: {dlc} is not in 0..8")
+    arbitration = 11 + 1 + 1 + 18 + 1 if extended else 11 + 1  # ID (+ SRR, IDE, ID extension), RTR
+    control = 1 + 1 + 4  # IDE and r0 (extended: r1 and r0), DLC
+    stuffable = 1 + arbitration + control + 8 * dlc + 15  # SOF through the CRC sequence
+    fixed = 1 + 1 + 1 + 7 + 3  # CRC delimiter, ACK slot, ACK delimiter, EOF, interframe space
+    return stuffable + fixed, stuffable + fixed + (stuffable - 1) // 4
+
+
+def bus_load(frames_per_second: float, bitrate: int, dlc: int = DLC) -> tuple[float, float]:
+    """Share of a bus that standard frames take at a rate: best (unstuffed) and worst (stuffed) case."""
+    best, worst = frame_bits(dlc)
+    return frames_per_second * best / bitrate, frames_per_second * worst / bitrate
+
+
+if __name__ == "__main__":
+    print(write_dbc())

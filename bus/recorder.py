@@ -1,0 +1,169 @@
+"""The recorder process: every Zenoh message of a run and every CAN frame, into one MCAP file.
+
+Zenoh messages keep their msgpack payload; their topic is the key without
+``formation/<run>/`` (the topics ``formation sim`` records), log time is the receive time
+and publish time the sender's Zenoh timestamp. CAN frames are recorded per channel as
+``can/<channel>`` (formation.CanFrame: raw and decoded through the DBC). The recording
+ends when the plant reports the run finished (after a short drain) or on SIGTERM/Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from . import schemas
+from .can_bus import open_can_bus
+from .can_frames import describe_frame
+from .keys import Keys
+from .recording import Recorder
+from .session import ZenohOptions, fetch_scenario, open_session
+
+log = logging.getLogger("formation.recorder")
+
+# Which schema each recorded topic carries, by the last element of its key.
+_BY_SUFFIX: dict[str, type[schemas.Message]] = {
+    "perception": schemas.Perception,
+    "control": schemas.Control,
+    "status": schemas.AgentStatus,
+    "truth": schemas.WorldState,
+    "stats": schemas.PlantStats,
+}
+
+
+def schema_of(topic: str) -> type[schemas.Message] | None:
+    """The message type of a recorded topic, or None for keys that are not data (CAN transport)."""
+    if topic.startswith(("can/", "alive/")) or topic == "scenario":
+        return None
+    if topic == "plant/status":
+        return schemas.PlantStatus
+    return _BY_SUFFIX.get(topic.rsplit("/", 1)[-1])
+
+
+@dataclass
+class RecorderOptions:
+    """What the recorder needs for a run."""
+
+    run: str
+    out: Path
+    zenoh: ZenohOptions
+    can: str = "auto"
+    drain: float = 0.5
+    boot_timeout: float = 60.0
+    metadata: dict[str, str] = field(default_factory=dict)
+    stop: threading.Event = field(default_factory=threading.Event)
+
+
+def _ns(ts: zenoh.Timestamp | None, fallback: int) -> int:
+    if ts is None:
+        return fallback
+    return int(ts.get_time().timestamp() * 1e9)
+
+
+class RecorderNode:
+    """Subscribes to the whole run and writes it; ``run()`` returns when the file is finalized."""
+
+    def __init__(self, opts: RecorderOptions) -> None:
+        self.opts = opts
+        self.keys = Keys(opts.run)
+        self._q: queue.Queue = queue.Queue()
+        self.finished = threading.Event()
+        self.counts: dict[str, int] = {}
+        self.invalid: dict[str, int] = {}
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        recv = time.time_ns()
+        key = str(sample.key_expr)
+        self._q.put(("zenoh", key, sample.payload.to_bytes(), recv, _ns(sample.timestamp, recv)))
+        if key == self.keys.plant_status:
+            try:
+                if schemas.decode(sample.payload.to_bytes(), schemas.PlantStatus).state in ("finished", "stopped"):
+                    self.finished.set()
+            except schemas.MessageError:
+                pass
+
+    def _can_reader(self, bus, channel: str, stop: threading.Event) -> None:
+        while not stop.is_set():
+            frame = bus.recv(timeout=0.05)
+            if frame is not None:
+                self._q.put(("can", channel, frame, time.time_ns(), None))
+
+    def run(self) -> int:
+        """Record until the run ends; return a process exit code."""
+        o = self.opts
+        session = bus = None
+        reader_stop = threading.Event()
+        readers: list[threading.Thread] = []
+        try:
+            log.info("recorder: starting in run %s, connecting to %s", o.run, ", ".join(o.zenoh.connect))
+            session = open_session(o.zenoh)
+            sc = fetch_scenario(session, self.keys, o.boot_timeout, o.stop)
+            sub = session.declare_subscriber(self.keys.everything, self._on_sample)
+            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
+            channel = str(getattr(bus, "channel", None) or "can")
+            readers.append(threading.Thread(target=self._can_reader, args=(bus, channel, reader_stop), daemon=True))
+            for t in readers:
+                t.start()
+            token = session.liveliness().declare_token(self.keys.alive("recorder", "recorder"))
+            meta = {"mode": "distributed", "run": o.run, "can": transport, **o.metadata}
+            log.info("recorder: run %s -> %s (CAN %s)", o.run, o.out, transport)
+            with Recorder(o.out, sc, metadata=meta) as rec:
+                quiet_since = None
+                while True:
+                    try:
+                        item = self._q.get(timeout=0.05)
+                    except queue.Empty:
+                        if o.stop.is_set():
+                            break
+                        if self.finished.is_set():
+                            quiet_since = quiet_since or time.monotonic()
+                            if time.monotonic() - quiet_since > o.drain:
+                                break
+                        continue
+                    quiet_since = None
+                    self._write(rec, item)
+                while not self._q.empty():
+                    self._write(rec, self._q.get_nowait())
+            sub.undeclare()
+            token.undeclare()
+            log.info("recorder: wrote %d messages (%s)", sum(self.counts.values()),
+                     ", ".join(f"{k} {v}" for k, v in sorted(self.invalid.items())) or "none invalid")
+            return 0
+        finally:
+            reader_stop.set()
+            for t in readers:
+                t.join(timeout=1.0)
+            if bus is not None:
+                bus.shutdown()
+            if session is not None:
+                session.close()
+
+    def _write(self, rec: Recorder, item: tuple) -> None:
+        kind, where, data, recv_ns, pub_ns = item
+        if kind == "can":
+            frame = data
+            name, signals = describe_frame(frame)
+            msg = schemas.CanFrame(t=frame.timestamp, channel=where, arbitration_id=frame.arbitration_id,
+                                   extended=frame.is_extended_id, remote=frame.is_remote_frame,
+                                   error=frame.is_error_frame, dlc=frame.dlc, data=list(frame.data),
+                                   name=name, signals=signals)
+            topic = f"can/{where}"
+            rec.write(topic, msg, recv_ns)
+        else:
+            topic = self.keys.topic(where)
+            cls = schema_of(topic)
+            if cls is None:
+                return
+            try:
+                msg = schemas.decode(data, cls)
+            except schemas.MessageError as err:
+                self.invalid[err.kind] = self.invalid.get(err.kind, 0) + 1
+                return
+            rec.write(topic, msg, recv_ns, pub_ns)
+        self.counts[topic] = self.counts.get(topic, 0) + 1

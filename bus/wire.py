@@ -1,0 +1,71 @@
+"""Between numpy batches and wire messages: the one place where arrays become messages and back.
+
+The plant turns its sensing batch into one Perception per robot, an agent turns its
+Perception back into a batch of one; the arithmetic on the numbers is identical in
+``formation sim`` and the distributed runtime because both go through these functions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..agent.controller import ControlOutput
+from ..agent.perception import PerceptionBatch
+from ..plant.contacts import Contacts
+from . import schemas
+
+
+def perception_messages(step: int, t: float, p: PerceptionBatch) -> list[schemas.Perception]:
+    """Wire messages of a perception batch, one per robot (ids 1-based)."""
+    state = p.state.tolist()
+    nb = [[] for _ in range(p.size)]
+    for owner, robot, (x, y) in zip(p.nb_owner.tolist(), p.nb_robot.tolist(), p.nb_pos.tolist()):
+        nb[owner].append(schemas.Point(robot + 1, x, y))
+    ob = [[] for _ in range(p.size)]
+    for owner, obstacle, (x, y) in zip(p.ob_owner.tolist(), p.ob_obstacle.tolist(), p.ob_pos.tolist()):
+        ob[owner].append(schemas.Point(obstacle + 1, x, y))
+    return [
+        schemas.Perception(step=step, t=t, id=rid + 1, state=schemas.RobotState(*state[row]),
+                           neighbours=nb[row], obstacles=ob[row])
+        for row, rid in enumerate(p.robots.tolist())
+    ]
+
+
+def control_messages(step: int, t: float, robots: np.ndarray, c: ControlOutput) -> list[schemas.Control]:
+    """Wire messages of a batch's control outputs, one per robot."""
+    cols = zip(robots.tolist(), c.force[:, 0].tolist(), c.force[:, 1].tolist(), c.phi.tolist(),
+               c.phi_held.tolist(), c.dphi.tolist(), c.ddphi.tolist(), c.e.tolist(), c.u.tolist(),
+               c.tau.tolist(), c.f1.tolist(), c.f2.tolist(), c.saturated.tolist())
+    return [
+        schemas.Control(step=step, t=t, id=rid + 1, fx=fx, fy=fy, phi=phi, phi_held=held, dphi=dphi,
+                        ddphi=ddphi, e=e, u=u, tau=tau, f1=f1, f2=f2, saturated=sat)
+        for rid, fx, fy, phi, held, dphi, ddphi, e, u, tau, f1, f2, sat in cols
+    ]
+
+
+def truth_message(step: int, t: float, state: np.ndarray, f1: np.ndarray, f2: np.ndarray,
+                  contacts: Contacts) -> schemas.WorldState:
+    """Plant truth message for one step."""
+    hits = [schemas.Contact(int(a) + 1, int(b) + 1, "robot", float(dp))
+            for (a, b), dp in zip(contacts.robot_pairs, contacts.robot_depth)]
+    hits += [schemas.Contact(int(a) + 1, int(b) + 1, "obstacle", float(dp))
+             for (a, b), dp in zip(contacts.obstacle_pairs, contacts.obstacle_depth)]
+    return schemas.WorldState(step=step, t=t, x=state[:, 0].tolist(), y=state[:, 1].tolist(),
+                              theta=state[:, 2].tolist(), v=state[:, 3].tolist(), omega=state[:, 4].tolist(),
+                              f1=f1.tolist(), f2=f2.tolist(), contacts=hits)
+
+
+def perception_batch(msg: schemas.Perception) -> PerceptionBatch:
+    """The batch of one robot that a Perception message describes (inverse of perception_messages)."""
+    s = msg.state
+    nb, ob = msg.neighbours, msg.obstacles
+    return PerceptionBatch(
+        robots=np.array([msg.id - 1], dtype=np.intp),
+        state=np.array([[s.x, s.y, s.theta, s.v, s.omega]]),
+        nb_owner=np.zeros(len(nb), dtype=np.intp),
+        nb_robot=np.array([p.id - 1 for p in nb], dtype=np.intp),
+        nb_pos=np.array([[p.x, p.y] for p in nb], dtype=float).reshape(-1, 2),
+        ob_owner=np.zeros(len(ob), dtype=np.intp),
+        ob_obstacle=np.array([p.id - 1 for p in ob], dtype=np.intp),
+        ob_pos=np.array([[p.x, p.y] for p in ob], dtype=float).reshape(-1, 2),
+    )

@@ -1,0 +1,330 @@
+"""The plant process: the world, the range-limited sensors and the motor drivers of a run.
+
+It is the run's Zenoh router. Every step it publishes each robot's perception (only what
+that robot senses), reads wheel-force frames from the CAN bus through the motor-driver
+stand-in (checks, clip, watchdog), integrates Eq. 1 and publishes the truth.
+
+lockstep: step k advances only once every live agent's command for step k arrived (or
+``lockstep_timeout`` passed, counted), so the run is deterministic and equals ``formation
+sim``. realtime: steps run on the wall clock every dt, deadline-scheduled; each step
+applies the newest valid command of each robot (computed from an earlier perception).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import zenoh
+
+from ..bus import schemas
+from ..bus.can_bus import open_can_bus
+from ..bus.can_frames import FORCE_MAX, WheelCommand, bus_load
+from ..bus.keys import Keys
+from ..bus.scenario import Scenario
+from ..bus.session import ZenohOptions, open_session
+from ..bus.wire import perception_messages, truth_message
+from .motor import DriverBank
+from .world import World
+
+log = logging.getLogger("formation.plant")
+
+Mode = Literal["lockstep", "realtime"]
+
+
+@dataclass
+class PlantOptions:
+    """What the plant process needs for a run."""
+
+    scenario: Scenario
+    run: str
+    zenoh: ZenohOptions
+    mode: Mode = "lockstep"
+    can: str = "auto"
+    bitrate: int = 500_000
+    watchdog: float = 0.05
+    lockstep_timeout: float = 1.0
+    boot_timeout: float = 60.0
+    status_period: float = 0.25
+    stop: threading.Event = field(default_factory=threading.Event)
+
+
+class Timing:
+    """Per-robot latency from perception publish to command receipt, late and missed commands."""
+
+    def __init__(self, n: int, steps: int) -> None:
+        self.published = np.full(steps + 1, np.nan)
+        self.latency: list[list[float]] = [[] for _ in range(n)]
+        self.late = np.zeros(n, dtype=int)
+        self.missed = np.zeros(n, dtype=int)
+        self.timeouts = np.zeros(n, dtype=int)
+        self.counted = np.full(n, -1)
+
+    def received(self, robot: int, step: int, now: float, dt: float) -> None:
+        if step <= self.counted[robot]:
+            return  # only the first command answering a perception counts
+        self.counted[robot] = step
+        if 0 <= step < len(self.published) and np.isfinite(self.published[step]):
+            lat = now - self.published[step]
+            self.latency[robot].append(lat)
+            if lat > dt:
+                self.late[robot] += 1
+
+    def summary(self, ids: list[int]) -> list[schemas.RobotTiming]:
+        out = []
+        for i, rid in enumerate(ids):
+            lat = np.asarray(self.latency[i]) * 1e3
+            pct = (lambda q: float(np.percentile(lat, q))) if len(lat) else (lambda q: None)
+            out.append(schemas.RobotTiming(id=rid, commands=len(lat), latency_p50_ms=pct(50), latency_p99_ms=pct(99),
+                                           latency_max_ms=float(lat.max()) if len(lat) else None,
+                                           late=int(self.late[i]), missed=int(self.missed[i]),
+                                           timeouts=int(self.timeouts[i])))
+        return out
+
+
+class Plant:
+    """The plant of one run. ``run()`` blocks until the run ends or is stopped; it always cleans up."""
+
+    def __init__(self, opts: PlantOptions) -> None:
+        sc = opts.scenario
+        limit = float(sc.robot_param("force_limit").max())
+        if limit > FORCE_MAX:
+            raise ValueError(f"robot.force_limit {limit} N exceeds what a WheelCommand frame carries "
+                             f"(+-{FORCE_MAX} N); lower it for a distributed run")
+        self.opts = opts
+        self.sc = sc
+        self.keys = Keys(opts.run)
+        self.world = World(sc)
+        self.drivers = DriverBank(sc.n, self.world.force_limit, watchdog=opts.watchdog)
+        self.timing = Timing(sc.n, sc.steps)
+        self.live: set[int] = set()
+        self._cond = threading.Condition()
+        self._waiting_for: set[int] = set()
+        self._expected_step = -1
+        self._frames = 0
+        self.overruns = 0
+        self.state: Literal["waiting", "running", "finished", "stopped"] = "waiting"
+
+    # -- callbacks (Zenoh and CAN threads) -------------------------------------------------
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        if not name.isdigit():
+            return
+        rid = int(name)
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.live.add(rid)
+            else:
+                self.live.discard(rid)
+                self._waiting_for.discard(rid)
+            self._cond.notify_all()
+
+    def _can_reader(self, bus, clock) -> None:
+        while not self._reader_stop.is_set():
+            frame = bus.recv(timeout=0.05)
+            if frame is None:
+                continue
+            self._frames += 1
+            now = clock()
+            with self._cond:
+                cmd = self.drivers.accept(frame, now)
+                if isinstance(cmd, WheelCommand) and cmd.enable:
+                    robot = cmd.node - 1
+                    self.timing.received(robot, self._full_step(cmd.step), time.monotonic(), self.sc.dt)
+                    if cmd.step == self._expected_step % 65536:
+                        self._waiting_for.discard(cmd.node)
+                        if not self._waiting_for:
+                            self._cond.notify_all()
+
+    def _full_step(self, step16: int) -> int:
+        """The step a 16-bit step field refers to: the latest one at or before the expected step."""
+        base = max(self._expected_step, 0)
+        return base - ((base - step16) % 65536)
+
+    # -- main loop -------------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Serve the run; return a process exit code."""
+        o, sc = self.opts, self.sc
+        session = bus = None
+        self._reader_stop = threading.Event()
+        reader = None
+        handles: list = []
+        try:
+            log.info("plant: starting run %s (%s), listening on %s", o.run, o.mode, ", ".join(o.zenoh.listen))
+            session = open_session(o.zenoh)
+            scenario_json = json.dumps(sc.to_dict()).encode()
+            handles.append(session.declare_queryable(self.keys.scenario,
+                                                     lambda q: q.reply(self.keys.scenario, scenario_json)))
+            handles.append(session.liveliness().declare_token(self.keys.alive("plant", "plant")))
+            handles.append(session.liveliness().declare_subscriber(self.keys.alive("agent", "*"),
+                                                                   self._on_liveliness, history=True))
+            block = zenoh.CongestionControl.BLOCK
+            perception = [session.declare_publisher(self.keys.perception(i + 1), congestion_control=block)
+                          for i in range(sc.n)]
+            truth = session.declare_publisher(self.keys.truth, congestion_control=block)
+            status = session.declare_publisher(self.keys.plant_status, congestion_control=block)
+            handles += [*perception, truth, status]
+            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
+            self.transport = transport
+            self.channel = getattr(bus, "channel", None) or getattr(bus, "channel_info", "can")
+            log.info("plant: run %s, %d robots, %s, CAN %s", o.run, sc.n, o.mode, transport)
+            start = time.monotonic()
+            clock = (lambda: self.world.time) if o.mode == "lockstep" else time.monotonic
+            reader = threading.Thread(target=self._can_reader, args=(bus, clock), name="can-reader", daemon=True)
+            reader.start()
+            self._wait_for_agents(status)
+            if o.stop.is_set():
+                self.state = "stopped"
+            else:
+                self.state = "running"
+                t_run = time.monotonic()
+                (self._lockstep if o.mode == "lockstep" else self._realtime)(perception, truth, status, bus)
+                wall = time.monotonic() - t_run
+                self.state = "stopped" if o.stop.is_set() else "finished"
+                stats = self._stats(wall, transport)
+                session.put(self.keys.plant_stats, schemas.encode(stats))
+                self._log_stats(stats)
+            self._publish_status(status)
+            log.info("plant: %s after %.1f s", self.state, time.monotonic() - start)
+            return 0 if self.state == "finished" else 1
+        finally:
+            self._reader_stop.set()
+            if reader is not None:
+                reader.join(timeout=1.0)
+            for h in handles:
+                try:
+                    h.undeclare()
+                except Exception:  # already gone with the session: nothing left to release
+                    pass
+            if bus is not None:
+                bus.shutdown()
+            if session is not None:
+                session.close()
+
+    def _publish_status(self, status) -> None:
+        with self._cond:
+            live = sorted(self.live)
+        msg = schemas.PlantStatus(state=self.state, mode=self.opts.mode, step=self.world.step_index,
+                                  steps=self.sc.steps, t=self.world.time, live_agents=live)
+        status.put(schemas.encode(msg))
+
+    def _wait_for_agents(self, status) -> None:
+        """Wait until every robot's agent is alive (or the boot timeout passes)."""
+        deadline = time.monotonic() + self.opts.boot_timeout
+        want = set(range(1, self.sc.n + 1))
+        while not self.opts.stop.is_set():
+            with self._cond:
+                missing = want - self.live
+                if not missing:
+                    return
+                self._cond.wait(timeout=self.opts.status_period)
+            self._publish_status(status)
+            if time.monotonic() > deadline:
+                log.warning("plant: agents %s did not come up within %.0f s; running without them",
+                            sorted(missing), self.opts.boot_timeout)
+                return
+
+    def _step_once(self, k: int, perception, truth, bus, now: float) -> np.ndarray:
+        """Publish the perceptions of step k; return nothing (commands arrive via the reader)."""
+        t = self.world.time
+        msgs = perception_messages(k, t, self.world.sense())
+        self.timing.published[k] = time.monotonic()
+        for msg in msgs:
+            perception[msg.id - 1].put(schemas.encode(msg))
+        return t
+
+    def _apply_and_advance(self, k: int, t: float, truth, bus, now: float) -> None:
+        with self._cond:
+            f1, f2, _faults = self.drivers.applied(now)
+        truth.put(schemas.encode(truth_message(k, t, self.world.state, f1, f2, self.world.contacts())))
+        for frame in self.drivers.status_frames(now, k):
+            bus.send(frame)
+        if k < self.sc.steps:
+            self.world.advance(f1, f2)
+
+    def _lockstep(self, perception, truth, status, bus) -> None:
+        next_status = time.monotonic()
+        for k in range(self.sc.steps + 1):
+            if self.opts.stop.is_set():
+                return
+            with self._cond:
+                self._expected_step = k
+                self._waiting_for = set(self.live)
+            t = self._step_once(k, perception, truth, bus, self.world.time)
+            deadline = time.monotonic() + self.opts.lockstep_timeout
+            with self._cond:
+                while self._waiting_for and not self.opts.stop.is_set():
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        for rid in self._waiting_for:
+                            self.timing.timeouts[rid - 1] += 1
+                        log.warning("plant: step %d: no command from robots %s within %.1f s",
+                                    k, sorted(self._waiting_for), self.opts.lockstep_timeout)
+                        break
+                    self._cond.wait(timeout=left)
+                for rid in set(range(1, self.sc.n + 1)) - self.live:
+                    self.timing.missed[rid - 1] += 1
+            self._apply_and_advance(k, t, truth, bus, self.world.time)
+            if time.monotonic() >= next_status:
+                self._publish_status(status)
+                next_status = time.monotonic() + self.opts.status_period
+
+    def _realtime(self, perception, truth, status, bus) -> None:
+        dt = self.sc.dt
+        t0 = time.monotonic()
+        next_status = t0
+        last_t = None
+        for k in range(self.sc.steps + 1):
+            if self.opts.stop.is_set():
+                return
+            deadline = t0 + k * dt
+            while True:  # sleep to just before the deadline, then spin: sleep alone overshoots by ~0.1 ms
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                if left > 0.0015:
+                    time.sleep(left - 0.001)
+            now = time.monotonic()
+            if now - deadline > dt:
+                self.overruns += 1
+            if k > 0:
+                with self._cond:
+                    for robot in range(self.sc.n):
+                        if self.drivers.last_step(robot) != (k - 1) % 65536:
+                            self.timing.missed[robot] += 1
+                self._apply_and_advance(k - 1, last_t, truth, bus, now)
+            with self._cond:
+                self._expected_step = k
+            last_t = self._step_once(k, perception, truth, bus, now)
+            if now >= next_status:
+                self._publish_status(status)
+                next_status = now + self.opts.status_period
+        # The last perception's commands get one more tick to arrive, then the final state is recorded.
+        time.sleep(dt)
+        self._apply_and_advance(self.sc.steps, last_t, truth, bus, time.monotonic())
+
+    def _stats(self, wall: float, transport: str) -> schemas.PlantStats:
+        rate = self._frames / wall if wall > 0 else 0.0
+        lo, hi = bus_load(rate, self.opts.bitrate)
+        channel = str(self.channel)
+        return schemas.PlantStats(
+            mode=self.opts.mode, steps=self.world.step_index, wall_s=wall, overruns=self.overruns,
+            robots=self.timing.summary(list(range(1, self.sc.n + 1))),
+            rejected=self.drivers.rejected_counts(),
+            can=[schemas.ChannelLoad(channel=channel, transport=transport, bitrate=self.opts.bitrate,
+                                     frames=self._frames, frames_per_s=rate, load_min=lo, load_max=hi)],
+        )
+
+    def _log_stats(self, stats: schemas.PlantStats) -> None:
+        for ch in stats.can:
+            if ch.load_max > 1.0:
+                log.warning("plant: CAN %s would need %.0f-%.0f %% of a %d bit/s bus: this configuration "
+                            "cannot fit on one classic CAN channel", ch.channel, ch.load_min * 100,
+                            ch.load_max * 100, ch.bitrate)

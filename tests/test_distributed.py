@@ -1,0 +1,104 @@
+"""The distributed runtime: one OS process per agent, Zenoh pub/sub, wheel forces as CAN frames.
+
+Lockstep runs equal ``formation sim`` at every step and are identical run after run;
+realtime runs reach the same outcomes, with latency and misses in the plant's statistics.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+
+from formation.bus import schemas
+from formation.bus.recording import Recording
+from formation.tools.cli import main
+from formation.tools.timeseries import load_series
+
+from conftest import SCENARIOS
+
+pytestmark = pytest.mark.distributed
+
+
+def _run(name: str, out: Path, *extra: str) -> dict:
+    assert main(["run", str(SCENARIOS / f"{name}.toml"), "-o", str(out), "-q", "--no-plots", *extra]) == 0
+    return json.loads((out / "report.json").read_text())
+
+
+def _sim(name: str, out: Path) -> dict:
+    assert main(["sim", str(SCENARIOS / f"{name}.toml"), "-o", str(out), "-q", "--no-plots"]) == 0
+    return json.loads((out / "report.json").read_text())
+
+
+def _truth(run_dir: Path) -> np.ndarray:
+    s = load_series(Recording(run_dir))
+    return np.stack([s.x, s.y, s.theta, s.v, s.omega, s.f1, s.f2], axis=-1)
+
+
+def _no_children_left() -> None:
+    assert psutil.Process().children(recursive=True) == []
+
+
+@pytest.fixture(scope="module")
+def sims(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    out = {}
+    for name in ["formation", "flocking", "obstacle"]:
+        out[name] = tmp_path_factory.mktemp(f"sim-{name}")
+        _sim(name, out[name])
+    return out
+
+
+@pytest.mark.parametrize("name", ["formation", "flocking", "obstacle"])
+def test_lockstep_equals_sim(name: str, sims: dict[str, Path], tmp_path: Path) -> None:
+    report = _run(name, tmp_path, "--mode", "lockstep")
+    _no_children_left()
+    a, b = _truth(tmp_path), _truth(sims[name])
+    assert a.shape == b.shape, "every step recorded"
+    assert np.abs(a[..., :2] - b[..., :2]).max() <= 1e-9
+    assert np.array_equal(a, b), f"not bit-identical: max diff {np.abs(a - b).max():g}"
+    assert report["outcome"] == json.loads((sims[name] / "report.json").read_text())["outcome"]
+    rec = Recording(tmp_path)
+    assert any(t.startswith("can/") for t in rec.topics), "CAN frames are recorded"
+    stats = [r.message for r in rec.messages(["plant/stats"])]
+    assert len(stats) == 1 and all(r.timeouts == 0 for r in stats[0].robots)
+    assert (tmp_path / "logs" / "plant.log").exists() and (tmp_path / "logs" / "agent-1.log").exists()
+
+
+def test_two_lockstep_runs_are_identical(tmp_path: Path) -> None:
+    _run("formation", tmp_path / "a", "--mode", "lockstep", "--set", "duration=5")
+    _run("formation", tmp_path / "b", "--mode", "lockstep", "--set", "duration=5")
+    assert np.array_equal(_truth(tmp_path / "a"), _truth(tmp_path / "b"))
+
+
+def test_can_frames_decode_through_the_dbc(tmp_path: Path) -> None:
+    _run("formation", tmp_path, "--mode", "lockstep", "--set", "duration=0.5")
+    rec = Recording(tmp_path)
+    frames = [r.message for r in rec.messages([t for t in rec.topics if t.startswith("can/")])]
+    commands = [f for f in frames if f.name.startswith("WheelCommand_")]
+    status = [f for f in frames if f.name.startswith("DriverStatus_")]
+    steps = rec.scenario.steps + 1
+    assert len(commands) >= rec.scenario.n * steps and len(status) == rec.scenario.n * steps
+    controls = {(r.message.id, r.message.step): r.message for r in rec.messages()
+                if isinstance(r.message, schemas.Control)}
+    for f in commands:
+        node = f.arbitration_id - 0x200
+        c = controls.get((node, int(f.signals["Step"])))
+        if c is not None and f.signals.get("Enable", 1) == 1:
+            assert abs(f.signals["F1"] - c.f1) <= 0.0005 + 1e-12 and abs(f.signals["F2"] - c.f2) <= 0.0005 + 1e-12
+
+
+@pytest.mark.parametrize("name", ["formation", "flocking", "obstacle"])
+def test_realtime_reaches_the_sim_outcome(name: str, sims: dict[str, Path], tmp_path: Path) -> None:
+    report = _run(name, tmp_path, "--mode", "realtime")
+    _no_children_left()
+    expected = json.loads((sims[name] / "report.json").read_text())
+    assert report["outcome"] == expected["outcome"]
+    assert report["contacts"] == 0
+    stats = [r.message for r in Recording(tmp_path).messages(["plant/stats"])][0]
+    assert stats.mode == "realtime"
+    for robot in stats.robots:
+        assert robot.commands > 0.9 * (Recording(tmp_path).scenario.steps)
+        assert robot.latency_p50_ms is not None and robot.latency_p50_ms < 5.0

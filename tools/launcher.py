@@ -1,0 +1,155 @@
+"""``formation run``: plant, recorder and one agent per robot as separate OS processes.
+
+The launcher picks a free loopback port for the plant's Zenoh router, starts every
+process with its log in ``<run dir>/logs/``, follows the plant's status for the progress
+bar, and on any exit (end of run, Ctrl-C, a child's crash) stops every child: SIGTERM,
+then SIGKILL after a grace period. Children also get SIGTERM from the kernel if the
+launcher itself dies (PR_SET_PDEATHSIG), so no agent outlives it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..bus import schemas
+from ..bus.keys import Keys
+from ..bus.scenario import Scenario
+from ..bus.session import client_options, open_session
+
+PR_SET_PDEATHSIG = 1
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: get SIGTERM when the launcher dies."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    """A started process with its log."""
+
+    name: str
+    proc: subprocess.Popen
+    log: Path
+
+    def tail(self, lines: int = 15) -> str:
+        """The last lines of its log."""
+        try:
+            return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return "(no log)"
+
+
+class ChildFailed(RuntimeError):
+    """A process of the run exited with an error before the run finished."""
+
+
+class Launcher:
+    """Starts and supervises the processes of one distributed run."""
+
+    def __init__(self, scenario_path: Path, sc: Scenario, overrides: list[str], run_dir: Path, *,
+                 mode: str, can: str, extra_plant: list[str] | None = None) -> None:
+        self.scenario_path = scenario_path
+        self.sc = sc
+        self.overrides = overrides
+        self.run_dir = run_dir
+        self.mode = mode
+        self.can = can
+        self.extra_plant = extra_plant or []
+        self.run_id = f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.children: list[Child] = []
+        self.logs = run_dir / "logs"
+
+    def _spawn(self, name: str, args: list[str]) -> Child:
+        self.logs.mkdir(parents=True, exist_ok=True)
+        log = self.logs / f"{name}.log"
+        with open(log, "wb") as f:
+            proc = subprocess.Popen([sys.executable, "-m", "formation.tools.cli", *args], stdout=f,
+                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    preexec_fn=_die_with_parent, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        child = Child(name, proc, log)
+        self.children.append(child)
+        return child
+
+    def start(self) -> None:
+        """Start the plant, the recorder and every agent."""
+        sets = [a for s in self.overrides for a in ("--set", s)]
+        common = ["--run", self.run_id, "--can", self.can]
+        self.plant = self._spawn("plant", ["plant", str(self.scenario_path), *sets, *common, "--listen",
+                                           self.endpoint, "--mode", self.mode, *self.extra_plant])
+        self.recorder = self._spawn("recorder", ["record", *common, "--connect", self.endpoint,
+                                                 "-o", str(self.run_dir / "run.mcap")])
+        # In lockstep the plant may pause a step for its timeout (1 s); that is not a lost plant.
+        timeout = ["--perception-timeout", "2.0"] if self.mode == "lockstep" else []
+        for i in range(1, self.sc.n + 1):
+            self._spawn(f"agent-{i}", ["agent", "--id", str(i), *common, "--connect", self.endpoint, *timeout])
+
+    def supervise(self, on_status: Callable[[schemas.PlantStatus], None] | None = None,
+                  stop: threading.Event | None = None) -> None:
+        """Follow the run until the plant and recorder exit; raise ChildFailed on a crash."""
+        stop = stop or threading.Event()
+        session = open_session(client_options(self.endpoint))
+        try:
+            def on_sample(sample) -> None:
+                try:
+                    msg = schemas.decode(sample.payload.to_bytes(), schemas.PlantStatus)
+                except schemas.MessageError:
+                    return
+                if on_status:
+                    on_status(msg)
+
+            sub = session.declare_subscriber(Keys(self.run_id).plant_status, on_sample)
+            while not stop.is_set():
+                for child in self.children:
+                    code = child.proc.poll()
+                    if code not in (None, 0) and not (child is self.plant and code == 1 and stop.is_set()):
+                        raise ChildFailed(f"{child.name} exited with code {code}; last lines of "
+                                          f"{child.log}:\n{child.tail()}")
+                if self.plant.proc.poll() is not None and self.recorder.proc.poll() is not None:
+                    break
+                if self.plant.proc.poll() is not None and self._waited(self.plant, 15.0):
+                    raise ChildFailed(f"recorder did not finish within 15 s of the plant; see {self.recorder.log}")
+                time.sleep(0.05)
+            sub.undeclare()
+        finally:
+            session.close()
+
+    def _waited(self, child: Child, seconds: float) -> bool:
+        if not hasattr(child, "ended_at"):
+            child.ended_at = time.monotonic()  # type: ignore[attr-defined]
+        return time.monotonic() - child.ended_at > seconds  # type: ignore[attr-defined]
+
+    def stop_all(self, grace: float = 2.0) -> None:
+        """SIGTERM every child still running, SIGKILL what is left after ``grace`` seconds."""
+        for child in self.children:
+            if child.proc.poll() is None:
+                child.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        for child in self.children:
+            try:
+                child.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                child.proc.kill()
+                child.proc.wait()
