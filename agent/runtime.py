@@ -18,7 +18,7 @@ import zenoh
 
 from ..bus import schemas
 from ..bus.can_bus import open_can_bus
-from ..bus.can_frames import WheelCommand, encode_command
+from ..bus.can_frames import WheelCommand, encode_command, status_filter
 from ..bus.keys import Keys
 from ..bus.scenario import Scenario
 from ..bus.session import ZenohOptions, fetch_scenario, open_session
@@ -41,6 +41,7 @@ class AgentOptions:
     status_period: float = 0.5
     scenario: Scenario | None = None
     boot_timeout: float = 30.0
+    exit_with_plant: bool = True
     stop: threading.Event = field(default_factory=threading.Event)
 
 
@@ -60,6 +61,7 @@ class Agent:
         self.alive = 0
         self._inbox: queue.Queue[tuple[bytes, float]] = queue.Queue()
         self._session: zenoh.Session | None = None
+        self.plant_done: str | None = None
 
     # -- helpers -------------------------------------------------------------------------
 
@@ -91,6 +93,15 @@ class Agent:
     def _on_perception(self, sample: zenoh.Sample) -> None:
         self._inbox.put((sample.payload.to_bytes(), time.monotonic()))
 
+    def _on_plant_status(self, sample: zenoh.Sample) -> None:
+        try:
+            status = schemas.decode(sample.payload.to_bytes(), schemas.PlantStatus)
+        except schemas.MessageError:
+            return
+        if status.state in ("finished", "stopped") and self.opts.exit_with_plant:
+            self.plant_done = status.state
+            self.opts.stop.set()
+
     # -- main loop -----------------------------------------------------------------------
 
     def run(self) -> int:
@@ -106,9 +117,11 @@ class Agent:
                 raise ValueError(f"--id {self.id}: the scenario has robots 1..{sc.n}")
             cfg = ControllerConfig.from_scenario(sc, [self.id - 1])
             mem = ControllerState.initial(1)
-            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
+            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
+                                          can_filters=[status_filter(self.id)])
             log.info("robot %d: CAN transport %s", self.id, transport)
             sub = session.declare_subscriber(self.keys.perception(self.id), self._on_perception)
+            plant_sub = session.declare_subscriber(self.keys.plant_status, self._on_plant_status)
             telemetry = session.declare_publisher(self.keys.control(self.id),
                                                   congestion_control=zenoh.CongestionControl.BLOCK)
             # Announced only once it can hear its perception: the plant starts on these tokens.
@@ -148,9 +161,10 @@ class Agent:
                 telemetry.put(schemas.encode(control_messages(msg.step, msg.t, cfg.robots, out)[0]))
                 if self.state != "running":
                     self._set_state("running", "perception flowing")
-            self._set_state("stopped", "stop requested")
+            self._set_state("stopped", f"plant {self.plant_done}" if self.plant_done else "stop requested")
             if self.step >= 0:
                 self._send(bus, 0.0, 0.0, self.step, enable=False)
+            plant_sub.undeclare()
             sub.undeclare()
             token.undeclare()
             return 0

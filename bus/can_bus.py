@@ -25,6 +25,7 @@ import can
 import zenoh
 from can.interfaces.socketcan import SocketcanBus
 from can.interfaces.virtual import VirtualBus
+from can.typechecking import CanFilters
 
 from .keys import Keys
 from .session import ZenohOptions
@@ -104,6 +105,7 @@ def open_can_bus(
     zenoh_options: ZenohOptions | None = None,
     session: zenoh.Session | None = None,
     receive_own_messages: bool = False,
+    can_filters: CanFilters | None = None,
 ) -> tuple[can.BusABC, str]:
     """Open the bus ``spec`` names for run ``run``; returns it and a line saying what was used.
 
@@ -111,7 +113,8 @@ def open_can_bus(
     the bus uses it (and leaves it open; ``zenoh_options`` then only describes it), else
     it opens its own session from ``zenoh_options`` (see :class:`ZenohCanBus`). The caller
     shuts the bus down (``with bus:`` or ``finally``), before closing a shared session.
-    Raises ValueError for a bad spec, can.CanInitializationError if SocketCAN was asked
+    ``can_filters`` (python-can's form) select what the bus receives: in the kernel for
+    SocketCAN, in the subscription for the Zenoh transport. Raises ValueError for a bad spec, can.CanInitializationError if SocketCAN was asked
     for and cannot be used here.
     """
     kind, name = parse_can_spec(spec)
@@ -128,14 +131,15 @@ def open_can_bus(
         reason = socketcan_available(name)
         if reason is not None:
             raise can.CanInitializationError(f"CAN bus socketcan:{name}: {reason}")
-        bus: can.BusABC = SocketcanBus(channel=name, receive_own_messages=receive_own_messages)
+        bus: can.BusABC = SocketcanBus(channel=name, receive_own_messages=receive_own_messages,
+                                       can_filters=can_filters)
         return bus, f"SocketCAN {name} (kernel CAN, shared by every process on this host)"
     if kind == "zenoh":
         bus = ZenohCanBus(
             name, run=run, session=session, zenoh_options=None if session is not None else zenoh_options,
-            receive_own_messages=receive_own_messages,
+            receive_own_messages=receive_own_messages, can_filters=can_filters,
         )
         return bus, f"Zenoh transport on {keys.can(name)} via {_zenoh_where(session, zenoh_options)}{note}"
     channel_id = keys.can(name)
-    bus = VirtualBus(channel=channel_id, receive_own_messages=receive_own_messages)
+    bus = VirtualBus(channel=channel_id, receive_own_messages=receive_own_messages, can_filters=can_filters)
     return bus, f"python-can virtual bus {channel_id} (this process only)"

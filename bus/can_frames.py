@@ -278,6 +278,16 @@ class DriverStatus:
     faults: Fault = Fault(0)
 
 
+def command_filter(node: int) -> dict:
+    """python-can filter that passes exactly node's WheelCommand frames."""
+    return {"can_id": COMMAND_BASE + node, "can_mask": 0x7FF, "extended": False}
+
+
+def status_filter(node: int) -> dict:
+    """python-can filter that passes exactly node's DriverStatus frames."""
+    return {"can_id": STATUS_BASE + node, "can_mask": 0x7FF, "extended": False}
+
+
 def node_of(arbitration_id: int) -> tuple[FrameKind, int]:
     """Kind and node of a standard ID of this bus (function code << 7 | node id), else FrameError unknown_id."""
     function, node = arbitration_id >> 7, arbitration_id & 0x7F

@@ -4,10 +4,13 @@ The kernels the project builds and tests on often have no CAN support (AF_CAN gi
 97, ``vcan`` cannot be created), python-can's ``virtual`` bus reaches only its own process
 and ``udp_multicast`` would multicast out of the default interface. :class:`ZenohCanBus`
 keeps python-can's model (one :class:`can.BusABC`, many transports) and puts each frame on
-the run's key ``formation/<run>/can/<channel>`` (:meth:`formation.bus.keys.Keys.can`),
+the run's key ``formation/<run>/can/<channel>/<id>`` (:meth:`formation.bus.keys.Keys.can`;
+``<id>`` the identifier in hex, 3 digits for standard and 8 for extended ones),
 through a session opened by :func:`formation.bus.session.open_session` (loopback
 endpoints, no multicast scouting, no gossip). Every bus on that key receives the frame,
-as every node on a CAN wire does.
+as every node on a CAN wire does. A bus whose ``can_filters`` all match single
+identifiers subscribes to just those keys, so the router drops the rest instead of every
+receiver decoding every frame (what a hardware acceptance filter does).
 
 Wire format of one frame (one Zenoh sample, little-endian, 24-byte header then data)::
 
@@ -69,6 +72,25 @@ RELEASE_TIMEOUT = 5.0  # s shutdown() waits for the subscriber's callback thread
 _CHANNEL = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
+def frame_key(channel_key: str, can_id: int, extended: bool) -> str:
+    """Key of the frames with one identifier: ``<channel key>/<id>`` (hex: 3 digits standard, 8 extended)."""
+    return f"{channel_key}/{can_id:08x}" if extended else f"{channel_key}/{can_id:03x}"
+
+
+def subscription_keys(channel_key: str, can_filters: CanFilters | None) -> list[str]:
+    """The keys to subscribe for ``can_filters``: one per exact-id filter, else the whole channel."""
+    if not can_filters:
+        return [f"{channel_key}/*"]
+    keys = []
+    for f in can_filters:
+        ext = f.get("extended")
+        full = MAX_EXTENDED_ID if ext else MAX_STANDARD_ID
+        if ext is None or (f["can_mask"] & full) != full:
+            return [f"{channel_key}/*"]  # not a single identifier: receive all, filter in software
+        keys.append(frame_key(channel_key, f["can_id"] & full, bool(ext)))
+    return keys
+
+
 def check_channel(channel: str) -> str:
     """A channel is one key chunk: 1-64 letters, digits, '_', '.' or '-' (no '/' or wildcards)."""
     if not _CHANNEL.match(channel):
@@ -127,7 +149,8 @@ class ZenohCanBus(can.BusABC):
     (there is no arbitration or bus load here). Received frames wait in a queue of
     ``rx_queue_size`` frames; when it is full new frames are dropped and counted in
     :attr:`dropped`, so a slow reader never blocks Zenoh's threads. ``can_filters``
-    are applied in software by :class:`can.BusABC`.
+    that each match one identifier become the subscription itself (see :func:`frame_key`);
+    any other filters are applied in software by :class:`can.BusABC`.
 
     Frames published before another bus's subscription has reached the network are not
     delivered to it (as on a wire a node that is not up yet misses frames): wait for a
@@ -169,24 +192,22 @@ class ZenohCanBus(can.BusABC):
         self._sender = secrets.randbits(64)
         self._rx: queue.Queue[tuple[can.Message, float]] = queue.Queue(maxsize=rx_queue_size)
         self._released = threading.Event()
+        self._release_lock = threading.Lock()
         self._rx_thread: threading.Thread | None = None
         self._owns_session = session is None
         self._session = session if session is not None else open_session(zenoh_options or ZenohOptions())
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers: list[zenoh.Subscriber] = []
         try:
-            self._publisher = self._session.declare_publisher(
-                self.key,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-                priority=zenoh.Priority.REAL_TIME,
-                express=False,  # batched under load: same round trip, several times the rate
-            )
-            # The callback runs on a Python thread of its own (non-daemon: shutdown() must
+            # Each callback runs on a Python thread of its own (non-daemon: shutdown() must
             # run for the process to exit). Measured here it beats running on Zenoh's network
             # thread (indirect=False, unstable API): half the latency, twice the rate, and a
             # busy GIL does not stall the session's other traffic.
-            self._subscriber = self._session.declare_subscriber(
-                self.key, zenoh.handlers.Callback(self._on_sample, self._on_released)
-            )
+            keys = subscription_keys(self.key, can_filters)
+            self._pending_release = len(keys)
+            for key in keys:
+                self._subscribers.append(self._session.declare_subscriber(
+                    key, zenoh.handlers.Callback(self._on_sample, self._on_released)))
         except BaseException:
             if self._owns_session:
                 self._session.close()
@@ -224,9 +245,25 @@ class ZenohCanBus(can.BusABC):
             self.dropped += 1
 
     def _on_released(self) -> None:
-        """Zenoh calls this last on the callback thread, once the subscriber is undeclared."""
+        """Zenoh calls this last on a callback thread, once its subscriber is undeclared."""
         self._rx_thread = threading.current_thread()
-        self._released.set()
+        with self._release_lock:
+            self._pending_release -= 1
+            if self._pending_release <= 0:
+                self._released.set()
+
+    def _publisher_for(self, msg: can.Message) -> zenoh.Publisher:
+        key = frame_key(self.key, msg.arbitration_id, msg.is_extended_id)
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self._session.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+                priority=zenoh.Priority.REAL_TIME,
+                express=False,  # batched under load: same round trip, several times the rate
+            )
+        return pub
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         try:
@@ -246,7 +283,7 @@ class ZenohCanBus(can.BusABC):
             raise can.CanOperationError(f"{self.channel_info}: bus is shut down")
         payload = encode_frame(msg, self._sender, time.time())
         try:
-            self._publisher.put(payload)
+            self._publisher_for(msg).put(payload)
         except zenoh.ZError as exc:
             raise can.CanOperationError(f"{self.channel_info}: {exc}") from exc
 
@@ -259,7 +296,7 @@ class ZenohCanBus(can.BusABC):
         if self._is_shutdown:
             return
         super().shutdown()
-        for entity in (self._subscriber, self._publisher):
+        for entity in (*self._subscribers, *self._publishers.values()):
             try:
                 entity.undeclare()
             except zenoh.ZError as exc:  # e.g. the caller closed the shared session first

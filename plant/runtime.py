@@ -24,7 +24,7 @@ import zenoh
 
 from ..bus import schemas
 from ..bus.can_bus import open_can_bus
-from ..bus.can_frames import FORCE_MAX, WheelCommand, bus_load
+from ..bus.can_frames import FORCE_MAX, WheelCommand, bus_load, command_filter
 from ..bus.keys import Keys
 from ..bus.scenario import Scenario
 from ..bus.session import ZenohOptions, open_session
@@ -107,6 +107,7 @@ class Plant:
         self._waiting_for: set[int] = set()
         self._expected_step = -1
         self._frames = 0
+        self._frames_sent = 0
         self.overruns = 0
         self.state: Literal["waiting", "running", "finished", "stopped"] = "waiting"
 
@@ -171,7 +172,8 @@ class Plant:
             truth = session.declare_publisher(self.keys.truth, congestion_control=block)
             status = session.declare_publisher(self.keys.plant_status, congestion_control=block)
             handles += [*perception, truth, status]
-            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
+            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
+                                          can_filters=[command_filter(i) for i in range(1, sc.n + 1)])
             self.transport = transport
             self.channel = getattr(bus, "channel", None) or getattr(bus, "channel_info", "can")
             log.info("plant: run %s, %d robots, %s, CAN %s", o.run, sc.n, o.mode, transport)
@@ -231,8 +233,8 @@ class Plant:
                             sorted(missing), self.opts.boot_timeout)
                 return
 
-    def _step_once(self, k: int, perception, truth, bus, now: float) -> np.ndarray:
-        """Publish the perceptions of step k; return nothing (commands arrive via the reader)."""
+    def _publish_perceptions(self, k: int, perception) -> float:
+        """Sense and publish every robot's perception of step k; return the step's time."""
         t = self.world.time
         msgs = perception_messages(k, t, self.world.sense())
         self.timing.published[k] = time.monotonic()
@@ -240,14 +242,22 @@ class Plant:
             perception[msg.id - 1].put(schemas.encode(msg))
         return t
 
-    def _apply_and_advance(self, k: int, t: float, truth, bus, now: float) -> None:
+    def _apply_and_advance(self, k: int, t: float, now: float) -> tuple[schemas.WorldState, int]:
+        """Apply the drivers' forces to step k's state and integrate; return its truth (to publish)."""
         with self._cond:
             f1, f2, _faults = self.drivers.applied(now)
-        truth.put(schemas.encode(truth_message(k, t, self.world.state, f1, f2, self.world.contacts())))
-        for frame in self.drivers.status_frames(now, k):
-            bus.send(frame)
+        msg = truth_message(k, t, self.world.state, f1, f2, self.world.contacts())
         if k < self.sc.steps:
             self.world.advance(f1, f2)
+        return msg, k
+
+    def _publish_truth(self, truth, bus, done: tuple[schemas.WorldState, int], now: float) -> None:
+        """Publish a step's truth and the drivers' status frames (after the next perceptions are out)."""
+        msg, k = done
+        truth.put(schemas.encode(msg))
+        for frame in self.drivers.status_frames(now, k):
+            bus.send(frame)
+            self._frames_sent += 1
 
     def _lockstep(self, perception, truth, status, bus) -> None:
         next_status = time.monotonic()
@@ -257,7 +267,7 @@ class Plant:
             with self._cond:
                 self._expected_step = k
                 self._waiting_for = set(self.live)
-            t = self._step_once(k, perception, truth, bus, self.world.time)
+            t = self._publish_perceptions(k, perception)
             deadline = time.monotonic() + self.opts.lockstep_timeout
             with self._cond:
                 while self._waiting_for and not self.opts.stop.is_set():
@@ -271,7 +281,7 @@ class Plant:
                     self._cond.wait(timeout=left)
                 for rid in set(range(1, self.sc.n + 1)) - self.live:
                     self.timing.missed[rid - 1] += 1
-            self._apply_and_advance(k, t, truth, bus, self.world.time)
+            self._publish_truth(truth, bus, self._apply_and_advance(k, t, self.world.time), self.world.time)
             if time.monotonic() >= next_status:
                 self._publish_status(status)
                 next_status = time.monotonic() + self.opts.status_period
@@ -285,33 +295,36 @@ class Plant:
             if self.opts.stop.is_set():
                 return
             deadline = t0 + k * dt
-            while True:  # sleep to just before the deadline, then spin: sleep alone overshoots by ~0.1 ms
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                if left > 0.0015:
-                    time.sleep(left - 0.001)
+            # Sleep, never spin: a spinning main thread holds the GIL and delays the CAN reader.
+            left = deadline - time.monotonic()
+            if left > 0:
+                time.sleep(left)
             now = time.monotonic()
             if now - deadline > dt:
                 self.overruns += 1
+            done = None
             if k > 0:
                 with self._cond:
                     for robot in range(self.sc.n):
                         if self.drivers.last_step(robot) != (k - 1) % 65536:
                             self.timing.missed[robot] += 1
-                self._apply_and_advance(k - 1, last_t, truth, bus, now)
+                done = self._apply_and_advance(k - 1, last_t, now)
             with self._cond:
                 self._expected_step = k
-            last_t = self._step_once(k, perception, truth, bus, now)
+            last_t = self._publish_perceptions(k, perception)
+            if done is not None:
+                self._publish_truth(truth, bus, done, now)
             if now >= next_status:
                 self._publish_status(status)
                 next_status = now + self.opts.status_period
         # The last perception's commands get one more tick to arrive, then the final state is recorded.
         time.sleep(dt)
-        self._apply_and_advance(self.sc.steps, last_t, truth, bus, time.monotonic())
+        now = time.monotonic()
+        self._publish_truth(truth, bus, self._apply_and_advance(self.sc.steps, last_t, now), now)
 
     def _stats(self, wall: float, transport: str) -> schemas.PlantStats:
-        rate = self._frames / wall if wall > 0 else 0.0
+        frames = self._frames + self._frames_sent
+        rate = frames / wall if wall > 0 else 0.0
         lo, hi = bus_load(rate, self.opts.bitrate)
         channel = str(self.channel)
         return schemas.PlantStats(
@@ -319,7 +332,7 @@ class Plant:
             robots=self.timing.summary(list(range(1, self.sc.n + 1))),
             rejected=self.drivers.rejected_counts(),
             can=[schemas.ChannelLoad(channel=channel, transport=transport, bitrate=self.opts.bitrate,
-                                     frames=self._frames, frames_per_s=rate, load_min=lo, load_max=hi)],
+                                     frames=frames, frames_per_s=rate, load_min=lo, load_max=hi)],
         )
 
     def _log_stats(self, stats: schemas.PlantStats) -> None:

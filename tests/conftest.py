@@ -35,3 +35,12 @@ def make_scenario(name: str, **changes: dict) -> Scenario:
 def star() -> Scenario:
     """The Sec. V-A scenario as shipped."""
     return make_scenario("formation")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Register the markers used by the tests."""
+    config.addinivalue_line(
+        "markers", "vcan: needs a real SocketCAN vcan0; runs inside user-mode Linux "
+        "(FORMATION_INSIDE_UML=1), started by tests/test_vcan.py on the host")
+    config.addinivalue_line(
+        "markers", "distributed: starts plant, recorder and agent processes (formation run); slow")

@@ -299,7 +299,7 @@ def test_malformed_samples_are_counted_and_ignored(
     try:
         deadline = time.monotonic() + 10
         while b.malformed == 0 and time.monotonic() < deadline:
-            session.put(Keys(run_id).can("can0"), b"not a frame")
+            session.put(Keys(run_id).can("can0") + "/009", b"not a frame")
             time.sleep(0.05)
     finally:
         session.close()
@@ -503,3 +503,28 @@ def test_good_specs() -> None:
     assert parse_can_spec("socketcan:vcan0") == ("socketcan", "vcan0")
     assert parse_can_spec("zenoh:can0") == ("zenoh", "can0")
     assert parse_can_spec("virtual:bench-1") == ("virtual", "bench-1")
+
+
+def test_exact_filters_subscribe_only_their_ids(make_bus: Callable[..., ZenohCanBus]) -> None:
+    """A bus filtered to one id never even receives other ids (the router drops them)."""
+    only = make_bus(can_filters=[{"can_id": 0x181, "can_mask": 0x7FF, "extended": False}])
+    sender, everything = make_bus(), make_bus()
+    sync(sender, everything)
+    deadline = time.monotonic() + 10
+    got = None
+    while got is None and time.monotonic() < deadline:
+        for can_id in (0x182, 0x201, 0x181):
+            sender.send(frame(can_id, b"x"))
+        got = only.recv(0.2)
+    assert got is not None and got.arbitration_id == 0x181
+    drain(only)
+    for _ in range(50):
+        sender.send(frame(0x182, b"y"))
+    sender.send(frame(0x181, b"z"))
+    got = only.recv(5.0)
+    assert got is not None and got.data == b"z"
+    assert only.recv(0.3) is None
+    seen = set()
+    while (m := everything.recv(0.2)) is not None:
+        seen.add(m.arbitration_id)
+    assert seen >= {0x181, 0x182, 0x201}
