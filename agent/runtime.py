@@ -18,7 +18,7 @@ import zenoh
 
 from ..bus import schemas
 from ..bus.can_bus import open_can_bus
-from ..bus.can_frames import WheelCommand, encode_command, status_filter
+from ..bus.can_frames import WheelCommand, database, encode_command, status_filter
 from ..bus.keys import Keys
 from ..bus.scenario import Scenario
 from ..bus.session import ZenohOptions, fetch_scenario, open_session
@@ -117,6 +117,7 @@ class Agent:
                 raise ValueError(f"--id {self.id}: the scenario has robots 1..{sc.n}")
             cfg = ControllerConfig.from_scenario(sc, [self.id - 1])
             mem = ControllerState.initial(1)
+            database()  # load the DBC now, not inside the first step's deadline
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
                                           can_filters=[status_filter(self.id)])
             log.info("robot %d: CAN transport %s", self.id, transport)

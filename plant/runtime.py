@@ -24,7 +24,7 @@ import zenoh
 
 from ..bus import schemas
 from ..bus.can_bus import open_can_bus
-from ..bus.can_frames import FORCE_MAX, WheelCommand, bus_load, command_filter
+from ..bus.can_frames import FORCE_MAX, WheelCommand, bus_load, command_filter, database
 from ..bus.keys import Keys
 from ..bus.scenario import Scenario
 from ..bus.session import ZenohOptions, open_session
@@ -174,6 +174,7 @@ class Plant:
             handles += [*perception, truth, status]
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
                                           can_filters=[command_filter(i) for i in range(1, sc.n + 1)])
+            database()  # load the DBC before the first step, not inside its deadline
             self.transport = transport
             self.channel = getattr(bus, "channel", None) or getattr(bus, "channel_info", "can")
             log.info("plant: run %s, %d robots, %s, CAN %s", o.run, sc.n, o.mode, transport)

@@ -26,7 +26,8 @@ ROOT = Path(__file__).resolve().parent.parent
 INSIDE_UML = os.environ.get("FORMATION_INSIDE_UML") == "1"
 REQUIRE_VCAN = os.environ.get("FORMATION_REQUIRE_VCAN") == "1"
 CHANNEL = "vcan0"
-VCAN_TESTS = 4  # the tests marked vcan below; all must pass inside UML
+VCAN_TESTS = 5  # the tests marked vcan below; all must pass inside UML
+UML_DURATION = 20.0  # s of V-A run in lockstep inside UML (the whole scenario)
 FRAMES = 200
 
 inside = pytest.mark.skipif(not INSIDE_UML, reason="runs inside UML (FORMATION_INSIDE_UML=1), "
@@ -53,7 +54,7 @@ def test_socketcan_tests_pass_inside_uml() -> None:
     argv = [sys.executable, "-m", "pytest", "-q", "-m", "vcan", "-p", "no:cacheprovider",
             "tests/test_vcan.py"]
     start = time.monotonic()
-    result = uml.run_in_uml(argv, cwd=ROOT, timeout=100,
+    result = uml.run_in_uml(argv, cwd=ROOT, timeout=900,
                             env={"FORMATION_INSIDE_UML": "1", "PYTHONDONTWRITEBYTECODE": "1"})
     took = time.monotonic() - start
     print(f"UML run of the vcan tests: {took:.1f} s\n{result.output}")
@@ -188,3 +189,47 @@ def test_frames_between_two_processes_in_order(capsys: pytest.CaptureFixture[str
     with capsys.disabled():
         print(f"\nsocketcan {CHANNEL} round trip between two processes in UML, {FRAMES} frames: "
               f"median {median:.3f} ms, max {max(rtts) * 1e3:.3f} ms")
+
+
+@pytest.mark.vcan
+@inside
+def test_lockstep_run_on_vcan0_equals_sim(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """V-A distributed in lockstep with the wheel-force frames on vcan0: equals formation sim bit
+    for bit, and every frame on the bus decodes through the DBC."""
+    import numpy as np
+
+    from formation.bus.can_frames import decode_frame
+    from formation.bus.recording import Recording
+    from formation.tools.cli import main
+    from formation.tools.timeseries import load_series
+
+    scenario = str(ROOT / "scenarios" / "formation.toml")
+    start = time.monotonic()
+    assert main(["run", scenario, "--mode", "lockstep", "--can", f"socketcan:{CHANNEL}", "-o",
+                 str(tmp_path / "run"), "-q", "--no-plots", "--set", f"duration={UML_DURATION}"]) == 0
+    took = time.monotonic() - start
+    assert main(["sim", scenario, "-o", str(tmp_path / "sim"), "-q", "--no-plots",
+                 "--set", f"duration={UML_DURATION}"]) == 0
+
+    def truth(d: Path) -> np.ndarray:
+        s = load_series(Recording(d))
+        return np.stack([s.x, s.y, s.theta, s.v, s.omega, s.f1, s.f2], axis=-1)
+
+    run, sim = truth(tmp_path / "run"), truth(tmp_path / "sim")
+    assert run.shape == sim.shape and np.array_equal(run, sim)
+    rec = Recording(tmp_path / "run")
+    assert f"can/{CHANNEL}" in rec.topics
+    frames = [r.message for r in rec.messages([f"can/{CHANNEL}"])]
+    import can
+
+    names = set()
+    for f in frames:
+        msg = can.Message(arbitration_id=f.arbitration_id, data=bytes(f.data), is_extended_id=f.extended)
+        decode_frame(msg)  # raises FrameError for anything the DBC does not describe
+        names.add(f.name.split("_")[0])
+    assert names == {"WheelCommand", "DriverStatus"}
+    assert len(frames) >= 2 * rec.scenario.n * (rec.scenario.steps + 1)
+    assert "SocketCAN vcan0" in (tmp_path / "run" / "logs" / "plant.log").read_text()
+    with capsys.disabled():
+        print(f"\nlockstep V-A ({UML_DURATION} s, {rec.scenario.steps + 1} steps) on {CHANNEL} in UML: {took:.1f} s, "
+              f"{len(frames)} frames")
