@@ -57,6 +57,8 @@ def build_config(opts: ZenohOptions) -> zenoh.Config:
         # Wait for the plant instead of failing at once when it is not listening yet.
         conf.insert_json5("connect/timeout_ms", json.dumps(opts.connect_timeout_ms))
         conf.insert_json5("connect/exit_on_failure", "true")
+    # Samples then carry the sender's HLC timestamp: the recorder's publish times.
+    conf.insert_json5("timestamping/enabled", "true")
     for key, value in {**SAFETY, **opts.extra}.items():
         conf.insert_json5(key, json.dumps(value))
     return conf

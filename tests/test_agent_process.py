@@ -1,0 +1,124 @@
+"""An agent process on its own: boots, follows perceptions, safe-stops without them and resumes.
+
+The test plays the plant: a Zenoh router that serves the scenario, publishes perceptions
+and listens on the CAN bus (the Zenoh transport) for the agent's wheel-force frames.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from formation.bus import schemas
+from formation.bus.can_bus import open_can_bus
+from formation.bus.can_frames import WheelCommand, decode_frame
+from formation.bus.keys import Keys
+from formation.bus.session import build_config, client_options, open_session, router_options
+from formation.bus.wire import perception_messages
+from formation.plant.world import World
+
+from conftest import make_scenario
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_every_session_has_scouting_and_gossip_off_and_explicit_endpoints(tmp_path) -> None:
+    unsafe = tmp_path / "zenoh.json5"
+    unsafe.write_text('{scouting: {multicast: {enabled: true}, gossip: {enabled: true}}, '
+                      'listen: {endpoints: ["tcp/[::]:0"]}}')
+    for opts in (router_options("tcp/127.0.0.1:7999", unsafe), client_options("tcp/127.0.0.1:7999", unsafe)):
+        conf = build_config(opts)
+        scouting = json.loads(conf.get_json("scouting"))
+        assert scouting["multicast"]["enabled"] is False and scouting["gossip"]["enabled"] is False
+        assert json.loads(conf.get_json("listen/endpoints")) == list(opts.listen)
+        assert json.loads(conf.get_json("connect/endpoints")) == list(opts.connect)
+        assert all("127.0.0.1" in e for e in [*opts.listen, *opts.connect])
+
+
+class FakePlant:
+    """Just enough of a plant for one agent: scenario, perceptions, and its CAN frames."""
+
+    def __init__(self, run: str, endpoint: str) -> None:
+        self.sc = make_scenario("formation")
+        self.keys = Keys(run)
+        self.session = open_session(router_options(endpoint))
+        data = json.dumps(self.sc.to_dict()).encode()
+        self.queryable = self.session.declare_queryable(self.keys.scenario, lambda q: q.reply(self.keys.scenario, data))
+        self.status: list[schemas.AgentStatus] = []
+        self.status_sub = self.session.declare_subscriber(
+            self.keys.agent_status(3), lambda s: self.status.append(schemas.decode(s.payload.to_bytes(),
+                                                                                   schemas.AgentStatus)))
+        self.bus, _ = open_can_bus("zenoh:can0", run=run, session=self.session)
+        self.world = World(self.sc)
+        self.step = 0
+
+    def publish(self) -> None:
+        msg = perception_messages(self.step, self.world.time, self.world.sense())[2]  # robot 3
+        self.session.put(self.keys.perception(3), schemas.encode(msg))
+        self.step += 1
+
+    def commands(self, seconds: float) -> list[WheelCommand]:
+        out, end = [], time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            frame = self.bus.recv(timeout=left)
+            if frame is not None:
+                cmd = decode_frame(frame)
+                assert isinstance(cmd, WheelCommand) and cmd.node == 3
+                out.append(cmd)
+        return out
+
+    def states(self) -> list[str]:
+        return [s.state for s in self.status]
+
+    def close(self) -> None:
+        self.bus.shutdown()
+        for h in (self.queryable, self.status_sub):
+            h.undeclare()
+        self.session.close()
+
+
+def test_agent_follows_safe_stops_and_resumes() -> None:
+    run, endpoint = "agent-test", f"tcp/127.0.0.1:{_port()}"
+    plant = FakePlant(run, endpoint)
+    agent = subprocess.Popen([sys.executable, "-m", "formation.tools.cli", "agent", "--id", "3", "--run", run,
+                              "--connect", endpoint, "--can", "zenoh:can0", "--perception-timeout", "0.3"],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while "waiting" not in plant.states():
+            assert time.monotonic() < deadline and agent.poll() is None, "agent did not boot"
+            time.sleep(0.05)
+        cmds: list[WheelCommand] = []
+        for _ in range(20):  # it answers each perception with one enabled command for that step
+            plant.publish()
+            cmds += plant.commands(0.05)
+        answered = [c for c in cmds if c.enable]
+        assert [c.step for c in answered] == list(range(len(answered))) and len(answered) >= 18
+        assert any(abs(c.f1) > 0 for c in answered)
+        assert [(b.alive - a.alive) % 16 for a, b in zip(cmds, cmds[1:])] == [1] * (len(cmds) - 1)
+        silent = plant.commands(1.0)  # no perception: safe stop, zero force, Enable=0
+        assert silent and all(not c.enable and c.f1 == 0 and c.f2 == 0 for c in silent)
+        states = plant.states()
+        assert "safe_stop" in states
+        plant.publish()
+        resumed = plant.commands(0.2)
+        assert any(c.enable for c in resumed) and "running" in plant.states()[len(states):]
+        agent.terminate()
+        out, _ = agent.communicate(timeout=10)
+        assert agent.returncode == 0, out
+        assert "safe_stop -> running" in out and "-> stopped" in out
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.wait()
+        plant.close()
