@@ -147,7 +147,7 @@ class Agent:
                     payload, _ = self._inbox.get_nowait()
                 try:
                     msg = schemas.decode(payload, schemas.Perception)
-                    self._check(msg, sc.n)
+                    self._check(msg, sc.n, len(sc.obstacles))
                 except schemas.MessageError as err:
                     self._reject(err.kind, err.detail)
                     continue
@@ -175,13 +175,16 @@ class Agent:
             if self._session is not None:
                 self._session.close()
 
-    def _check(self, msg: schemas.Perception, n: int) -> None:
+    def _check(self, msg: schemas.Perception, n: int, obstacles: int) -> None:
         """Reject perceptions that are valid messages but not about this robot or this scenario."""
         if msg.id != self.id:
             raise schemas.MessageError("wrong_robot", f"perception for robot {msg.id} on robot {self.id}'s key")
         for p in msg.neighbours:
             if not 1 <= p.id <= n or p.id == self.id:
                 raise schemas.MessageError("bad_neighbour", f"neighbour id {p.id} (robots 1..{n}, self {self.id})")
+        for p in msg.obstacles:
+            if not 1 <= p.id <= obstacles:
+                raise schemas.MessageError("bad_obstacle", f"obstacle id {p.id} (obstacles 1..{obstacles})")
 
 
 def install_signal_handlers(stop: threading.Event) -> None:

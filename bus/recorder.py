@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ from .recording import Recorder
 from .session import ZenohOptions, fetch_scenario, open_session
 
 log = logging.getLogger("formation.recorder")
+RCVBUF = 8 << 20
 
 # Which schema each recorded topic carries, by the last element of its key.
 _BY_SUFFIX: dict[str, type[schemas.Message]] = {
@@ -107,6 +109,12 @@ class RecorderNode:
             sub = session.declare_subscriber(self.keys.everything, self._on_sample)
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
             channel = str(getattr(bus, "channel", None) or "can")
+            sock = getattr(bus, "socket", None)
+            if sock is not None:  # SocketCAN: room for seconds of frames while the writer is busy
+                try:  # beyond net.core.rmem_max needs CAP_NET_ADMIN
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUFFORCE, RCVBUF)
+                except OSError:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
             readers.append(threading.Thread(target=self._can_reader, args=(bus, channel, reader_stop), daemon=True))
             for t in readers:
                 t.start()
@@ -161,9 +169,9 @@ class RecorderNode:
             if cls is None:
                 return
             try:
-                msg = schemas.decode(data, cls)
+                schemas.decode(data, cls)
             except schemas.MessageError as err:
                 self.invalid[err.kind] = self.invalid.get(err.kind, 0) + 1
                 return
-            rec.write(topic, msg, recv_ns, pub_ns)
+            rec.write_encoded(topic, cls, data, recv_ns, pub_ns)
         self.counts[topic] = self.counts.get(topic, 0) + 1

@@ -91,10 +91,15 @@ class Recorder:
 
     def write(self, topic: str, msg: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Append one message on ``topic`` (its channel and schema are registered on first use)."""
-        channel = self._channel(topic, type(msg))
+        self.write_encoded(topic, type(msg), encode(msg), log_time_ns, publish_time_ns)
+
+    def write_encoded(self, topic: str, cls: type[Message], data: bytes, log_time_ns: int,
+                      publish_time_ns: int | None = None) -> None:
+        """Append an already msgpack-encoded (and validated) message of type ``cls``."""
+        channel = self._channel(topic, cls)
         seq = self._sequence[topic]
         self._sequence[topic] = seq + 1
-        self._writer.add_message(channel, log_time_ns, encode(msg),
+        self._writer.add_message(channel, log_time_ns, data,
                                  log_time_ns if publish_time_ns is None else publish_time_ns, seq)
 
     def close(self) -> None:

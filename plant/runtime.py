@@ -50,6 +50,7 @@ class PlantOptions:
     watchdog: float = 0.05
     lockstep_timeout: float = 1.0
     boot_timeout: float = 60.0
+    wait_for_recorder: bool = False
     status_period: float = 0.25
     stop: threading.Event = field(default_factory=threading.Event)
 
@@ -79,10 +80,9 @@ class Timing:
         out = []
         for i, rid in enumerate(ids):
             lat = np.asarray(self.latency[i]) * 1e3
-            pct = (lambda q: float(np.percentile(lat, q))) if len(lat) else (lambda q: None)
-            out.append(schemas.RobotTiming(id=rid, commands=len(lat), latency_p50_ms=pct(50), latency_p99_ms=pct(99),
-                                           latency_max_ms=float(lat.max()) if len(lat) else None,
-                                           late=int(self.late[i]), missed=int(self.missed[i]),
+            p50, p99, top = (float(x) for x in np.percentile(lat, [50, 99, 100])) if len(lat) else (None,) * 3
+            out.append(schemas.RobotTiming(id=rid, commands=len(lat), latency_p50_ms=p50, latency_p99_ms=p99,
+                                           latency_max_ms=top, late=int(self.late[i]), missed=int(self.missed[i]),
                                            timeouts=int(self.timeouts[i])))
         return out
 
@@ -109,16 +109,21 @@ class Plant:
         self._frames = 0
         self._frames_sent = 0
         self.overruns = 0
+        self.recorder_alive = False
         self.state: Literal["waiting", "running", "finished", "stopped"] = "waiting"
 
     # -- callbacks (Zenoh and CAN threads) -------------------------------------------------
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
-        if not name.isdigit():
-            return
-        rid = int(name)
+        role, name = str(sample.key_expr).rsplit("/", 2)[-2:]
         with self._cond:
+            if role == "recorder":
+                self.recorder_alive = sample.kind == zenoh.SampleKind.PUT
+                self._cond.notify_all()
+                return
+            if not name.isdigit():
+                return
+            rid = int(name)
             if sample.kind == zenoh.SampleKind.PUT:
                 self.live.add(rid)
             else:
@@ -164,7 +169,7 @@ class Plant:
             handles.append(session.declare_queryable(self.keys.scenario,
                                                      lambda q: q.reply(self.keys.scenario, scenario_json)))
             handles.append(session.liveliness().declare_token(self.keys.alive("plant", "plant")))
-            handles.append(session.liveliness().declare_subscriber(self.keys.alive("agent", "*"),
+            handles.append(session.liveliness().declare_subscriber(self.keys.alive_all,
                                                                    self._on_liveliness, history=True))
             block = zenoh.CongestionControl.BLOCK
             perception = [session.declare_publisher(self.keys.perception(i + 1), congestion_control=block)
@@ -219,19 +224,21 @@ class Plant:
         status.put(schemas.encode(msg))
 
     def _wait_for_agents(self, status) -> None:
-        """Wait until every robot's agent is alive (or the boot timeout passes)."""
+        """Wait until every robot's agent (and the recorder, if asked) is alive, or the boot timeout passes."""
         deadline = time.monotonic() + self.opts.boot_timeout
         want = set(range(1, self.sc.n + 1))
         while not self.opts.stop.is_set():
             with self._cond:
                 missing = want - self.live
-                if not missing:
+                recorder_missing = self.opts.wait_for_recorder and not self.recorder_alive
+                if not missing and not recorder_missing:
                     return
                 self._cond.wait(timeout=self.opts.status_period)
             self._publish_status(status)
             if time.monotonic() > deadline:
-                log.warning("plant: agents %s did not come up within %.0f s; running without them",
-                            sorted(missing), self.opts.boot_timeout)
+                log.warning("plant: %s did not come up within %.0f s; running without",
+                            ", ".join([*(f"agent {i}" for i in sorted(missing)),
+                                       *(["the recorder"] if recorder_missing else [])]), self.opts.boot_timeout)
                 return
 
     def _publish_perceptions(self, k: int, perception) -> float:

@@ -102,3 +102,31 @@ def test_realtime_reaches_the_sim_outcome(name: str, sims: dict[str, Path], tmp_
     for robot in stats.robots:
         assert robot.commands > 0.9 * (Recording(tmp_path).scenario.steps)
         assert robot.latency_p50_ms is not None and robot.latency_p50_ms < 5.0
+
+
+def test_a_crashed_agent_is_reported_with_its_log_and_nothing_is_left(tmp_path: Path) -> None:
+    import signal
+    import threading
+
+    from formation.bus.scenario import read_scenario
+    from formation.tools.launcher import ChildFailed, Launcher
+
+    path = SCENARIOS / "formation.toml"
+    sc, _ = read_scenario(path, ["duration=30"])
+    launcher = Launcher(path, sc, ["duration=30"], tmp_path, mode="lockstep", can="auto")
+    killed = threading.Event()
+
+    def on_status(st: schemas.PlantStatus) -> None:
+        if st.step > 50 and not killed.is_set():
+            killed.set()
+            launcher.children[-1].proc.send_signal(signal.SIGKILL)  # agent 5
+
+    launcher.start()
+    try:
+        with pytest.raises(ChildFailed) as err:
+            launcher.supervise(on_status)
+    finally:
+        launcher.stop_all()
+    assert "agent-5 exited with code -9" in str(err.value)
+    assert "robot 5" in str(err.value)  # the end of its log
+    _no_children_left()

@@ -179,7 +179,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
     sc, _ = read_scenario(args.scenario, args.set)
     opts = PlantOptions(scenario=sc, run=args.run, zenoh=_zenoh_options(args, "plant"), mode=args.mode,
                         can=args.can, bitrate=args.bitrate, watchdog=args.watchdog,
-                        lockstep_timeout=args.lockstep_timeout, boot_timeout=args.boot_timeout)
+                        lockstep_timeout=args.lockstep_timeout, boot_timeout=args.boot_timeout,
+                        wait_for_recorder=args.wait_for_recorder)
     install_signal_handlers(opts.stop)
     return Plant(opts).run()
 
@@ -227,32 +228,17 @@ def cmd_run(args: argparse.Namespace) -> int:
             task = bar.add_task(f"{args.mode} {sc.name}", total=sc.steps + 1)
             launcher.supervise(lambda st: bar.update(task, completed=st.step + (st.state == "finished")))
     except ChildFailed as err:
-        launcher.stop_all()
         err_console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
         return 1
     except KeyboardInterrupt:
-        launcher.stop_all()
         err_console.print(f"[red]interrupted[/]: processes stopped; partial run in {run_dir}")
         return 130
     finally:
         launcher.stop_all()
-    transport = _transport_line(run_dir)
-    if transport and not args.quiet:
-        console.print(f"CAN transport: {transport}")
     _finish(console, analyse(run_dir / "run.mcap"), run_dir, plots=not args.no_plots, quiet=args.quiet)
     if not args.quiet:
         console.print(f"run directory: [bold]{run_dir}[/]")
     return 0
-
-
-def _transport_line(run_dir: Path) -> str | None:
-    try:
-        for line in (run_dir / "logs" / "plant.log").read_text().splitlines():
-            if "CAN " in line and "plant: run" in line:
-                return line.rsplit("CAN ", 1)[-1]
-    except OSError:
-        pass
-    return None
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
@@ -344,6 +330,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bitrate", type=int, default=500_000, help="CAN bitrate for the bus-load figures (bit/s)")
     p.add_argument("--watchdog", type=float, default=0.05, help="motor-driver watchdog, s without a valid command")
     p.add_argument("--lockstep-timeout", type=float, default=1.0, help="lockstep: s to wait for a step's commands")
+    p.add_argument("--wait-for-recorder", action="store_true",
+                   help="start stepping only once a recorder is alive too (so the recording is complete)")
     runtime_args(p, "plant")
     p.set_defaults(func=cmd_plant)
 

@@ -28,6 +28,7 @@ from ..bus.scenario import Scenario
 from ..bus.session import client_options, open_session
 
 PR_SET_PDEATHSIG = 1
+RECORDER_GRACE = 15.0  # s the recorder may take to finalize after the plant ends
 
 
 def free_port() -> int:
@@ -98,7 +99,8 @@ class Launcher:
         sets = [a for s in self.overrides for a in ("--set", s)]
         common = ["--run", self.run_id, "--can", self.can]
         self.plant = self._spawn("plant", ["plant", str(self.scenario_path), *sets, *common, "--listen",
-                                           self.endpoint, "--mode", self.mode, *self.extra_plant])
+                                           self.endpoint, "--mode", self.mode, "--wait-for-recorder",
+                                           *self.extra_plant])
         self.recorder = self._spawn("recorder", ["record", *common, "--connect", self.endpoint,
                                                  "-o", str(self.run_dir / "run.mcap")])
         # In lockstep the plant may pause a step for its timeout (1 s); that is not a lost plant.
@@ -121,25 +123,24 @@ class Launcher:
                     on_status(msg)
 
             sub = session.declare_subscriber(Keys(self.run_id).plant_status, on_sample)
+            plant_ended = None
             while not stop.is_set():
                 for child in self.children:
                     code = child.proc.poll()
-                    if code not in (None, 0) and not (child is self.plant and code == 1 and stop.is_set()):
+                    if code not in (None, 0):
                         raise ChildFailed(f"{child.name} exited with code {code}; last lines of "
                                           f"{child.log}:\n{child.tail()}")
-                if self.plant.proc.poll() is not None and self.recorder.proc.poll() is not None:
-                    break
-                if self.plant.proc.poll() is not None and self._waited(self.plant, 15.0):
-                    raise ChildFailed(f"recorder did not finish within 15 s of the plant; see {self.recorder.log}")
+                if self.plant.proc.poll() is not None:
+                    if self.recorder.proc.poll() is not None:
+                        break
+                    plant_ended = plant_ended or time.monotonic()
+                    if time.monotonic() - plant_ended > RECORDER_GRACE:
+                        raise ChildFailed(f"recorder did not finish within {RECORDER_GRACE:.0f} s of the plant; "
+                                          f"see {self.recorder.log}")
                 time.sleep(0.05)
             sub.undeclare()
         finally:
             session.close()
-
-    def _waited(self, child: Child, seconds: float) -> bool:
-        if not hasattr(child, "ended_at"):
-            child.ended_at = time.monotonic()  # type: ignore[attr-defined]
-        return time.monotonic() - child.ended_at > seconds  # type: ignore[attr-defined]
 
     def stop_all(self, grace: float = 2.0) -> None:
         """SIGTERM every child still running, SIGKILL what is left after ``grace`` seconds."""
