@@ -28,6 +28,7 @@ from .session import ZenohOptions, fetch_scenario, open_session
 
 log = logging.getLogger("formation.recorder")
 RCVBUF = 8 << 20
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux; Python does not export it
 
 # Which schema each recorded topic carries, by the last element of its key.
 _BY_SUFFIX: dict[str, type[schemas.Message]] = {
@@ -112,7 +113,7 @@ class RecorderNode:
             sock = getattr(bus, "socket", None)
             if sock is not None:  # SocketCAN: room for seconds of frames while the writer is busy
                 try:  # beyond net.core.rmem_max needs CAP_NET_ADMIN
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUFFORCE, RCVBUF)
+                    sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, RCVBUF)
                 except OSError:
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
             readers.append(threading.Thread(target=self._can_reader, args=(bus, channel, reader_stop), daemon=True))
