@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 import queue
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -185,12 +184,3 @@ class Agent:
         for p in msg.obstacles:
             if not 1 <= p.id <= obstacles:
                 raise schemas.MessageError("bad_obstacle", f"obstacle id {p.id} (obstacles 1..{obstacles})")
-
-
-def install_signal_handlers(stop: threading.Event) -> None:
-    """SIGTERM and SIGINT end the program cleanly through ``stop``."""
-    def handler(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)

@@ -59,6 +59,9 @@ def build_config(opts: ZenohOptions) -> zenoh.Config:
         conf.insert_json5("connect/exit_on_failure", "true")
     # Samples then carry the sender's HLC timestamp: the recorder's publish times.
     conf.insert_json5("timestamping/enabled", "true")
+    # No shared-memory segments: a killed process would leave them in /dev/shm, and every
+    # message of a run is small enough for the network path.
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     for key, value in {**SAFETY, **opts.extra}.items():
         conf.insert_json5(key, json.dumps(value))
     return conf

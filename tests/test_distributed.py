@@ -40,6 +40,7 @@ def _truth(run_dir: Path) -> np.ndarray:
 
 def _no_children_left() -> None:
     assert psutil.Process().children(recursive=True) == []
+    assert not list(Path("/dev/shm").glob("*zenoh*")), "no shared-memory file is left behind"
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -40,7 +42,7 @@ def _run_dir(out: Path | None, name: str, force: bool) -> Path:
 
 def _finish(console: Console, analysis, run_dir: Path | None, plots: bool, quiet: bool) -> None:
     """Write report.json and plots for a recorded run and show the table."""
-    from .report import outcome_note, report_table, runtime_table, write_report
+    from .report import notes, report_table, runtime_table, write_report
 
     if run_dir is not None:
         write_report(analysis.report, run_dir / "report.json")
@@ -52,8 +54,7 @@ def _finish(console: Console, analysis, run_dir: Path | None, plots: bool, quiet
         console.print(report_table(analysis.report))
         if analysis.report.runtime is not None:
             console.print(runtime_table(analysis.report.runtime))
-    note = outcome_note(analysis.report)
-    if note:
+    for note in notes(analysis.report):
         err_console.print(f"[yellow]note:[/] {escape(note)}")
 
 
@@ -155,6 +156,15 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def install_signal_handlers(stop: threading.Event) -> None:
+    """SIGTERM and SIGINT end the program cleanly through ``stop``."""
+    def handler(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
 def _setup_logging(verbose: bool = False) -> None:
     import logging
 
@@ -172,7 +182,6 @@ def _zenoh_options(args: argparse.Namespace, role: str):
 
 def cmd_plant(args: argparse.Namespace) -> int:
     """Run the plant process of a distributed run."""
-    from ..agent.runtime import install_signal_handlers
     from ..plant.runtime import Plant, PlantOptions
 
     _setup_logging()
@@ -187,7 +196,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
 
 def cmd_agent(args: argparse.Namespace) -> int:
     """Run one robot's agent process."""
-    from ..agent.runtime import Agent, AgentOptions, install_signal_handlers
+    from ..agent.runtime import Agent, AgentOptions
 
     _setup_logging()
     sc = read_scenario(args.scenario, args.set)[0] if args.scenario else None
@@ -199,7 +208,6 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 def cmd_record(args: argparse.Namespace) -> int:
     """Run the recorder process of a distributed run."""
-    from ..agent.runtime import install_signal_handlers
     from ..bus.recorder import RecorderNode, RecorderOptions
 
     _setup_logging()

@@ -84,14 +84,20 @@ def runtime_table(stats: PlantStats) -> Table:
     return table
 
 
-def outcome_note(report: Report) -> str | None:
-    """A sentence for outcomes a reader must not miss (local minima, unfinished runs)."""
+def notes(report: Report) -> list[str]:
+    """Sentences a reader must not miss: local minima, unfinished runs, an overloaded CAN bus."""
+    out = []
     if report.outcome == "local_minimum":
-        return ("ended at rest with the goal not reached: a local minimum of the potential "
-                f"(largest |q_ij| {report.formation_error_final:.3g} m)" if report.formation_error_final is not None
-                else "ended at rest with the goal not reached: a local minimum of the potential")
-    if report.outcome == "not_settled":
-        return "still moving at the end with the goal not reached: a longer duration may be needed"
-    if report.outcome == "reached_not_formed":
-        return "the leader reached the target but the formation is not within the threshold"
-    return None
+        err = report.formation_error_final
+        out.append("ended at rest with the goal not reached: a local minimum of the potential"
+                   + (f" (largest |q_ij| {err:.3g} m)" if err is not None else ""))
+    elif report.outcome == "not_settled":
+        out.append("still moving at the end with the goal not reached: a longer duration may be needed")
+    elif report.outcome == "reached_not_formed":
+        out.append("the leader reached the target but the formation is not within the threshold")
+    for ch in report.runtime.can if report.runtime is not None else []:
+        if ch.load_max > 1.0:
+            out.append(f"CAN {ch.channel} carried {ch.frames_per_s:.0f} frames/s = {ch.load_min:.0%}-{ch.load_max:.0%} "
+                       f"of a {ch.bitrate // 1000} kbit/s bus: this configuration cannot fit on one classic CAN "
+                       "channel (use one channel per robot or a faster bus)")
+    return out
