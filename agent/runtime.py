@@ -113,7 +113,8 @@ class Agent:
             self._publish_status()
             sc = o.scenario or fetch_scenario(session, self.keys, o.boot_timeout, o.stop)
             if not 1 <= self.id <= sc.n:
-                raise ValueError(f"--id {self.id}: the scenario has robots 1..{sc.n}")
+                log.error("robot %d: --id %d is not in the scenario, which has robots 1..%d", self.id, self.id, sc.n)
+                return 2
             cfg = ControllerConfig.from_scenario(sc, [self.id - 1])
             mem = ControllerState.initial(1)
             database()  # load the DBC now, not inside the first step's deadline

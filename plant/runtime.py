@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Literal
 
+import can
 import numpy as np
 import zenoh
 
@@ -26,7 +27,7 @@ from ..bus import schemas
 from ..bus.can_bus import open_can_bus
 from ..bus.can_frames import FORCE_MAX, WheelCommand, bus_load, command_filter, database
 from ..bus.keys import Keys
-from ..bus.scenario import Scenario
+from ..bus.scenario import Scenario, ScenarioError
 from ..bus.session import ZenohOptions, open_session
 from ..bus.wire import perception_messages, truth_message
 from .motor import DriverBank
@@ -94,8 +95,8 @@ class Plant:
         sc = opts.scenario
         limit = float(sc.robot_param("force_limit").max())
         if limit > FORCE_MAX:
-            raise ValueError(f"robot.force_limit {limit} N exceeds what a WheelCommand frame carries "
-                             f"(+-{FORCE_MAX} N); lower it for a distributed run")
+            raise ScenarioError(f"robot.force_limit: {limit} N exceeds what a WheelCommand frame carries "
+                                f"(+-{FORCE_MAX} N); lower it for a distributed run")
         self.opts = opts
         self.sc = sc
         self.keys = Keys(opts.run)
@@ -133,7 +134,12 @@ class Plant:
 
     def _can_reader(self, bus, clock) -> None:
         while not self._reader_stop.is_set():
-            frame = bus.recv(timeout=0.05)
+            try:
+                frame = bus.recv(timeout=0.05)
+            except can.CanError as err:  # a bus error must not end the drivers' reception
+                log.error("plant: CAN receive failed: %s", err)
+                self._reader_stop.wait(0.1)
+                continue
             if frame is None:
                 continue
             self._frames += 1
