@@ -131,3 +131,36 @@ def test_a_crashed_agent_is_reported_with_its_log_and_nothing_is_left(tmp_path: 
     assert "agent-5 exited with code -9" in str(err.value)
     assert "robot 5" in str(err.value)  # the end of its log
     _no_children_left()
+
+
+def test_ctrl_c_stops_every_process_and_finalizes_the_recording(tmp_path: Path) -> None:
+    """SIGINT to the launcher's process group (what a terminal's Ctrl-C does) mid-run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from mcap.reader import make_reader
+
+    proc = subprocess.Popen([sys.executable, "-m", "formation.tools.cli", "run", str(SCENARIOS / "flocking.toml"),
+                             "-o", str(tmp_path), "-q"], start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "run.mcap").exists() or (tmp_path / "run.mcap").stat().st_size < 200_000:
+            assert time.monotonic() < deadline and proc.poll() is None, "run did not start"
+            time.sleep(0.2)
+        group = [p.pid for p in psutil.Process(proc.pid).children(recursive=True)]
+        assert len(group) == 7  # plant, recorder, 5 agents
+        os.killpg(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130 and "interrupted" in out
+    assert not [p for p in group if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
+    with open(tmp_path / "run.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count > 0
