@@ -249,6 +249,35 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_info(args: argparse.Namespace) -> int:
+    """Show what a recording holds: run summary and per-channel counts, rates and gaps."""
+    from .info import info_table, recording_info
+
+    info = recording_info(args.run)
+    if args.json:
+        print(json.dumps(info, indent=2))
+    else:
+        Console().print(info_table(info))
+    return 0
+
+
+def cmd_export_can(args: argparse.Namespace) -> int:
+    """Write a recording's CAN frames to a candump/ASC/BLF/CSV/TRC log."""
+    from .export import export_can
+
+    console = Console(stderr=True)
+    with _progress(console, args.quiet, "frames") as bar:
+        task = bar.add_task("export", total=None)
+        try:
+            n = export_can(args.run, args.output, channel=args.channel, force=args.force,
+                           progress=lambda done, total: bar.update(task, completed=done, total=total))
+        except ValueError as err:  # unknown suffix, no CAN frames (FileExistsError is handled by main)
+            raise UsageError(str(err)) from None
+    if not args.quiet:
+        console.print(f"{n} frames -> {args.output}")
+    return 0
+
+
 def cmd_schema(args: argparse.Namespace) -> int:
     """Print the JSON Schema of the wire messages (and of report.json)."""
     import msgspec
@@ -357,6 +386,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite --output")
     runtime_args(p, "recorder")
     p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("info", help="what a recording holds: run summary, per-channel counts, rates, gaps")
+    p.add_argument("run", type=Path, help="run directory or .mcap file")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON instead of tables")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("export-can", help="write a recording's CAN frames as candump .log, .asc, .blf, .csv or .trc")
+    p.add_argument("run", type=Path, help="run directory or .mcap file")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output file; its suffix picks the format")
+    p.add_argument("--channel", help="only this CAN channel (e.g. can0); default all, merged in time order")
+    p.add_argument("--force", action="store_true", help="overwrite --output")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_export_can)
 
     p = sub.add_parser("schema", help="print the JSON Schema of the messages and of report.json")
     p.add_argument("name", nargs="?", help=f"one of {', '.join([*SCHEMAS, 'formation.Report'])}")

@@ -1,0 +1,159 @@
+"""``formation info``: what a recording holds, per channel and for the run, like ``ros2 bag info``.
+
+One pass over the file with the mcap reader, payloads not decoded (only the first and last
+``plant/truth`` message, for their steps). Sequence gaps: the Recorder numbers each topic's
+messages 0, 1, 2, ...; a channel's missing count is ``last sequence + 1 - messages`` (drops
+after the last message recorded cannot be seen). A channel whose messages all carry
+sequence 0 (another writer) has ``missing`` None. Rates are ``(messages - 1) / duration``.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from mcap.reader import make_reader
+from rich.console import Group
+from rich.table import Table
+
+from ..bus.recording import TRUTH_TOPIC, Recording, RecordingError
+from ..bus.schemas import WorldState, decode
+from .report import fmt
+
+
+def topic_counts(path: Path) -> dict[str, int]:
+    """Messages per topic from the file's summary statistics (no pass over the messages)."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    if summary is None or summary.statistics is None:
+        raise RecordingError(f"{path}: MCAP file has no summary statistics (unfinished recording?)")
+    counts = summary.statistics.channel_message_counts
+    return {c.topic: counts.get(c.id, 0) for c in summary.channels.values()}
+
+
+class _Channel:
+    """Running statistics of one channel during the pass."""
+
+    __slots__ = ("topic", "schema", "count", "first", "last", "max_seq")
+
+    def __init__(self, topic: str, schema: str) -> None:
+        self.topic, self.schema = topic, schema
+        self.count, self.first, self.last, self.max_seq = 0, 0, 0, 0
+
+    def add(self, log_time: int, sequence: int) -> None:
+        if self.count == 0 or log_time < self.first:
+            self.first = log_time
+        self.last = max(self.last, log_time)
+        self.max_seq = max(self.max_seq, sequence)
+        self.count += 1
+
+    def as_dict(self) -> dict[str, Any]:
+        duration = (self.last - self.first) / 1e9
+        detectable = self.max_seq > 0 or self.count <= 1
+        return {
+            "topic": self.topic, "schema": self.schema, "messages": self.count,
+            "first_ns": self.first, "last_ns": self.last, "duration": duration,
+            "rate": (self.count - 1) / duration if duration > 0 else None,
+            "missing": max(self.max_seq + 1 - self.count, 0) if detectable else None,
+        }
+
+
+def _truth(first: bytes | None, last: bytes | None, count: int) -> dict[str, Any] | None:
+    if first is None or last is None:
+        return None
+    a, b = decode(first, WorldState), decode(last, WorldState)
+    return {"first_step": a.step, "last_step": b.step, "first_t": a.t, "last_t": b.t,
+            "missing_steps": max(b.step - a.step + 1 - count, 0)}
+
+
+def recording_info(path: Path) -> dict[str, Any]:
+    """Plain-data summary of a recording (file or run directory): run, metadata, channels, truth steps."""
+    rec = Recording(path)
+    sc = rec.scenario
+    channels: dict[int, _Channel] = {}
+    truth_first: tuple[int, bytes] | None = None
+    truth_last: tuple[int, bytes] | None = None
+    with open(rec.path, "rb") as f:
+        for schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            ch = channels.get(channel.id)
+            if ch is None:
+                ch = channels[channel.id] = _Channel(channel.topic, schema.name if schema else "")
+            ch.add(msg.log_time, msg.sequence)
+            if channel.topic == TRUTH_TOPIC:
+                if truth_first is None or msg.log_time < truth_first[0]:
+                    truth_first = (msg.log_time, msg.data)
+                if truth_last is None or msg.log_time >= truth_last[0]:
+                    truth_last = (msg.log_time, msg.data)
+    rows = sorted((c.as_dict() for c in channels.values()), key=lambda c: c["topic"])
+    start = min((c["first_ns"] for c in rows), default=0)
+    end = max((c["last_ns"] for c in rows), default=0)
+    truth_count = sum(c["messages"] for c in rows if c["topic"] == TRUTH_TOPIC)
+    return {
+        "path": str(rec.path), "file_size": rec.path.stat().st_size,
+        "scenario": sc.name, "robots": sc.n, "duration": sc.duration, "dt": sc.dt, "steps": sc.steps,
+        "obstacles": [{"center": list(o.center), "radius": o.radius} for o in sc.obstacles],
+        "target": None if sc.target is None else {"position": list(sc.target.position),
+                                                  "tolerance": sc.target.tolerance},
+        "metadata": dict(rec.metadata.get("formation", {})),
+        "messages": sum(c["messages"] for c in rows),
+        "start_ns": start, "end_ns": end, "recorded_duration": (end - start) / 1e9,
+        "channels": rows,
+        "truth": _truth(truth_first and truth_first[1], truth_last and truth_last[1], truth_count),
+    }
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024  # type: ignore[assignment]
+    return ""
+
+
+def _summary_table(info: dict[str, Any]) -> Table:
+    table = Table(title=f"recording: {info['path']}", show_header=False)
+    table.add_column("key", style="bold")
+    table.add_column("value")
+    obstacles = ", ".join(f"({o['center'][0]:g}, {o['center'][1]:g}) r {o['radius']:g}" for o in info["obstacles"])
+    target = info["target"]
+    rows = [
+        ("scenario", info["scenario"]), ("robots", info["robots"]),
+        ("duration", f"{info['duration']:g} s ({info['steps']} steps of dt {info['dt']:g} s)"),
+        ("obstacles", obstacles or "none"),
+        ("target", "none" if target is None else
+         f"({target['position'][0]:g}, {target['position'][1]:g}) within {target['tolerance']:g} m"),
+        *((f"metadata.{k}", v) for k, v in info["metadata"].items()),
+        ("messages", info["messages"]),
+        ("recorded", f"{info['recorded_duration']:.3f} s from "
+                     f"{datetime.fromtimestamp(info['start_ns'] / 1e9, timezone.utc):%Y-%m-%d %H:%M:%S.%f} UTC"),
+        ("file size", _size(info["file_size"])),
+    ]
+    truth = info["truth"]
+    if truth is not None:
+        rows.append(("truth steps", f"{truth['first_step']}..{truth['last_step']} "
+                                    f"(t {truth['first_t']:g}..{truth['last_t']:g} s), "
+                                    f"{truth['missing_steps']} missing"))
+    for key, value in rows:
+        table.add_row(key, str(value))
+    return table
+
+
+def _channel_table(info: dict[str, Any]) -> Table:
+    table = Table(title="channels")
+    for col, justify in [("topic", "left"), ("schema", "left"), ("messages", "right"), ("first", "right"),
+                         ("last", "right"), ("duration s", "right"), ("rate /s", "right"), ("missing", "right")]:
+        table.add_column(col, justify=justify)  # type: ignore[arg-type]
+    start = info["start_ns"]
+    for c in info["channels"]:
+        missing = c["missing"]
+        table.add_row(c["topic"], c["schema"], str(c["messages"]), f"+{(c['first_ns'] - start) / 1e9:.3f}",
+                      f"+{(c['last_ns'] - start) / 1e9:.3f}", f"{c['duration']:.3f}", fmt(c["rate"]),
+                      fmt(missing), style="red" if missing else None)
+    table.caption = "first/last: log time after the recording's first message, s"
+    return table
+
+
+def info_table(info: dict[str, Any]) -> Group:
+    """The summary and the per-channel table of :func:`recording_info`, as one rich renderable."""
+    return Group(_summary_table(info), _channel_table(info))
