@@ -131,6 +131,10 @@ class Agent:
             last_seen = time.monotonic()
             next_status = last_seen + o.status_period
             while not o.stop.is_set():
+                now = time.monotonic()
+                if now >= next_status:
+                    self._publish_status()
+                    next_status = now + o.status_period
                 try:
                     payload, _ = self._inbox.get(timeout=o.safe_stop_period)
                 except queue.Empty:
@@ -138,9 +142,6 @@ class Agent:
                     if self.state in ("running", "safe_stop") and now - last_seen > o.perception_timeout:
                         self._set_state("safe_stop", f"no perception for {now - last_seen:.2f} s: zero force")
                         self._send(bus, 0.0, 0.0, self.step, enable=False)
-                    if now >= next_status:
-                        self._publish_status()
-                        next_status = now + o.status_period
                     continue
                 while not self._inbox.empty():  # act on the newest perception only
                     self._reject("superseded", "a newer perception arrived before this one was used")
