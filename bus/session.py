@@ -41,6 +41,8 @@ class ZenohOptions:
     extra: dict[str, object] = field(default_factory=dict)
 
 
+CLIENT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
+
 SAFETY = {
     "scouting/multicast/enabled": False,
     "scouting/gossip/enabled": False,
@@ -57,6 +59,8 @@ def build_config(opts: ZenohOptions) -> zenoh.Config:
         # Wait for the plant instead of failing at once when it is not listening yet.
         conf.insert_json5("connect/timeout_ms", json.dumps(opts.connect_timeout_ms))
         conf.insert_json5("connect/exit_on_failure", "true")
+        # Retry every 0.1-0.5 s (default 1-4 s): a run's processes start within a second.
+        conf.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
     # Samples then carry the sender's HLC timestamp: the recorder's publish times.
     conf.insert_json5("timestamping/enabled", "true")
     # No shared-memory segments: a killed process would leave them in /dev/shm, and every

@@ -62,6 +62,39 @@ class Child:
             return "(no log)"
 
 
+class _StatusFollower(threading.Thread):
+    """Connects to the plant in the background (it may finish before a connection is up) and
+    subscribes to its status; the launcher watches its children meanwhile."""
+
+    def __init__(self, endpoint: str, key: str, callback: Callable, alive: Callable[[], bool]) -> None:
+        super().__init__(name="status-follower", daemon=True)
+        self.endpoint, self.key, self.callback, self.alive = endpoint, key, callback, alive
+        self.session = None
+        self._closed = threading.Event()
+        self._lock = threading.Lock()
+
+    def run(self) -> None:
+        while not self._closed.is_set() and self.alive():
+            try:
+                session = open_session(client_options(self.endpoint, timeout=1.0))
+            except Exception:  # zenoh.ZError: not listening yet, try again while the plant lives
+                continue
+            with self._lock:
+                if self._closed.is_set():
+                    session.close()
+                    return
+                self.session = session
+                session.declare_subscriber(self.key, self.callback)
+            return
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed.set()
+            if self.session is not None:
+                self.session.close()
+        self.join(timeout=2.0)
+
+
 class ChildFailed(RuntimeError):
     """A process of the run exited with an error before the run finished."""
 
@@ -112,17 +145,19 @@ class Launcher:
                   stop: threading.Event | None = None) -> None:
         """Follow the run until the plant and recorder exit; raise ChildFailed on a crash."""
         stop = stop or threading.Event()
-        session = open_session(client_options(self.endpoint))
-        try:
-            def on_sample(sample) -> None:
-                try:
-                    msg = schemas.decode(sample.payload.to_bytes(), schemas.PlantStatus)
-                except schemas.MessageError:
-                    return
-                if on_status:
-                    on_status(msg)
 
-            sub = session.declare_subscriber(Keys(self.run_id).plant_status, on_sample)
+        def on_sample(sample) -> None:
+            try:
+                msg = schemas.decode(sample.payload.to_bytes(), schemas.PlantStatus)
+            except schemas.MessageError:
+                return
+            if on_status:
+                on_status(msg)
+
+        follower = _StatusFollower(self.endpoint, Keys(self.run_id).plant_status, on_sample,
+                                   alive=lambda: self.plant.proc.poll() is None)
+        follower.start()
+        try:
             plant_ended = None
             while not stop.is_set():
                 for child in self.children:
@@ -138,9 +173,8 @@ class Launcher:
                         raise ChildFailed(f"recorder did not finish within {RECORDER_GRACE:.0f} s of the plant; "
                                           f"see {self.recorder.log}")
                 time.sleep(0.05)
-            sub.undeclare()
         finally:
-            session.close()
+            follower.close()
 
     def stop_all(self, grace: float = 2.0) -> None:
         """SIGTERM every child still running, SIGKILL what is left after ``grace`` seconds."""
