@@ -186,7 +186,6 @@ class Plant:
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
                                           can_filters=[command_filter(i) for i in range(1, sc.n + 1)])
             database()  # load the DBC before the first step, not inside its deadline
-            self.transport = transport
             self.channel = getattr(bus, "channel", None) or getattr(bus, "channel_info", "can")
             log.info("plant: run %s, %d robots, %s, CAN %s", o.run, sc.n, o.mode, transport)
             start = time.monotonic()
@@ -256,20 +255,19 @@ class Plant:
             perception[msg.id - 1].put(schemas.encode(msg))
         return t
 
-    def _apply_and_advance(self, k: int, t: float, now: float) -> tuple[schemas.WorldState, int]:
+    def _apply_and_advance(self, k: int, t: float, now: float) -> schemas.WorldState:
         """Apply the drivers' forces to step k's state and integrate; return its truth (to publish)."""
         with self._cond:
             f1, f2, _faults = self.drivers.applied(now)
         msg = truth_message(k, t, self.world.state, f1, f2, self.world.contacts())
         if k < self.sc.steps:
             self.world.advance(f1, f2)
-        return msg, k
+        return msg
 
-    def _publish_truth(self, truth, bus, done: tuple[schemas.WorldState, int], now: float) -> None:
+    def _publish_truth(self, truth, bus, msg: schemas.WorldState, now: float) -> None:
         """Publish a step's truth and the drivers' status frames (after the next perceptions are out)."""
-        msg, k = done
         truth.put(schemas.encode(msg))
-        for frame in self.drivers.status_frames(now, k):
+        for frame in self.drivers.status_frames(now, msg.step):
             bus.send(frame)
             self._frames_sent += 1
 
