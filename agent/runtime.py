@@ -17,12 +17,11 @@ import zenoh
 
 from ..bus import schemas
 from ..bus.can_bus import open_can_bus
-from ..bus.can_frames import WheelCommand, database, encode_command, status_filter
+from ..bus.can_frames import database, status_filter
 from ..bus.keys import Keys
 from ..bus.scenario import Scenario
 from ..bus.session import ZenohOptions, fetch_scenario, open_session
-from ..bus.wire import control_messages, perception_batch
-from .controller import ControllerConfig, ControllerState, control_step
+from .program import RobotProgram, wheel_frame
 
 log = logging.getLogger("formation.agent")
 
@@ -85,8 +84,7 @@ class Agent:
 
     def _send(self, bus, f1: float, f2: float, step: int, enable: bool) -> None:
         self.alive = (self.alive + 1) % 16
-        bus.send(encode_command(WheelCommand(node=self.id, f1=f1, f2=f2, step=step % 65536,
-                                             alive=self.alive, enable=enable)))
+        bus.send(wheel_frame(self.id, f1, f2, step, self.alive, enable))
         self.commands += 1
 
     def _on_perception(self, sample: zenoh.Sample) -> None:
@@ -115,8 +113,7 @@ class Agent:
             if not 1 <= self.id <= sc.n:
                 log.error("robot %d: --id %d is not in the scenario, which has robots 1..%d", self.id, self.id, sc.n)
                 return 2
-            cfg = ControllerConfig.from_scenario(sc, [self.id - 1])
-            mem = ControllerState.initial(1)
+            program = RobotProgram(sc, self.id)
             database()  # load the DBC now, not inside the first step's deadline
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
                                           can_filters=[status_filter(self.id)])
@@ -155,12 +152,12 @@ class Agent:
                 if msg.step <= self.step:
                     self._reject("old_step", f"step {msg.step} after step {self.step}")
                     continue
-                out, mem = control_step(cfg, mem, perception_batch(msg))
+                cmd = program.step(msg)
                 self.step = msg.step
                 self.perceptions += 1
                 last_seen = time.monotonic()
-                self._send(bus, float(out.f1[0]), float(out.f2[0]), msg.step, enable=True)
-                telemetry.put(schemas.encode(control_messages(msg.step, msg.t, cfg.robots, out)[0]))
+                self._send(bus, cmd.f1, cmd.f2, msg.step, enable=True)
+                telemetry.put(schemas.encode(cmd.telemetry()))
                 if self.state != "running":
                     self._set_state("running", "perception flowing")
             self._set_state("stopped", f"plant {self.plant_done}" if self.plant_done else "stop requested")
