@@ -3,7 +3,8 @@
 Zenoh messages keep their msgpack payload; their topic is the key without
 ``formation/<run>/`` (the topics ``formation sim`` records), log time is the receive time
 and publish time the sender's Zenoh timestamp. CAN frames are recorded per channel as
-``can/<channel>`` (formation.CanFrame: raw and decoded through the DBC). The recording
+``can/<channel>`` (formation.CanFrame: raw and decoded through the DBC). From every plant
+truth it also writes the Foxglove views (``viz/``, bus.foxglove). The recording
 ends when the plant reports the run finished (after a short drain) or on SIGTERM/Ctrl-C.
 """
 
@@ -22,6 +23,7 @@ import zenoh
 from . import schemas
 from .can_bus import open_can_bus
 from .can_frames import describe_frame
+from .foxglove import FoxgloveViz
 from .keys import Keys
 from .recording import Recorder
 from .session import ZenohOptions, fetch_scenario, open_session
@@ -79,6 +81,7 @@ class RecorderNode:
         self.finished = threading.Event()
         self.counts: dict[str, int] = {}
         self.invalid: dict[str, int] = {}
+        self._viz: FoxgloveViz | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         recv = time.time_ns()
@@ -123,6 +126,7 @@ class RecorderNode:
             meta = {"mode": "distributed", "run": o.run, "can": transport, **o.metadata}
             log.info("recorder: run %s -> %s (CAN %s)", o.run, o.out, transport)
             with Recorder(o.out, sc, metadata=meta) as rec:
+                self._viz = FoxgloveViz(sc, rec)
                 quiet_since = None
                 while True:
                     try:
@@ -170,9 +174,11 @@ class RecorderNode:
             if cls is None:
                 return
             try:
-                schemas.decode(data, cls)
+                msg = schemas.decode(data, cls)
             except schemas.MessageError as err:
                 self.invalid[err.kind] = self.invalid.get(err.kind, 0) + 1
                 return
             rec.write_encoded(topic, cls, data, recv_ns, pub_ns)
+            if where == self.keys.truth and self._viz is not None:
+                self._viz.on_truth(msg, recv_ns)
         self.counts[topic] = self.counts.get(topic, 0) + 1

@@ -3,7 +3,8 @@
 A recording is self-contained: the resolved scenario travels in it as the attachment
 ``scenario.json`` (and the source file, where there is one, as ``scenario.toml``), and
 metadata ``formation`` names the project version and how the run was made. Everything
-that analyses a run (report, plots) needs nothing but this file.
+that analyses a run (report, plots) needs nothing but this file. Channels for viewers
+(``viz/``, bus.foxglove) are JSON with their own schemas; :class:`Recording` skips them.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO
 
+import msgspec
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
@@ -24,6 +26,7 @@ from .scenario import Scenario, parse_scenario
 from .schemas import SCHEMAS, Message, MessageError, decode, encode, json_schema_bytes, schema_name
 
 MESSAGE_ENCODING = "msgpack"
+JSON_ENCODING = "json"  # viewer channels (Foxglove decodes JSON, not msgpack)
 SCHEMA_ENCODING = "jsonschema"
 SCENARIO_ATTACHMENT = "scenario.json"
 SOURCE_ATTACHMENT = "scenario.toml"
@@ -65,6 +68,7 @@ class Recorder:
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"formation {project_version()}")
         self._schemas: dict[type[Message], int] = {}
+        self._json_schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
         now = time.time_ns()
@@ -88,6 +92,31 @@ class Recorder:
             self._channels[topic] = channel
             self._sequence[topic] = 0
         return channel
+
+    def _json_channel(self, topic: str, schema_name: str, schema_data: bytes) -> int:
+        channel = self._channels.get(topic)
+        if channel is None:
+            schema = self._json_schemas.get(schema_name)
+            if schema is None:
+                schema = self._writer.register_schema(schema_name, SCHEMA_ENCODING, schema_data)
+                self._json_schemas[schema_name] = schema
+            channel = self._writer.register_channel(topic, JSON_ENCODING, schema)
+            self._channels[topic] = channel
+            self._sequence[topic] = 0
+        return channel
+
+    def write_json(self, topic: str, schema_name: str, schema_data: bytes, obj: object, log_time_ns: int,
+                   publish_time_ns: int | None = None) -> None:
+        """Append ``obj`` (plain data or a msgspec struct) as JSON on ``topic``, schema ``schema_name`` (a JSON Schema).
+
+        Channel and schema are registered on first use, the schema once per name; NaN and
+        infinities become null (JSON has no such numbers).
+        """
+        channel = self._json_channel(topic, schema_name, schema_data)
+        seq = self._sequence[topic]
+        self._sequence[topic] = seq + 1
+        self._writer.add_message(channel, log_time_ns, msgspec.json.encode(obj),
+                                 log_time_ns if publish_time_ns is None else publish_time_ns, seq)
 
     def write(self, topic: str, msg: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Append one message on ``topic`` (its channel and schema are registered on first use)."""

@@ -160,14 +160,17 @@ def test_info_of_a_sim_recording(sim_run: Path) -> None:
     sc = make_scenario("formation", duration=0.5)
     info = recording_info(sim_run)
     json.dumps(info)  # plain data
-    assert len(info["channels"]) == 1 + 2 * sc.n
     assert {c["topic"] for c in info["channels"]} == set(Recording(sim_run).topics)
-    for c in info["channels"]:
+    data = [c for c in info["channels"] if not c["topic"].startswith("viz/")]  # viz/: tests/test_foxglove.py
+    assert len(data) == 1 + 2 * sc.n
+    for c in data:
         assert c["messages"] == sc.steps + 1 and c["missing"] == 0, c
         assert c["duration"] == pytest.approx(sc.steps * sc.dt) and c["rate"] == pytest.approx(1 / sc.dt)
     schemas = {c["topic"]: c["schema"] for c in info["channels"]}
     assert schemas[TRUTH_TOPIC] == "formation.WorldState" and schemas["robot/3/control"] == "formation.Control"
-    assert info["messages"] == (1 + 2 * sc.n) * (sc.steps + 1) == Recording(sim_run).message_count
+    viz = sum(c["messages"] for c in info["channels"] if c["topic"].startswith("viz/"))
+    assert viz > 0 and all(c["missing"] == 0 for c in info["channels"])
+    assert info["messages"] == (1 + 2 * sc.n) * (sc.steps + 1) + viz == Recording(sim_run).message_count
     assert info["truth"] == {"first_step": 0, "last_step": sc.steps, "first_t": 0.0,
                              "last_t": pytest.approx(0.5), "missing_steps": 0}
     assert (info["scenario"], info["robots"], info["dt"], info["steps"]) == ("formation", 5, 0.005, 100)
@@ -210,7 +213,8 @@ def test_info_reports_dropped_messages(sim_run: Path, tmp_path: Path) -> None:
     assert info["truth"]["missing_steps"] == 3 and info["truth"]["last_step"] == 100
     no_seq = tmp_path / "no_sequence.mcap"
     _copy(sim_run, no_seq, lambda topic, seq: True, lambda seq: 0)
-    assert {c["missing"] for c in recording_info(no_seq)["channels"]} == {None}, "not detectable"
+    assert {c["missing"] for c in recording_info(no_seq)["channels"] if c["messages"] > 1} == {None}, \
+        "not detectable"
 
 
 def test_info_table_renders(sim_run: Path) -> None:

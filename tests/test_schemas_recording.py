@@ -60,14 +60,19 @@ def test_recording_is_complete_and_self_describing(tmp_path: Path) -> None:
     rec = Recording(tmp_path)
     assert rec.scenario == sc and rec.source_text == "# source\n"
     steps = sc.steps + 1
-    assert rec.message_count == steps * (1 + 2 * sc.n)
+    data_topics = {t for t in rec.topics if not t.startswith("viz/")}  # viz/ (JSON): tests/test_foxglove.py
+    assert len(data_topics) == 1 + 2 * sc.n
     assert rec.metadata["formation"]["mode"] == "sim"
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        assert {c.message_encoding for c in summary.channels.values()} == {"msgpack"}
+        assert {c.message_encoding for c in summary.channels.values() if c.topic in data_topics} == {"msgpack"}
+        assert {c.message_encoding for c in summary.channels.values() if c.topic not in data_topics} == {"json"}
+        counts = summary.statistics.channel_message_counts
+        assert sum(counts[c.id] for c in summary.channels.values() if c.topic in data_topics) == \
+            steps * (1 + 2 * sc.n)
         checked = set()
-        for schema, channel, message in reader.iter_messages():
+        for schema, channel, message in reader.iter_messages(topics=sorted(data_topics)):
             assert schema.encoding == "jsonschema"
             if channel.topic not in checked:  # every channel's first message matches its JSON Schema
                 jsonschema.validate(msgpack.unpackb(message.data), json.loads(schema.data))

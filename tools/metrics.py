@@ -12,10 +12,9 @@ from typing import Annotated, Literal
 import msgspec
 import numpy as np
 
-from ..agent.potential import edge_potentials
-from ..bus.scenario import Scenario
 from ..bus.schemas import PlantStats
-from ..plant.sensing import obstacle_projections
+from ..plant import energy
+from ..plant.energy import linked_pairs
 from .timeseries import RunSeries
 
 # A rise of W_trans smaller than this share of its initial value is integration round-off
@@ -72,54 +71,18 @@ def report_keys() -> dict[str, str]:
     return {k: v.get("description", "") for k, v in props.items()}
 
 
-def linked_pairs(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs i < j joined in the formation (K_ij > 0)."""
-    K = sc.gain_matrix()
-    i, j = np.triu_indices(sc.n, 1)
-    keep = K[i, j] > 0
-    return i[keep], j[keep]
-
-
 def formation_errors(s: RunSeries) -> np.ndarray:
     """(T, 2): max and mean |q_ij| over linked pairs at every step (NaN without pairs)."""
     i, j = linked_pairs(s.scenario)
     if len(i) == 0:
         return np.full((len(s.t), 2), np.nan)
-    pos = s.positions
-    dist = np.hypot(*(pos[:, j] - pos[:, i]).transpose(2, 0, 1))
-    q = np.abs(dist - s.scenario.distance_matrix()[i, j])
+    q = energy.link_errors(s.positions, i, j, s.scenario.distance_matrix()[i, j])
     return np.stack([q.max(axis=1), q.mean(axis=1)], axis=1)
 
 
 def lyapunov(s: RunSeries) -> np.ndarray:
-    """W_trans(t): potentials of the pairs in range, target and visible obstacles, plus kinetic energy."""
-    sc = s.scenario
-    T, n = s.x.shape
-    pos = s.positions
-    radius = sc.sensing.radius
-    i, j = np.triu_indices(n, 1)
-    K = sc.gain_matrix()[i, j]
-    d = sc.distance_matrix()[i, j]
-    diff = (pos[:, j] - pos[:, i]).reshape(-1, 2)
-    in_range = (np.hypot(diff[:, 0], diff[:, 1]) <= radius).reshape(T, -1)
-    V = edge_potentials(diff, np.tile(d, T), np.tile(K, T)).reshape(T, -1)
-    W = np.where(in_range, V, 0.0).sum(axis=1)
-    lead = sc.leader_index
-    if sc.target is not None and lead is not None:
-        g = np.asarray(sc.target.position)
-        W += edge_potentials(g - pos[:, lead], np.zeros(T), np.full(T, sc.gains.K_target))
-    if sc.obstacles:
-        centers = np.array([o.center for o in sc.obstacles], dtype=float)
-        radii = np.array([o.radius for o in sc.obstacles], dtype=float)
-        flat = pos.reshape(-1, 2)
-        proj, gap = obstacle_projections(flat, centers, radii)
-        m = len(radii)
-        rel = (proj - flat[:, None, :]).reshape(-1, 2)
-        Vo = edge_potentials(rel, np.full(len(rel), sc.gains.d_safe), np.full(len(rel), sc.gains.K_obstacle),
-                             one_sided=True).reshape(-1, m)
-        W += np.where(gap <= radius, Vo, 0.0).sum(axis=1).reshape(T, n).sum(axis=1)
-    W += 0.5 * (sc.robot_param("mass")[None, :] * s.v**2).sum(axis=1)
-    return W
+    """W_trans(t) of a run: potentials of the pairs in range, target and visible obstacles, plus kinetic energy."""
+    return energy.lyapunov(s.scenario, s.positions, s.v)
 
 
 def _first(mask: np.ndarray, t: np.ndarray) -> float | None:
