@@ -19,6 +19,8 @@ from ..bus import schemas
 from ..bus.can_bus import open_can_bus
 from ..bus.can_frames import database, status_filter
 from ..bus.keys import Keys
+from ..bus.meta import InfoServer, describe
+from ..bus.publisher import NumberedPublisher
 from ..bus.scenario import Scenario
 from ..bus.session import ZenohOptions, fetch_scenario, open_session
 from .program import RobotProgram, wheel_frame
@@ -59,6 +61,7 @@ class Agent:
         self.alive = 0
         self._inbox: queue.Queue[tuple[bytes, float]] = queue.Queue()
         self._session: zenoh.Session | None = None
+        self._status_pub: NumberedPublisher | None = None
         self.plant_done: str | None = None
 
     # -- helpers -------------------------------------------------------------------------
@@ -76,11 +79,11 @@ class Agent:
             self._publish_status()
 
     def _publish_status(self) -> None:
-        if self._session is None:
+        if self._status_pub is None:
             return
         msg = schemas.AgentStatus(id=self.id, state=self.state, reason=self.reason, step=max(self.step, 0),
                                   perceptions=self.perceptions, commands=self.commands, rejected=dict(self.rejected))
-        self._session.put(self.keys.agent_status(self.id), schemas.encode(msg))
+        self._status_pub.put(schemas.encode(msg))
 
     def _send(self, bus, f1: float, f2: float, step: int, enable: bool) -> None:
         self.alive = (self.alive + 1) % 16
@@ -108,6 +111,9 @@ class Agent:
         try:
             log.info("robot %d: starting in run %s, connecting to %s", self.id, o.run, ", ".join(o.zenoh.connect))
             self._session = session = open_session(o.zenoh)
+            self._status_pub = NumberedPublisher(session, self.keys.agent_status(self.id))
+            info = InfoServer(session, self.keys, "agent", self.id,
+                              describe("agent", self.id, options=o, zenoh_options=o.zenoh))
             self._publish_status()
             sc = o.scenario or fetch_scenario(session, self.keys, o.boot_timeout, o.stop)
             if not 1 <= self.id <= sc.n:
@@ -118,10 +124,10 @@ class Agent:
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
                                           can_filters=[status_filter(self.id)])
             log.info("robot %d: CAN transport %s", self.id, transport)
+            info.update(can=transport)
             sub = session.declare_subscriber(self.keys.perception(self.id), self._on_perception)
             plant_sub = session.declare_subscriber(self.keys.plant_status, self._on_plant_status)
-            telemetry = session.declare_publisher(self.keys.control(self.id),
-                                                  congestion_control=zenoh.CongestionControl.BLOCK)
+            telemetry = NumberedPublisher(session, self.keys.control(self.id))
             # Announced only once it can hear its perception: the plant starts on these tokens.
             token = session.liveliness().declare_token(self.keys.alive("agent", self.id))
             self._set_state("waiting", "waiting for the plant's first perception")
@@ -165,6 +171,7 @@ class Agent:
                 self._send(bus, 0.0, 0.0, self.step, enable=False)
             plant_sub.undeclare()
             sub.undeclare()
+            info.undeclare()
             token.undeclare()
             return 0
         finally:

@@ -9,6 +9,7 @@
     formation/<run>/scenario                plant queryable  the resolved scenario (JSON)
     formation/<run>/can/<channel>           CAN frames of the fallback transport (bus.zenoh_can)
     formation/<run>/alive/<role>/<name>     liveliness token of every process
+    formation/<run>/info/<role>/<name>      queryable of every process: who it is (bus.meta)
 
 The recording's topic of a key is the part after ``formation/<run>/`` (e.g. ``plant/truth``),
 the same topics ``formation sim`` records.
@@ -79,6 +80,9 @@ class Keys:
 
     def alive(self, role: str, name: str | int) -> str:
         return f"{self.root}/alive/{role}/{name}"
+
+    def info(self, role: str, name: str | int) -> str:
+        return f"{self.root}/info/{role}/{name}"
 
     @property
     def alive_all(self) -> str:

@@ -10,6 +10,7 @@ ends when the plant reports the run finished (after a short drain) or on SIGTERM
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import socket
@@ -25,7 +26,9 @@ from .can_bus import open_can_bus
 from .can_frames import describe_frame
 from .foxglove import FoxgloveViz
 from .keys import Keys
-from .recording import Recorder
+from .meta import METADATA_PREFIX, InfoServer, ask, config_json, describe
+from .publisher import sequence_of
+from .recording import CONFIG_ATTACHMENT, Recorder
 from .session import ZenohOptions, fetch_scenario, open_session
 
 log = logging.getLogger("formation.recorder")
@@ -82,17 +85,41 @@ class RecorderNode:
         self.counts: dict[str, int] = {}
         self.invalid: dict[str, int] = {}
         self._viz: FoxgloveViz | None = None
+        self.gaps: dict[str, int] = {}
+        self.first_seq: dict[str, int] = {}
+        self.reordered: dict[str, int] = {}
+        self._last_seq: dict[str, int] = {}
+        self.processes: dict[tuple[str, str], dict[str, str]] = {}
+        self.described: dict[str, dict[str, str]] = {}
+        self._session: zenoh.Session | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         recv = time.time_ns()
         key = str(sample.key_expr)
-        self._q.put(("zenoh", key, sample.payload.to_bytes(), recv, _ns(sample.timestamp, recv)))
+        self._q.put(("zenoh", key, sample.payload.to_bytes(), recv, (_ns(sample.timestamp, recv), sequence_of(sample))))
         if key == self.keys.plant_status:
             try:
                 if schemas.decode(sample.payload.to_bytes(), schemas.PlantStatus).state in ("finished", "stopped"):
                     self.finished.set()
             except schemas.MessageError:
                 pass
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        """A process came alive: ask who it is (off the Zenoh callback thread, which must not block)."""
+        if sample.kind != zenoh.SampleKind.PUT or self._session is None:
+            return
+        role, name = str(sample.key_expr).rsplit("/", 2)[-2:]
+        if (role, name) in self.processes:
+            return
+        self.processes[(role, name)] = {}
+        session = self._session
+
+        def ask_it() -> None:
+            info = ask(session, self.keys.info(role, name))
+            if info is not None:
+                self._q.put(("meta", f"{role}/{name}", info, time.time_ns(), None))
+
+        threading.Thread(target=ask_it, name=f"ask-{role}-{name}", daemon=True).start()
 
     def _can_reader(self, bus, channel: str, stop: threading.Event) -> None:
         while not stop.is_set():
@@ -108,10 +135,16 @@ class RecorderNode:
         readers: list[threading.Thread] = []
         try:
             log.info("recorder: starting in run %s, connecting to %s", o.run, ", ".join(o.zenoh.connect))
-            session = open_session(o.zenoh)
+            self._session = session = open_session(o.zenoh)
+            me = describe("recorder", "recorder", options=o, zenoh_options=o.zenoh, output=str(o.out))
+            info = InfoServer(session, self.keys, "recorder", "recorder", me)
             sc = fetch_scenario(session, self.keys, o.boot_timeout, o.stop)
             sub = session.declare_subscriber(self.keys.everything, self._on_sample)
+            self.processes[("recorder", "recorder")] = me
+            alive = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True)
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
+            info.update(can=transport)
+            self._q.put(("meta", "recorder/recorder", info.info, time.time_ns(), None))
             channel = str(getattr(bus, "channel", None) or "can")
             sock = getattr(bus, "socket", None)
             if sock is not None:  # SocketCAN: room for seconds of frames while the writer is busy
@@ -132,6 +165,7 @@ class RecorderNode:
                     try:
                         item = self._q.get(timeout=0.05)
                     except queue.Empty:
+                        rec.maybe_flush()
                         if o.stop.is_set():
                             break
                         if self.finished.is_set():
@@ -143,10 +177,15 @@ class RecorderNode:
                     self._write(rec, item)
                 while not self._q.empty():
                     self._write(rec, self._q.get_nowait())
+                self._summarise(rec)
             sub.undeclare()
+            alive.undeclare()
+            info.undeclare()
             token.undeclare()
-            log.info("recorder: wrote %d messages (%s)", sum(self.counts.values()),
-                     ", ".join(f"{k} {v}" for k, v in sorted(self.invalid.items())) or "none invalid")
+            log.info("recorder: wrote %d messages (%s); %s", sum(self.counts.values()),
+                     ", ".join(f"{k} {v}" for k, v in sorted(self.invalid.items())) or "none invalid",
+                     ", ".join(f"{t}: {n} missing" for t, n in sorted(self.gaps.items()) if n)
+                     or "no sequence gaps")
             return 0
         finally:
             reader_stop.set()
@@ -157,8 +196,36 @@ class RecorderNode:
             if session is not None:
                 session.close()
 
+    def _count(self, topic: str, seq: int) -> None:
+        """Track the publisher's numbering of ``topic``: gaps are messages sent but never received."""
+        last = self._last_seq.get(topic)
+        if last is None:
+            self.first_seq[topic] = seq
+            self.gaps.setdefault(topic, 0)
+        elif seq > last + 1:
+            self.gaps[topic] = self.gaps.get(topic, 0) + seq - last - 1
+        elif seq <= last:
+            self.reordered[topic] = self.reordered.get(topic, 0) + 1
+            return
+        self._last_seq[topic] = seq
+
+    def _summarise(self, rec: Recorder) -> None:
+        """What the recorder saw of the publishers' numbering, and every process's description."""
+        rec.add_metadata("recorder", {
+            "received": json.dumps(self.counts, sort_keys=True),
+            "gaps": json.dumps(self.gaps, sort_keys=True),
+            "first_sequence": json.dumps(self.first_seq, sort_keys=True),
+            "reordered": json.dumps(self.reordered, sort_keys=True),
+            "invalid": json.dumps(self.invalid, sort_keys=True),
+        })
+        rec.add_attachment(CONFIG_ATTACHMENT, "application/json", config_json(self.described))
+
     def _write(self, rec: Recorder, item: tuple) -> None:
-        kind, where, data, recv_ns, pub_ns = item
+        kind, where, data, recv_ns, extra = item
+        if kind == "meta":
+            self.described[where] = data
+            rec.add_metadata(METADATA_PREFIX + where, data)
+            return
         if kind == "can":
             frame = data
             name, signals = describe_frame(frame)
@@ -178,7 +245,10 @@ class RecorderNode:
             except schemas.MessageError as err:
                 self.invalid[err.kind] = self.invalid.get(err.kind, 0) + 1
                 return
-            rec.write_encoded(topic, cls, data, recv_ns, pub_ns)
+            pub_ns, seq = extra
+            if seq is not None:
+                self._count(topic, seq)
+            rec.write_encoded(topic, cls, data, recv_ns, pub_ns, seq)
             if where == self.keys.truth and self._viz is not None:
                 self._viz.on_truth(msg, recv_ns)
         self.counts[topic] = self.counts.get(topic, 0) + 1

@@ -20,8 +20,9 @@ from typing import IO
 
 import msgspec
 from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
+from .can_frames import DBC_PATH
 from .scenario import Scenario, parse_scenario
 from .schemas import SCHEMAS, Message, MessageError, decode, encode, json_schema_bytes, schema_name
 
@@ -30,6 +31,9 @@ JSON_ENCODING = "json"  # viewer channels (Foxglove decodes JSON, not msgpack)
 SCHEMA_ENCODING = "jsonschema"
 SCENARIO_ATTACHMENT = "scenario.json"
 SOURCE_ATTACHMENT = "scenario.toml"
+DBC_ATTACHMENT = "formation.dbc"
+CONFIG_ATTACHMENT = "config.json"
+FLUSH_INTERVAL = 0.5  # s: a recorder killed with SIGKILL loses at most this much (plus the chunk in progress)
 METADATA_NAME = "formation"
 
 TRUTH_TOPIC = "plant/truth"
@@ -58,12 +62,28 @@ class RecordingError(ValueError):
     """A file that is not a usable recording of this project; the message says why."""
 
 
+def _unfinished(path: Path) -> bool:
+    """Whether ``path`` starts like an MCAP file but lacks the closing magic of a finished one."""
+    n = len(MCAP0_MAGIC)
+    with open(path, "rb") as f:
+        if f.read(n) != MCAP0_MAGIC:
+            return False
+        f.seek(0, 2)
+        if f.tell() < 2 * n:
+            return True
+        f.seek(-n, 2)
+        return f.read() != MCAP0_MAGIC
+
+
 class Recorder:
     """Writes one run to an MCAP file. Use as a context manager so the file is finalized."""
 
     def __init__(self, path: str | Path, scenario: Scenario, *, source_text: str | None = None,
-                 metadata: dict[str, str] | None = None, chunk_size: int = 1 << 20) -> None:
+                 metadata: dict[str, str] | None = None, chunk_size: int = 1 << 20,
+                 flush_interval: float | None = FLUSH_INTERVAL) -> None:
         self.path = Path(path)
+        self.flush_interval = flush_interval
+        self._last_flush = time.monotonic()
         self._file: IO[bytes] = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"formation {project_version()}")
@@ -76,6 +96,7 @@ class Recorder:
                                     json.dumps(scenario.to_dict(), indent=1).encode())
         if source_text is not None:
             self._writer.add_attachment(now, now, SOURCE_ATTACHMENT, "application/toml", source_text.encode())
+        self._writer.add_attachment(now, now, DBC_ATTACHMENT, "text/plain", DBC_PATH.read_bytes())
         meta = {"version": project_version(), "scenario": scenario.name}
         meta.update(metadata or {})
         self._writer.add_metadata(METADATA_NAME, meta)
@@ -123,13 +144,41 @@ class Recorder:
         self.write_encoded(topic, type(msg), encode(msg), log_time_ns, publish_time_ns)
 
     def write_encoded(self, topic: str, cls: type[Message], data: bytes, log_time_ns: int,
-                      publish_time_ns: int | None = None) -> None:
-        """Append an already msgpack-encoded (and validated) message of type ``cls``."""
+                      publish_time_ns: int | None = None, sequence: int | None = None) -> None:
+        """Append an already msgpack-encoded (and validated) message of type ``cls``.
+
+        ``sequence`` is the publisher's number of the message where it has one; otherwise the
+        recorder numbers the topic's messages 0, 1, 2, ...
+        """
         channel = self._channel(topic, cls)
-        seq = self._sequence[topic]
+        seq = self._sequence[topic] if sequence is None else sequence
         self._sequence[topic] = seq + 1
         self._writer.add_message(channel, log_time_ns, data,
                                  log_time_ns if publish_time_ns is None else publish_time_ns, seq)
+        self.maybe_flush()
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Append a metadata record (e.g. one process's description)."""
+        self._writer.add_metadata(name, data)
+
+    def add_attachment(self, name: str, media_type: str, data: bytes) -> None:
+        """Append an attachment (e.g. the resolved configuration)."""
+        now = time.time_ns()
+        self._writer.add_attachment(now, now, name, media_type, data)
+
+    def maybe_flush(self) -> None:
+        """Close the chunk in progress and hand it to the OS if ``flush_interval`` has passed.
+
+        Then a SIGKILL loses at most that interval: ``formation recover`` reads back every
+        complete chunk of a file that was never finished.
+        """
+        if self.flush_interval is not None and time.monotonic() - self._last_flush >= self.flush_interval:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the chunk in progress and write everything so far to the OS."""
+        self._last_flush = time.monotonic()
+        self._writer.flush()
 
     def close(self) -> None:
         """Finish the file (summary, index) and close it."""
@@ -167,11 +216,15 @@ class Recording:
             self.path = self.path / "run.mcap"
         if not self.path.is_file():
             raise RecordingError(f"{self.path}: no such recording")
+        if _unfinished(self.path):
+            raise RecordingError(f"{self.path}: an unfinished recording (no MCAP footer: was the recorder "
+                                 f"killed?); 'formation recover {self.path}' salvages what it holds")
         try:
             with open(self.path, "rb") as f:
                 reader = make_reader(f)
                 summary = reader.get_summary()
                 attachments = {a.name: a.data for a in reader.iter_attachments()}
+                self.attachment_names = sorted(attachments)
                 self.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         except Exception as err:  # the mcap reader raises many types for damaged files
             raise RecordingError(f"{self.path}: not a readable MCAP file ({err})") from None

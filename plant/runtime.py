@@ -27,6 +27,8 @@ from ..bus import schemas
 from ..bus.can_bus import open_can_bus
 from ..bus.can_frames import FORCE_MAX, WheelCommand, bus_load, command_filter, database
 from ..bus.keys import Keys
+from ..bus.meta import InfoServer, describe
+from ..bus.publisher import NumberedPublisher
 from ..bus.scenario import Scenario, ScenarioError
 from ..bus.session import ZenohOptions, open_session
 from ..bus.wire import perception_messages, truth_message
@@ -171,20 +173,23 @@ class Plant:
         try:
             log.info("plant: starting run %s (%s), listening on %s", o.run, o.mode, ", ".join(o.zenoh.listen))
             session = open_session(o.zenoh)
+            info = InfoServer(session, self.keys, "plant", "plant",
+                              describe("plant", "plant", options=o, zenoh_options=o.zenoh, mode=o.mode))
+            handles.append(info)
             scenario_json = json.dumps(sc.to_dict()).encode()
             handles.append(session.declare_queryable(self.keys.scenario,
                                                      lambda q: q.reply(self.keys.scenario, scenario_json)))
             handles.append(session.liveliness().declare_token(self.keys.alive("plant", "plant")))
             handles.append(session.liveliness().declare_subscriber(self.keys.alive_all,
                                                                    self._on_liveliness, history=True))
-            block = zenoh.CongestionControl.BLOCK
-            perception = [session.declare_publisher(self.keys.perception(i + 1), congestion_control=block)
-                          for i in range(sc.n)]
-            truth = session.declare_publisher(self.keys.truth, congestion_control=block)
-            status = session.declare_publisher(self.keys.plant_status, congestion_control=block)
-            handles += [*perception, truth, status]
+            perception = [NumberedPublisher(session, self.keys.perception(i + 1)) for i in range(sc.n)]
+            truth = NumberedPublisher(session, self.keys.truth)
+            status = NumberedPublisher(session, self.keys.plant_status)
+            stats_pub = NumberedPublisher(session, self.keys.plant_stats)
+            handles += [*perception, truth, status, stats_pub]
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
                                           can_filters=[command_filter(i) for i in range(1, sc.n + 1)])
+            info.update(can=transport)
             database()  # load the DBC before the first step, not inside its deadline
             self.channel = getattr(bus, "channel", None) or getattr(bus, "channel_info", "can")
             log.info("plant: run %s, %d robots, %s, CAN %s", o.run, sc.n, o.mode, transport)
@@ -202,7 +207,7 @@ class Plant:
                 wall = time.monotonic() - t_run
                 self.state = "stopped" if o.stop.is_set() else "finished"
                 stats = self._stats(wall, transport)
-                session.put(self.keys.plant_stats, schemas.encode(stats))
+                stats_pub.put(schemas.encode(stats))
                 self._log_stats(stats)
             self._publish_status(status)
             log.info("plant: %s after %.1f s", self.state, time.monotonic() - start)

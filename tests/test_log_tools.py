@@ -208,7 +208,10 @@ def test_info_reports_dropped_messages(sim_run: Path, tmp_path: Path) -> None:
     _copy(sim_run, lossy, lambda topic, seq: (topic, seq) not in drops)
     info = recording_info(lossy)
     missing = {c["topic"]: c["missing"] for c in info["channels"]}
-    assert missing.pop(TRUTH_TOPIC) == 3 and missing.pop("robot/2/perception") == 2
+    first = {c["topic"]: c["first_sequence"] for c in info["channels"]}
+    # Message 0 lost looks like a recorder that joined after it: first_sequence 1, not a gap.
+    assert missing.pop(TRUTH_TOPIC) == 3 and missing.pop("robot/2/perception") == 1
+    assert first.pop("robot/2/perception") == 1 and set(first.values()) == {0}
     assert set(missing.values()) == {0}
     assert info["truth"]["missing_steps"] == 3 and info["truth"]["last_step"] == 100
     no_seq = tmp_path / "no_sequence.mcap"

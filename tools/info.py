@@ -1,14 +1,20 @@
 """``formation info``: what a recording holds, per channel and for the run, like ``ros2 bag info``.
 
 One pass over the file with the mcap reader, payloads not decoded (only the first and last
-``plant/truth`` message, for their steps). Sequence gaps: the Recorder numbers each topic's
-messages 0, 1, 2, ...; a channel's missing count is ``last sequence + 1 - messages`` (drops
-after the last message recorded cannot be seen). A channel whose messages all carry
+``plant/truth`` message, for their steps). Sequence gaps: a message's MCAP sequence is its
+publisher's number (bus.publisher) where it has one, else the recorder's count of the topic
+(0, 1, 2, ...). A channel's missing count is ``last - first sequence + 1 - messages``: lost
+between its first and last recorded message. ``first_sequence`` > 0 says that many were sent
+before the recorder heard the publisher (a recorder started mid-run; an agent's first
+status, published while it boots), kept apart because that is not a loss on the way.
+Drops after the last message recorded cannot be seen. A channel whose messages all carry
 sequence 0 (another writer) has ``missing`` None. Rates are ``(messages - 1) / duration``.
 """
 
 from __future__ import annotations
 
+import json
+import re
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -17,6 +23,7 @@ from mcap.reader import make_reader
 from rich.console import Group
 from rich.table import Table
 
+from ..bus.meta import METADATA_PREFIX
 from ..bus.recording import TRUTH_TOPIC, Recording, RecordingError
 from ..bus.schemas import WorldState, decode
 from .report import fmt
@@ -35,16 +42,17 @@ def topic_counts(path: Path) -> dict[str, int]:
 class _Channel:
     """Running statistics of one channel during the pass."""
 
-    __slots__ = ("topic", "schema", "count", "first", "last", "max_seq")
+    __slots__ = ("topic", "schema", "count", "first", "last", "min_seq", "max_seq")
 
     def __init__(self, topic: str, schema: str) -> None:
         self.topic, self.schema = topic, schema
-        self.count, self.first, self.last, self.max_seq = 0, 0, 0, 0
+        self.count, self.first, self.last, self.min_seq, self.max_seq = 0, 0, 0, 0, 0
 
     def add(self, log_time: int, sequence: int) -> None:
         if self.count == 0 or log_time < self.first:
             self.first = log_time
         self.last = max(self.last, log_time)
+        self.min_seq = sequence if self.count == 0 else min(self.min_seq, sequence)
         self.max_seq = max(self.max_seq, sequence)
         self.count += 1
 
@@ -55,7 +63,8 @@ class _Channel:
             "topic": self.topic, "schema": self.schema, "messages": self.count,
             "first_ns": self.first, "last_ns": self.last, "duration": duration,
             "rate": (self.count - 1) / duration if duration > 0 else None,
-            "missing": max(self.max_seq + 1 - self.count, 0) if detectable else None,
+            "missing": max(self.max_seq - self.min_seq + 1 - self.count, 0) if detectable else None,
+            "first_sequence": self.min_seq,
         }
 
 
@@ -96,6 +105,9 @@ def recording_info(path: Path) -> dict[str, Any]:
         "target": None if sc.target is None else {"position": list(sc.target.position),
                                                   "tolerance": sc.target.tolerance},
         "metadata": dict(rec.metadata.get("formation", {})),
+        "processes": {name[len(METADATA_PREFIX):]: meta for name, meta in sorted(rec.metadata.items())
+                      if name.startswith(METADATA_PREFIX)},
+        "attachments": rec.attachment_names,
         "messages": sum(c["messages"] for c in rows),
         "start_ns": start, "end_ns": end, "recorded_duration": (end - start) / 1e9,
         "channels": rows,
@@ -111,6 +123,22 @@ def _size(n: int) -> str:
     return ""
 
 
+def _process_table(info: dict[str, Any]) -> Table:
+    table = Table(title="processes (metadata process/<role>/<name>)")
+    for col in ("process", "version", "host", "pid", "mode", "CAN", "zenoh"):
+        table.add_column(col)
+    for name, meta in info["processes"].items():
+        can = re.split(r" on | \(| via ", meta.get("can", "-"))[0]
+        try:
+            z = json.loads(meta.get("zenoh", "{}"))
+            zenoh = f"{z.get('mode', '?')} {' '.join(z.get('listen', []) or z.get('connect', []))}"
+        except ValueError:
+            zenoh = meta.get("zenoh", "-")
+        table.add_row(name, meta.get("version", "-"), meta.get("host", "-"), meta.get("pid", "-"),
+                      meta.get("mode", "-"), can, zenoh)
+    return table
+
+
 def _summary_table(info: dict[str, Any]) -> Table:
     table = Table(title=f"recording: {info['path']}", show_header=False)
     table.add_column("key", style="bold")
@@ -124,6 +152,7 @@ def _summary_table(info: dict[str, Any]) -> Table:
         ("target", "none" if target is None else
          f"({target['position'][0]:g}, {target['position'][1]:g}) within {target['tolerance']:g} m"),
         *((f"metadata.{k}", v) for k, v in info["metadata"].items()),
+        ("attachments", ", ".join(info["attachments"]) or "none"),
         ("messages", info["messages"]),
         ("recorded", f"{info['recorded_duration']:.3f} s from "
                      f"{datetime.fromtimestamp(info['start_ns'] / 1e9, timezone.utc):%Y-%m-%d %H:%M:%S.%f} UTC"),
@@ -142,18 +171,23 @@ def _summary_table(info: dict[str, Any]) -> Table:
 def _channel_table(info: dict[str, Any]) -> Table:
     table = Table(title="channels")
     for col, justify in [("topic", "left"), ("schema", "left"), ("messages", "right"), ("first", "right"),
-                         ("last", "right"), ("duration s", "right"), ("rate /s", "right"), ("missing", "right")]:
+                         ("last", "right"), ("duration s", "right"), ("rate /s", "right"), ("missing", "right"),
+                         ("first seq", "right")]:
         table.add_column(col, justify=justify)  # type: ignore[arg-type]
     start = info["start_ns"]
     for c in info["channels"]:
         missing = c["missing"]
         table.add_row(c["topic"], c["schema"], str(c["messages"]), f"+{(c['first_ns'] - start) / 1e9:.3f}",
                       f"+{(c['last_ns'] - start) / 1e9:.3f}", f"{c['duration']:.3f}", fmt(c["rate"]),
-                      fmt(missing), style="red" if missing else None)
-    table.caption = "first/last: log time after the recording's first message, s"
+                      fmt(missing), str(c["first_sequence"]), style="red" if missing else None)
+    table.caption = ("first/last: log time after the recording's first message, s; missing: sequence numbers "
+                     "never received; first seq > 0: sent before the recorder heard the publisher")
     return table
 
 
 def info_table(info: dict[str, Any]) -> Group:
     """The summary and the per-channel table of :func:`recording_info`, as one rich renderable."""
-    return Group(_summary_table(info), _channel_table(info))
+    parts = [_summary_table(info), _channel_table(info)]
+    if info["processes"]:
+        parts.append(_process_table(info))
+    return Group(*parts)

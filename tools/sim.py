@@ -16,7 +16,8 @@ from pathlib import Path
 from ..agent.controller import ControllerConfig, ControllerState, control_step
 from ..bus.can_frames import quantize_force
 from ..bus.foxglove import DEFAULT_SCENE_RATE, FoxgloveViz
-from ..bus.recording import TRUTH_TOPIC, Recorder, control_topic, perception_topic
+from ..bus.meta import METADATA_PREFIX, config_json, describe
+from ..bus.recording import CONFIG_ATTACHMENT, TRUTH_TOPIC, Recorder, control_topic, perception_topic
 from ..bus.scenario import Scenario
 from ..bus.wire import control_messages, perception_messages, truth_message
 from ..plant.world import World
@@ -35,6 +36,9 @@ def run_sim(sc: Scenario, mcap_path: Path, *, source_text: str | None = None,
     meta = {"mode": "sim", "dt": repr(sc.dt), "robots": str(sc.n), "start_ns": str(start_ns)}
     with Recorder(mcap_path, sc, source_text=source_text, metadata=meta) as rec:
         viz = FoxgloveViz(sc, rec, scene_rate)
+        me = describe("sim", "sim", options={"scene_rate": scene_rate}, mode="sim")
+        rec.add_metadata(METADATA_PREFIX + "sim/sim", me)
+        rec.add_attachment(CONFIG_ATTACHMENT, "application/json", config_json({"sim/sim": me}))
         for k in range(sc.steps + 1):
             t = world.time
             log_ns = start_ns + k * dt_ns

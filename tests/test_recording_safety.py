@@ -1,0 +1,144 @@
+"""The recording of a distributed run: complete and numbered, self-describing, and crash-safe.
+
+Lockstep: every publisher's sequence numbers arrive without a gap. Every process's
+description is metadata, the DBC and the resolved configuration are attachments. A
+recorder killed with SIGKILL leaves a file that ``formation recover`` turns into a finished
+one holding everything but the last second; SIGTERM finalizes the file itself.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from formation.bus import schemas
+from formation.bus.can_frames import DBC_PATH
+from formation.bus.recording import CONFIG_ATTACHMENT, DBC_ATTACHMENT, Recording, RecordingError
+from formation.bus.scenario import read_scenario
+from formation.tools.cli import main
+from formation.tools.info import recording_info
+from formation.tools.launcher import ChildFailed, Launcher
+
+from conftest import SCENARIOS
+
+pytestmark = pytest.mark.distributed
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("lockstep")
+    assert main(["run", str(SCENARIOS / "formation.toml"), "-o", str(out), "-q", "--no-plots",
+                 "--set", "duration=2"]) == 0
+    return out
+
+
+def test_lockstep_recording_has_every_published_message(lockstep_run: Path) -> None:
+    info = recording_info(lockstep_run)
+    channels = {c["topic"]: c for c in info["channels"]}
+    steps = 401
+    for topic in ["plant/truth", *(f"robot/{i}/{k}" for i in range(1, 6) for k in ("perception", "control"))]:
+        c = channels[topic]
+        assert (c["messages"], c["first_sequence"], c["missing"]) == (steps, 0, 0), topic
+    with open(lockstep_run / "run.mcap", "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    gaps = json.loads(meta["recorder"]["gaps"])
+    assert gaps and all(n == 0 for n in gaps.values()), gaps
+    assert json.loads(meta["recorder"]["received"])["plant/truth"] == steps
+
+
+def test_the_publishers_numbers_are_the_mcap_sequence(lockstep_run: Path) -> None:
+    with open(lockstep_run / "run.mcap", "rb") as f:
+        seqs = [m.sequence for _, _, m in make_reader(f).iter_messages(topics=["robot/3/perception"])]
+    assert seqs == list(range(len(seqs)))
+
+
+def test_every_process_describes_itself_and_the_config_and_dbc_are_attached(lockstep_run: Path) -> None:
+    rec = Recording(lockstep_run)
+    procs = {k.removeprefix("process/"): v for k, v in rec.metadata.items() if k.startswith("process/")}
+    assert set(procs) == {"plant/plant", "recorder/recorder", *(f"agent/{i}" for i in range(1, 6))}
+    for name, meta in procs.items():
+        assert meta["version"] == rec.metadata["formation"]["version"], name
+        assert meta["host"] and int(meta["pid"]) > 0, name
+        assert meta["can"].startswith(("Zenoh transport", "SocketCAN")), name
+        assert json.loads(meta["zenoh"])["mode"] == ("router" if name == "plant/plant" else "client")
+    assert procs["plant/plant"]["mode"] == "lockstep"
+    with open(lockstep_run / "run.mcap", "rb") as f:
+        attachments = {a.name: a.data for a in make_reader(f).iter_attachments()}
+    assert attachments[DBC_ATTACHMENT] == DBC_PATH.read_bytes()
+    config = json.loads(attachments[CONFIG_ATTACHMENT])["processes"]
+    assert config["plant/plant"]["options"]["mode"] == "lockstep"
+    assert config["agent/2"]["options"]["robot_id"] == 2
+
+
+def _launch(tmp_path: Path, duration: float) -> Launcher:
+    path = SCENARIOS / "formation.toml"
+    sets = [f"duration={duration}"]
+    sc, _ = read_scenario(path, sets)
+    return Launcher(path, sc, sets, tmp_path, mode="lockstep", can="auto")
+
+
+def test_a_recorder_killed_with_sigkill_is_recovered_up_to_the_last_second(tmp_path: Path) -> None:
+    launcher = _launch(tmp_path, 20)
+    killed_at: list[int] = []
+
+    def on_status(st: schemas.PlantStatus) -> None:
+        if st.step > 800 and not killed_at:
+            killed_at.append(time.time_ns())
+            launcher.recorder.proc.send_signal(signal.SIGKILL)
+
+    launcher.start()
+    try:
+        with pytest.raises(ChildFailed, match="recorder exited with code -9"):
+            launcher.supervise(on_status)
+    finally:
+        launcher.stop_all()
+    src = tmp_path / "run.mcap"
+    with pytest.raises(RecordingError, match="formation recover"):
+        Recording(src)
+    out = tmp_path / "recovered.mcap"
+    assert main(["recover", str(src), "-o", str(out), "-q"]) == 0
+    with open(out, "rb") as f:  # the standard reader, nothing of ours
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        truth = [m for _, _, m in reader.iter_messages(topics=["plant/truth"])]
+    last = max(m.log_time for m in truth)
+    print(f"recovered {len(truth)} truth steps, up to {(killed_at[0] - last) / 1e9:.3f} s before the kill")
+    assert last >= killed_at[0] - 1_000_000_000, f"lost {(killed_at[0] - last) / 1e9:.2f} s before the kill"
+    steps = [schemas.decode(m.data, schemas.WorldState).step for m in truth]
+    assert steps == list(range(len(steps))), "a gapless prefix of the run"
+    rec = Recording(out)  # our reader too: scenario, DBC still attached
+    assert rec.scenario.n == 5 and DBC_ATTACHMENT in rec.attachment_names
+
+
+def test_a_recorder_stopped_with_sigterm_finalizes_its_file(tmp_path: Path) -> None:
+    launcher = _launch(tmp_path, 20)
+    stopped = threading.Event()
+
+    def on_status(st: schemas.PlantStatus) -> None:
+        if st.step > 400 and not stopped.is_set():
+            stopped.set()
+            launcher.recorder.proc.send_signal(signal.SIGTERM)
+
+    launcher.start()
+    try:
+        deadline = time.monotonic() + 60
+        stop = threading.Event()
+        t = threading.Thread(target=lambda: launcher.supervise(on_status, stop), daemon=True)
+        t.start()
+        while launcher.recorder.proc.poll() is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        stop.set()
+        t.join(timeout=5)
+    finally:
+        launcher.stop_all()
+    assert launcher.recorder.proc.returncode == 0
+    rec = Recording(tmp_path)  # finished: summary and index present
+    assert rec.message_count and rec.message_count > 400
