@@ -1,0 +1,83 @@
+"""``formation recover``: the intact prefix of an unfinished or damaged recording, as a finished file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from formation.bus.recording import DBC_ATTACHMENT, SCENARIO_ATTACHMENT, Recording, RecordingError
+from formation.bus.recover import recover
+from formation.tools.cli import main
+from formation.tools.sim import run_sim
+
+from conftest import make_scenario
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("rec") / "run.mcap"
+    run_sim(make_scenario("formation", duration=4.0), path)
+    return path
+
+
+def _messages(path: Path) -> list[tuple[str, int, int, bytes]]:
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time, m.sequence, m.data) for _, c, m in make_reader(f).iter_messages()]
+
+
+def test_a_finished_file_is_copied_whole(finished: Path, tmp_path: Path) -> None:
+    r = recover(finished, tmp_path / "copy.mcap")
+    assert r.complete and r.messages == len(_messages(finished))
+    assert _messages(tmp_path / "copy.mcap") == _messages(finished)
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.8])
+def test_a_cut_off_file_gives_its_complete_chunks(finished: Path, tmp_path: Path, keep: float) -> None:
+    data = finished.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * keep)])
+    with pytest.raises(RecordingError, match="formation recover"):
+        Recording(cut)
+    out = tmp_path / "out.mcap"
+    r = recover(cut, out)
+    assert not r.complete and "cut off" in r.stopped
+    got, want = _messages(out), _messages(finished)
+    assert 0 < len(got) < len(want)
+    assert set(got) <= set(want), "only records of the original"
+    rec = Recording(out)  # finished: scenario and DBC survive, truth is a gapless prefix
+    assert SCENARIO_ATTACHMENT in rec.attachment_names and DBC_ATTACHMENT in rec.attachment_names
+    steps = [m.message.step for m in rec.messages(["plant/truth"])]
+    assert steps == list(range(len(steps)))
+
+
+def test_a_file_cut_in_its_summary_loses_no_message(finished: Path, tmp_path: Path) -> None:
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(finished.read_bytes()[:-200])
+    r = recover(cut, tmp_path / "out.mcap")
+    assert r.complete, "the data section ended before the cut"
+    assert _messages(tmp_path / "out.mcap") == _messages(finished)
+
+
+def test_a_damaged_chunk_stops_the_copy_there(finished: Path, tmp_path: Path) -> None:
+    data = bytearray(finished.read_bytes())
+    pos = len(data) // 2
+    data[pos: pos + 16] = bytes(16)  # inside a chunk: its CRC or its framing no longer holds
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data[: int(len(data) * 0.8)]))
+    r = recover(bad, tmp_path / "out.mcap")
+    assert not r.complete and r.bytes_read <= pos
+    assert set(_messages(tmp_path / "out.mcap")) <= set(_messages(finished))
+
+
+def test_cli(finished: Path, tmp_path: Path) -> None:
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(finished.read_bytes()[:200_000])
+    assert main(["recover", str(cut), "-q"]) == 0
+    assert (tmp_path / "cut.recovered.mcap").is_file()
+    assert main(["recover", str(cut), "-q"]) == 2, "never overwrites without --force"
+    assert main(["recover", str(cut), "-q", "--force"]) == 0
+    assert main(["recover", str(tmp_path / "none.mcap")]) == 2
+    (tmp_path / "junk.mcap").write_bytes(b"junk" * 10)
+    assert main(["recover", str(tmp_path / "junk.mcap")]) == 2
