@@ -11,6 +11,7 @@ import sys
 import textwrap
 import threading
 import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -276,7 +277,21 @@ def test_remapped_keys_never_touch_the_recorded_run(mixed: Path, endpoint: str, 
     sink.got.clear()
     replay(ReplayOptions(mixed, prefix="bench/r1", zenoh=client_options(endpoint), rate=0, loops=1))
     got = sink.wait(len(zenoh_msgs))
-    assert sorted(k for k, _ in got) == sorted(f"bench/r1/{t}" for t, _, _ in zenoh_msgs)
+    keys, want = Counter(k for k, _ in got), Counter(f"bench/r1/{t}" for t, _, _ in zenoh_msgs)
+    assert keys == want, f"{len(got)} of {len(zenoh_msgs)}; missing {want - keys}, extra {keys - want}"
+
+
+def test_rate_0_delivers_the_last_messages_before_closing(mixed: Path, endpoint: str, sink: Sink) -> None:
+    # Zenoh's close overtakes data still queued: without the closing round trip the tail goes missing
+    # (seen in 2-7 of 40 such replays on a busy machine). No CAN bus: its shutdown would delay the close.
+    n = sum(not t.startswith("can/") for t, _, _ in _recorded(mixed))
+    opts = ReplayOptions(mixed, zenoh=client_options(endpoint), rate=0)
+    plan = prepare(opts)
+    for i in range(12):
+        sink.got.clear()
+        replay(opts, plan)
+        got = sink.wait(n, timeout=5.0, quiet=0.0)
+        assert len(got) == n, f"replay {i}: {len(got)} of {n} arrived"
 
 
 def test_filters_select_exactly_the_expected_messages(mixed: Path, endpoint: str, sink: Sink) -> None:

@@ -21,6 +21,10 @@ transports take the messages. The selection is read into memory before the clock
 so reading and decompressing the file never delay a send; cut long recordings with
 ``start``/``end``.
 
+Closing: a client replay ends with a query to the router at the lowest priority, which
+leaves only after every queued message, so closing the session loses nothing (Zenoh's close
+would overtake them); a replay that is itself the router waits :data:`ROUTER_LINGER` s.
+
 Loops: pass k starts one typical message period (the median over topics of each topic's
 median interval: 5 ms for a 200 Hz run) after the last message of pass k - 1, on the same
 absolute schedule.
@@ -46,7 +50,7 @@ import zenoh
 from mcap.reader import make_reader
 from rich.table import Table
 
-from ..bus.can_bus import open_can_bus, parse_can_spec
+from ..bus.can_bus import AUTO_IFACE, open_can_bus, parse_can_spec, socketcan_available
 from ..bus.can_frames import FrameError, node_of
 from ..bus.keys import PREFIX, check_run_id
 from ..bus.recording import MESSAGE_ENCODING, METADATA_NAME, Recording, RecordingError
@@ -57,6 +61,8 @@ DEFAULT_RUN = "replay"
 SPIN = 0.0005  # s before a deadline at which sleeping gives way to spinning on the clock
 PROGRESS_EVERY = 256  # messages between progress callbacks
 CAN_SEND_TIMEOUT = 1.0  # s a frame may wait for room in the transmit queue before the replay fails
+DRAIN_TIMEOUT = 10.0  # s the closing round trip to the router may take
+ROUTER_LINGER = 0.5  # s a replay that is the router waits before closing, for its queues to empty
 CAN_PREFIX = "can/"
 CAN_SCHEMA = schema_name(CanFrame)
 WINDOW_MARGIN_NS = 2_000_000_000  # publish times may precede log times: read this much beyond a window
@@ -478,6 +484,14 @@ def resolve_target(opts: ReplayOptions, recorded_run: str | None) -> tuple[str, 
     return f"{PREFIX}/{run}", run
 
 
+def _can_over_zenoh(spec: str | None) -> bool:
+    """Whether the CAN spec resolves to the Zenoh transport (which then shares the replay's session)."""
+    if spec is None:
+        return False
+    kind, _ = parse_can_spec(spec)
+    return kind == "zenoh" or (kind == "auto" and socketcan_available(AUTO_IFACE) is not None)
+
+
 def _where(opts: ZenohOptions) -> str:
     """How the replay's session joins Zenoh, for messages."""
     if opts.mode == "router":
@@ -544,12 +558,13 @@ class Replayer:
             self._say(f"note: publishing into the recorded run's own key space {self.prefix}/ (as asked)")
         zenoh_topics = [t for t, c in zip(plan.topics, plan.is_can) if not c]
         can_topics = [t for t, c in zip(plan.topics, plan.is_can) if c]
-        if zenoh_topics:
+        if zenoh_topics or (can_topics and _can_over_zenoh(opts.can)):
             try:
                 self._session = open_session(opts.zenoh)
             except zenoh.ZError as err:
                 raise ReplayError(f"Zenoh session ({_where(opts.zenoh)}): {_clean(err)}") from None
-            self._say(f"Zenoh: {_where(opts.zenoh)}, {len(zenoh_topics)} topics under {self.prefix}/")
+            if zenoh_topics:
+                self._say(f"Zenoh: {_where(opts.zenoh)}, {len(zenoh_topics)} topics under {self.prefix}/")
         if can_topics:
             assert opts.can is not None
             try:
@@ -580,8 +595,30 @@ class Replayer:
                          delay=opts.delay, progress=report)
         except (can.CanError, zenoh.ZError) as err:
             raise ReplayError(f"sending failed: {_clean(err)}") from None
+        self.drain()
         stats.load_seconds = self.plan.load_seconds
         return stats
+
+    def drain(self) -> None:
+        """Return once everything put has left this process, so that closing the session loses nothing.
+
+        Closing at once would drop the tail of a fast replay: Zenoh sends its close message at
+        control priority, ahead of the data batches still queued. A client asks the router a
+        query at the lowest priority, which the link sends only after every queued message of
+        every higher priority, and waits for the router's answer; a router (``--listen``) or
+        peer has no such round trip and waits :data:`ROUTER_LINGER` s instead.
+        """
+        if self._session is None:
+            return
+        if self.opts.zenoh.mode != "client":
+            time.sleep(ROUTER_LINGER)
+            return
+        try:
+            for _ in self._session.get(f"{self.prefix}/replay-drain/{self._session.zid()}", timeout=DRAIN_TIMEOUT,
+                                       priority=zenoh.Priority.BACKGROUND):
+                pass
+        except zenoh.ZError as err:
+            raise ReplayError(f"Zenoh: the router did not confirm the last messages: {_clean(err)}") from None
 
     def close(self) -> None:
         """Shut the bus down, withdraw the publishers, close the session. Idempotent."""
