@@ -278,6 +278,130 @@ def cmd_export_can(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Play a recording back onto Zenoh (under another run's keys) and its CAN frames onto a CAN bus."""
+    from ..bus.session import DEFAULT_ENDPOINT, client_options, router_options
+    from .replay import ReplayOptions, Replayer, Selection, parse_robots, summary_lines, summary_table
+
+    console = Console(stderr=True, soft_wrap=True)
+    try:
+        selection = Selection(topics=tuple(args.topics or ()), exclude=tuple(args.exclude or ()),
+                              robots=parse_robots(args.robots) if args.robots else None,
+                              can_channels=tuple(args.can_channel or ()), start=args.start, end=args.end)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    zopts = (router_options(args.listen, args.zenoh_config) if args.listen else
+             client_options(args.connect or DEFAULT_ENDPOINT, args.zenoh_config, timeout=args.connect_timeout))
+    opts = ReplayOptions(args.run, run=args.target_run, prefix=args.prefix, zenoh=zopts,
+                         publish_zenoh=not args.no_zenoh, can=None if args.no_can else args.can,
+                         selection=selection, rate=args.rate, loops=None if args.loop else args.loops,
+                         delay=args.delay)
+    previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        with Replayer(opts, say=lambda line: console.print(escape(line), highlight=False)) as replayer:
+            install_signal_handlers(opts.stop)  # from here on Ctrl-C/SIGTERM end the play, not the process
+            with _progress(console, args.quiet, "messages") as bar:
+                task = bar.add_task("replay", total=None)
+                stats = replayer.play(progress=lambda done, total: bar.update(task, completed=done, total=total))
+    except ValueError as err:  # bad options, nothing selected, unusable recording or transport
+        raise UsageError(str(err)) from None
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if not args.quiet:
+        Console().print(summary_table(stats))
+    for line in summary_lines(stats, args.rate):
+        print(line)
+    return 0
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    """Re-drive today's agent code with a recording's perceptions; exit 1 if any command differs."""
+    from .sweep import parse_seeds
+    from .verify import verify_recording, verify_table
+
+    robots = None
+    if args.robots:
+        try:
+            robots = parse_seeds(args.robots)
+        except ValueError:
+            raise UsageError(f"--robots {args.robots!r}: expected robot numbers like 1,3 or 2-4") from None
+    with _progress(err_console, args.quiet or args.json, "perceptions") as bar:
+        task = bar.add_task("verify", total=None)
+        result = verify_recording(args.run, args.set, robots,
+                                  progress=lambda done, total: bar.update(task, completed=done, total=total))
+    if args.json:
+        print(json.dumps(result.as_dict(), indent=2))
+    else:
+        Console().print(verify_table(result))
+    problems = [p for p in (r.problem() for r in result.robots) if p]
+    for problem in problems:
+        err_console.print(f"[red]mismatch:[/] {escape(problem)}", highlight=False)
+    if not problems and not args.json:
+        print(f"verified: {sum(r.compared for r in result.robots)} commands reproduced")
+    return 0 if result.ok else 1
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """Difference two recordings step by step and show their reports side by side."""
+    from .compare import CompareError, compare_figure, compare_runs, metrics_table, robot_table
+
+    if args.tolerance is not None and not args.tolerance >= 0:
+        raise UsageError(f"--tolerance {args.tolerance}: must be a distance >= 0 in m")
+    try:
+        c = compare_runs(args.a, args.b)
+    except CompareError as err:
+        raise UsageError(str(err)) from None
+    if args.output:
+        compare_figure(c, args.output)
+    if args.json:
+        print(json.dumps(c.as_dict(args.tolerance), indent=2))
+    else:
+        console = Console()
+        console.print(robot_table(c))
+        console.print(metrics_table(c))
+        if args.output:
+            console.print(f"figure: [bold]{args.output}[/]")
+    for note in c.notes:
+        err_console.print(f"[yellow]note:[/] {escape(note)}")
+    if args.tolerance is not None and c.max_position > args.tolerance:
+        err_console.print(f"[red]exceeded:[/] position difference {c.max_position:.6g} m > --tolerance "
+                          f"{args.tolerance:g} m", highlight=False)
+        return 1
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    """Salvage an unfinished recording (recorder killed) into a finished MCAP file."""
+    from datetime import datetime, timezone
+
+    from ..bus.recover import recover
+
+    src = args.run / "run.mcap" if args.run.is_dir() else args.run
+    if not src.is_file():
+        raise UsageError(f"{src}: no such file")
+    out = args.output or src.with_name(src.stem + ".recovered.mcap")
+    if out.resolve() == src.resolve():
+        raise UsageError("-o must differ from the input: recover never overwrites the original")
+    if out.exists() and not args.force:
+        raise FileExistsError(f"{out} exists: choose another -o or pass --force")
+    console = Console(stderr=True)
+    with _progress(console, args.quiet, "bytes") as bar:
+        task = bar.add_task("recover", total=src.stat().st_size)
+        r = recover(src, out, progress=lambda done, total: bar.update(task, completed=done))
+
+    def when(ns: int | None) -> str:
+        return "-" if ns is None else f"{datetime.fromtimestamp(ns / 1e9, timezone.utc):%H:%M:%S.%f} UTC"
+
+    span = (r.last_log_time_ns - r.first_log_time_ns) / 1e9 if r.first_log_time_ns is not None else 0.0
+    console.print(f"{r.messages} messages on {r.channels} channels, {r.attachments} attachments, "
+                  f"{r.metadata} metadata records: {span:.3f} s, {when(r.first_log_time_ns)} .. "
+                  f"{when(r.last_log_time_ns)}")
+    console.print(f"read {r.bytes_read} of {r.file_size} bytes; stopped: {escape(r.stopped)}")
+    print(out)
+    return 0
+
+
 def cmd_schema(args: argparse.Namespace) -> int:
     """Print the JSON Schema of the wire messages (and of report.json)."""
     import msgspec
@@ -399,6 +523,69 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite --output")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_export_can)
+
+    p = sub.add_parser("replay", help="play a recording back onto Zenoh (under another run id) and a CAN bus, "
+                                      "like ros2 bag play")
+    p.add_argument("run", type=Path, help="run directory or .mcap file")
+    target = p.add_mutually_exclusive_group()
+    target.add_argument("--run", dest="target_run", metavar="NAME",
+                        help="publish under formation/NAME/ (default 'replay'; the recorded run's id only if given)")
+    target.add_argument("--prefix", metavar="KEYEXPR", help="publish under this key prefix instead, e.g. bench/replay1")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--connect", metavar="ENDPOINT", help="client of this Zenoh router (default tcp/127.0.0.1:7447)")
+    where.add_argument("--listen", metavar="ENDPOINT", help="be the Zenoh router others connect to, on this endpoint")
+    p.add_argument("--zenoh-config", type=Path, metavar="FILE",
+                   help="JSON5 Zenoh config to start from; scouting and gossip stay off")
+    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S", help="s to wait for the router (10)")
+    cans = p.add_mutually_exclusive_group()
+    cans.add_argument("--can", metavar="SPEC", help="also send the CAN frames on this bus: socketcan:IFACE, "
+                                                    "zenoh:CHANNEL (under the target run), virtual:CHANNEL, auto")
+    cans.add_argument("--no-can", action="store_true", help="no CAN replay (the default without --can)")
+    p.add_argument("--no-zenoh", action="store_true", help="only the CAN frames, no Zenoh messages")
+    p.add_argument("--can-channel", action="append", metavar="NAME",
+                   help="only the frames recorded on this channel (topic can/NAME); repeatable; default all, merged")
+    p.add_argument("-r", "--rate", type=float, default=1.0,
+                   help="speed: 1 real time (default), 2 twice as fast, 0.5 half, 0 as fast as possible")
+    p.add_argument("--start", type=float, metavar="S", help="only from S s after the recording's first message")
+    p.add_argument("--end", type=float, metavar="S", help="only up to S s after the recording's first message")
+    loops = p.add_mutually_exclusive_group()
+    loops.add_argument("-l", "--loop", action="store_true", help="repeat until Ctrl-C")
+    loops.add_argument("--loops", type=int, default=1, metavar="N", help="play N times (default 1)")
+    p.add_argument("--delay", type=float, default=0.0, metavar="S",
+                   help="s to wait after connecting, before the first message (time for subscribers to join)")
+    p.add_argument("--topics", nargs="+", action="extend", metavar="GLOB",
+                   help="only topics matching these globs (fnmatch, e.g. 'robot/3/*' plant/truth 'can/*')")
+    p.add_argument("--exclude", nargs="+", action="extend", metavar="GLOB", help="leave out topics matching these globs")
+    p.add_argument("--robots", metavar="IDS", help="only these robots' topics and CAN frames, e.g. 1,3-4 "
+                                                   "(plant topics stay)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("verify", help="re-drive today's agent code with a recording's perceptions and compare "
+                                      "the wheel commands (exit 1 if any differs)")
+    p.add_argument("run", type=Path, help="run directory or .mcap file (formation run or formation sim)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override the recorded scenario, as for sim (e.g. --set gains.k_p=3): do the commands change?")
+    p.add_argument("--robots", help="only these robots, e.g. 1,3 or 2-4 (default all)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON instead of a table")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("compare", help="two recordings: per-robot trajectory difference and the reports side by side")
+    p.add_argument("a", type=Path, help="run directory or .mcap file A")
+    p.add_argument("b", type=Path, help="run directory or .mcap file B")
+    p.add_argument("-o", "--output", type=Path, help="also draw the trajectories and differences to this PNG")
+    p.add_argument("--tolerance", type=float, metavar="M",
+                   help="exit 1 if any robot's position difference exceeds M metres")
+    p.add_argument("--json", action="store_true", help="print the comparison as JSON instead of tables")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("recover", help="salvage an unfinished recording (recorder killed) into a finished MCAP file")
+    p.add_argument("run", type=Path, help="run directory or .mcap file")
+    p.add_argument("-o", "--output", type=Path, help="output file (default <name>.recovered.mcap beside it)")
+    p.add_argument("--force", action="store_true", help="overwrite --output")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_recover)
 
     p = sub.add_parser("schema", help="print the JSON Schema of the messages and of report.json")
     p.add_argument("name", nargs="?", help=f"one of {', '.join([*SCHEMAS, 'formation.Report'])}")
