@@ -33,9 +33,22 @@ pytestmark = pytest.mark.distributed
 @pytest.fixture(scope="module")
 def lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("lockstep")
-    assert main(["run", str(SCENARIOS / "formation.toml"), "-o", str(out), "-q", "--no-plots",
-                 "--set", "duration=2"]) == 0
+    assert main(["run", str(SCENARIOS / "formation.toml"), "-o", str(out), "-q", "--set", "duration=2"]) == 0
     return out
+
+
+def test_report_and_plots_from_the_mcap_alone_match_the_run(lockstep_run: Path, tmp_path: Path) -> None:
+    import shutil
+
+    lone = tmp_path / "lone.mcap"
+    shutil.copy(lockstep_run / "run.mcap", lone)  # nothing beside it: no logs, no report, no scenario file
+    assert main(["report", str(lone), "-o", str(tmp_path / "report.json")]) == 0
+    assert json.loads((tmp_path / "report.json").read_text()) == json.loads((lockstep_run / "report.json").read_text())
+    assert main(["plot", str(lone), "-o", str(tmp_path / "plots")]) == 0
+    made = sorted(p.name for p in (lockstep_run / "plots").glob("*.png"))
+    assert made and made == sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
+    for name in made:
+        assert (tmp_path / "plots" / name).read_bytes() == (lockstep_run / "plots" / name).read_bytes(), name
 
 
 def test_lockstep_recording_has_every_published_message(lockstep_run: Path) -> None:
