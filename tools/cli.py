@@ -191,7 +191,15 @@ def cmd_plant(args: argparse.Namespace) -> int:
                         lockstep_timeout=args.lockstep_timeout, boot_timeout=args.boot_timeout,
                         wait_for_recorder=args.wait_for_recorder)
     install_signal_handlers(opts.stop)
-    return Plant(opts).run()
+    from ..bus.security import AclAudit, acl_enabled
+
+    # Under access control the router's denials go to this log (zenoh says them only at TRACE).
+    audit = AclAudit().start() if acl_enabled(args.zenoh_config) else None
+    try:
+        return Plant(opts).run()
+    finally:
+        if audit is not None:
+            audit.close()
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
@@ -227,9 +235,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     console = Console()
     sc, _ = read_scenario(args.scenario, args.set)
     run_dir = _run_dir(args.out, sc.name, args.force)
-    launcher = Launcher(args.scenario, sc, args.set, run_dir, mode=args.mode, can=args.can)
+    launcher = Launcher(args.scenario, sc, args.set, run_dir, mode=args.mode, can=args.can, secure=args.secure)
     if not args.quiet:
         console.print(f"run [bold]{launcher.run_id}[/]: {sc.n} agents, {args.mode}, plant at {launcher.endpoint}")
+        if launcher.security:
+            console.print(f"secure: mutual TLS, a password per process, access control; keys in "
+                          f"{launcher.security.outdir}")
     try:
         launcher.start()
         with _progress(console, args.quiet) as bar:
@@ -246,6 +257,30 @@ def cmd_run(args: argparse.Namespace) -> int:
     _finish(console, analyse(run_dir / "run.mcap"), run_dir, plots=not args.no_plots, quiet=args.quiet)
     if not args.quiet:
         console.print(f"run directory: [bold]{run_dir}[/]")
+    return 0
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    """Write a run's CA, certificates, passwords and per-process Zenoh configs."""
+    from ..bus.keys import check_run_id
+    from ..bus.security import write_run_security
+
+    try:
+        check_run_id(args.run)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    if (args.outdir / "ca.pem").exists() and not args.force:
+        raise FileExistsError(f"{args.outdir} already holds credentials (ca.pem): choose another OUTDIR or "
+                              "pass --force")
+    if args.robots < 1 or not 1 <= args.port <= 65535:
+        raise UsageError("--robots must be at least 1 and --port 1-65535")
+    sec = write_run_security(args.outdir, args.run, args.robots, hosts=tuple(args.hosts), port=args.port,
+                             days=args.days)
+    console = Console()
+    console.print(f"run {args.run}: CA, certificates and Zenoh configs in [bold]{sec.outdir}[/] "
+                  f"(keys and configs mode 0600)")
+    for name in ["plant", "recorder", "launcher", *(f"agent-{i}" for i in sec.agents)]:
+        console.print(f"  {name:10} --zenoh-config {sec.config(name)}", highlight=False)
     return 0
 
 
@@ -482,7 +517,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite a run already in --out")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
+    p.add_argument("--secure", action="store_true",
+                   help="mutual TLS, a password per process and the plant's access control (formation certs, "
+                        "into <run dir>/security/)")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("certs", help="a run's CA, certificates, passwords and per-process Zenoh configs "
+                                     "(mutual TLS and access control: who may talk)")
+    p.add_argument("outdir", type=Path, help="directory to write them to")
+    p.add_argument("--run", default="run", help="run id the access control is written for (default 'run')")
+    p.add_argument("--robots", type=int, default=5, help="number of agents, agent-1..agent-N (default 5)")
+    p.add_argument("--hosts", nargs="+", default=["127.0.0.1", "localhost"], metavar="HOST",
+                   help="addresses the plant is reached at: its certificate's names; the configs connect to "
+                        "the first (default 127.0.0.1 localhost)")
+    p.add_argument("--port", type=int, default=7447, help="the plant's TLS port in the configs (7447)")
+    p.add_argument("--days", type=int, default=30, help="validity of the certificates in days (30)")
+    p.add_argument("--force", action="store_true", help="replace credentials already in OUTDIR")
+    p.set_defaults(func=cmd_certs)
 
     p = sub.add_parser("plant", help="the plant process alone (world, sensors, motor drivers; Zenoh router)")
     p.add_argument("scenario", type=Path, help="scenario TOML file")

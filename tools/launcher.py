@@ -25,6 +25,7 @@ from pathlib import Path
 from ..bus import schemas
 from ..bus.keys import Keys
 from ..bus.scenario import Scenario
+from ..bus.security import RunSecurity, write_run_security
 from ..bus.session import client_options, open_session
 
 PR_SET_PDEATHSIG = 1
@@ -66,9 +67,11 @@ class _StatusFollower(threading.Thread):
     """Connects to the plant in the background (it may finish before a connection is up) and
     subscribes to its status; the launcher watches its children meanwhile."""
 
-    def __init__(self, endpoint: str, key: str, callback: Callable, alive: Callable[[], bool]) -> None:
+    def __init__(self, endpoint: str, key: str, callback: Callable, alive: Callable[[], bool],
+                 config_file: Path | None = None) -> None:
         super().__init__(name="status-follower", daemon=True)
         self.endpoint, self.key, self.callback, self.alive = endpoint, key, callback, alive
+        self.config_file = config_file
         self.session = None
         self._closed = threading.Event()
         self._lock = threading.Lock()
@@ -76,7 +79,7 @@ class _StatusFollower(threading.Thread):
     def run(self) -> None:
         while not self._closed.is_set() and self.alive():
             try:
-                session = open_session(client_options(self.endpoint, timeout=1.0))
+                session = open_session(client_options(self.endpoint, self.config_file, timeout=1.0))
             except Exception:  # zenoh.ZError: not listening yet, try again while the plant lives
                 continue
             with self._lock:
@@ -103,7 +106,7 @@ class Launcher:
     """Starts and supervises the processes of one distributed run."""
 
     def __init__(self, scenario_path: Path, sc: Scenario, overrides: list[str], run_dir: Path, *,
-                 mode: str, can: str, extra_plant: list[str] | None = None) -> None:
+                 mode: str, can: str, extra_plant: list[str] | None = None, secure: bool = False) -> None:
         self.scenario_path = scenario_path
         self.sc = sc
         self.overrides = overrides
@@ -112,7 +115,12 @@ class Launcher:
         self.can = can
         self.extra_plant = extra_plant or []
         self.run_id = f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.security: RunSecurity | None = None
+        if secure:  # mutual TLS, a password per process and the plant's access control (bus.security)
+            self.security = write_run_security(run_dir / "security", self.run_id, sc.n, port=port)
+            self.endpoint = f"tls/127.0.0.1:{port}"
         self.children: list[Child] = []
         self.logs = run_dir / "logs"
 
@@ -127,19 +135,24 @@ class Launcher:
         self.children.append(child)
         return child
 
+    def _config(self, name: str) -> list[str]:
+        """``--zenoh-config`` of process ``name`` in a secure run, else nothing."""
+        return ["--zenoh-config", str(self.security.config(name))] if self.security else []
+
     def start(self) -> None:
         """Start the plant, the recorder and every agent."""
         sets = [a for s in self.overrides for a in ("--set", s)]
         common = ["--run", self.run_id, "--can", self.can]
         self.plant = self._spawn("plant", ["plant", str(self.scenario_path), *sets, *common, "--listen",
                                            self.endpoint, "--mode", self.mode, "--wait-for-recorder",
-                                           *self.extra_plant])
+                                           *self._config("plant"), *self.extra_plant])
         self.recorder = self._spawn("recorder", ["record", *common, "--connect", self.endpoint,
-                                                 "-o", str(self.run_dir / "run.mcap")])
+                                                 "-o", str(self.run_dir / "run.mcap"), *self._config("recorder")])
         # In lockstep the plant may pause a step for its timeout (1 s); that is not a lost plant.
         timeout = ["--perception-timeout", "2.0"] if self.mode == "lockstep" else []
         for i in range(1, self.sc.n + 1):
-            self._spawn(f"agent-{i}", ["agent", "--id", str(i), *common, "--connect", self.endpoint, *timeout])
+            self._spawn(f"agent-{i}", ["agent", "--id", str(i), *common, "--connect", self.endpoint, *timeout,
+                                       *self._config(f"agent-{i}")])
 
     def supervise(self, on_status: Callable[[schemas.PlantStatus], None] | None = None,
                   stop: threading.Event | None = None) -> None:
@@ -155,7 +168,8 @@ class Launcher:
                 on_status(msg)
 
         follower = _StatusFollower(self.endpoint, Keys(self.run_id).plant_status, on_sample,
-                                   alive=lambda: self.plant.proc.poll() is None)
+                                   alive=lambda: self.plant.proc.poll() is None,
+                                   config_file=self.security.config("launcher") if self.security else None)
         follower.start()
         try:
             plant_ended = None
