@@ -10,6 +10,7 @@
     formation/<run>/can/<channel>           CAN frames of the fallback transport (bus.zenoh_can)
     formation/<run>/alive/<role>/<name>     liveliness token of every process
     formation/<run>/info/<role>/<name>      queryable of every process: who it is (bus.meta)
+    formation/<run>/faults/<source>         injected faults, said by who injected them  formation.FaultEvent
 
 The recording's topic of a key is the part after ``formation/<run>/`` (e.g. ``plant/truth``),
 the same topics ``formation sim`` records.
@@ -80,6 +81,9 @@ class Keys:
 
     def alive(self, role: str, name: str | int) -> str:
         return f"{self.root}/alive/{role}/{name}"
+
+    def faults(self, source: str) -> str:
+        return f"{self.root}/faults/{source}"
 
     def info(self, role: str, name: str | int) -> str:
         return f"{self.root}/info/{role}/{name}"

@@ -51,6 +51,8 @@ def schema_of(topic: str) -> type[schemas.Message] | None:
         return None
     if topic == "plant/status":
         return schemas.PlantStatus
+    if topic.startswith("faults/"):
+        return schemas.FaultEvent
     return _BY_SUFFIX.get(topic.rsplit("/", 1)[-1])
 
 

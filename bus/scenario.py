@@ -122,6 +122,55 @@ class Metrics(_Table):
     rest_window: Positive = 1.0
 
 
+Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+RobotList = list[Annotated[int, msgspec.Meta(ge=1, le=64)]]
+
+
+class ZenohFault(_Table):
+    """Mess with the Zenoh messages of some key kinds and robots in a window of run time [start, end)."""
+
+    action: Literal["drop", "delay", "duplicate", "reorder"]
+    keys: list[Literal["perception", "control", "status", "truth"]] = msgspec.field(
+        default_factory=lambda: ["perception"])
+    robots: RobotList = []               # empty: every robot
+    start: NonNegative = 0.0             # s of run (simulated) time
+    end: PositiveOrInf = math.inf
+    probability: Probability = 1.0       # of each message in the window
+    delay: NonNegative = 0.0             # s (delay; reorder holds a message this long)
+    jitter: NonNegative = 0.0            # s, uniform extra delay
+
+
+class CanFault(_Table):
+    """Mess with the agents' WheelCommand frames (or flood the bus) in a window of run time."""
+
+    action: Literal["drop", "corrupt", "stale_alive", "wrong_dlc", "flood"]
+    robots: RobotList = []
+    start: NonNegative = 0.0
+    end: PositiveOrInf = math.inf
+    probability: Probability = 1.0
+    load: Probability = 0.3              # flood: share of the bitrate taken by unrelated frames
+    flood_id: Annotated[int, msgspec.Meta(ge=0, le=0x7FF)] = 0x7FF
+
+
+class ProcessFault(_Table):
+    """Do something to a process at run time ``at``: kill (and restart), stop (and continue)."""
+
+    action: Literal["kill", "stop", "kill_recorder", "kill_plant"]
+    at: NonNegative
+    robot: Annotated[int, msgspec.Meta(ge=1, le=64)] | None = None  # kill/stop: the agent
+    restart_after: NonNegative | None = None   # kill: restart the agent this many s later (wall time)
+    resume_after: NonNegative | None = None    # stop: SIGCONT this many s later (wall time)
+
+
+class Faults(_Table):
+    """Faults to inject during a distributed run (``formation sim`` ignores them); each is recorded."""
+
+    seed: Annotated[int, msgspec.Meta(ge=0)] = 0
+    zenoh: list[ZenohFault] = []
+    can: list[CanFault] = []
+    process: list[ProcessFault] = []
+
+
 class Scenario(_Table):
     """A complete run description."""
 
@@ -140,6 +189,7 @@ class Scenario(_Table):
     target: Target | None = None
     obstacles: list[Obstacle] = []
     metrics: Metrics = msgspec.field(default_factory=Metrics)
+    faults: Faults = msgspec.field(default_factory=Faults)
 
     def __post_init__(self) -> None:
         _check(self)
@@ -238,6 +288,15 @@ def _check(s: Scenario) -> None:
         _fail("target", "a target needs a leader (formation.leader)")
     if s.dt > s.duration:
         _fail("dt", f"step {s.dt} s is longer than the duration {s.duration} s")
+    for kind, faults in (("zenoh", s.faults.zenoh), ("can", s.faults.can)):
+        for k, f in enumerate(faults):
+            if f.end <= f.start:
+                _fail(f"faults.{kind}[{k}]", f"end {f.end} s must be after start {f.start} s")
+            if any(r > n for r in f.robots):
+                _fail(f"faults.{kind}[{k}].robots", f"robots are 1..{n}, got {f.robots}")
+    for k, f in enumerate(s.faults.process):
+        if f.action in ("kill", "stop") and (f.robot is None or f.robot > n):
+            _fail(f"faults.process[{k}].robot", f"{f.action} needs an agent 1..{n}, got {f.robot}")
 
 
 def _path_of(err: msgspec.ValidationError) -> tuple[str, str]:

@@ -180,6 +180,17 @@ class CanFrame(Message):
     signals: dict[str, Real]
 
 
+class FaultEvent(Message):
+    """A fault injected on purpose (scenario [faults]), said by the process that did it, so reports show cause and effect."""
+
+    t: Real                 # run time of the step it happened at
+    step: int
+    source: str             # who injected it: plant, agent/<id>, launcher
+    kind: str               # e.g. zenoh.drop, can.corrupt, process.kill
+    target: str             # what it hit: a key, a CAN id, a process
+    detail: str = ""
+
+
 SCHEMAS: dict[str, type[Message]] = {
     "formation.Perception": Perception,
     "formation.Control": Control,
@@ -188,6 +199,7 @@ SCHEMAS: dict[str, type[Message]] = {
     "formation.PlantStatus": PlantStatus,
     "formation.PlantStats": PlantStats,
     "formation.CanFrame": CanFrame,
+    "formation.FaultEvent": FaultEvent,
 }
 
 M = TypeVar("M", bound=Message)
