@@ -21,6 +21,7 @@ from ..bus.can_frames import database, status_filter
 from ..bus.keys import Keys
 from ..bus.meta import InfoServer, describe
 from ..bus.publisher import NumberedPublisher
+from ..bus.rejections import Rejections
 from ..bus.scenario import Scenario
 from ..bus.session import ZenohOptions, fetch_scenario, open_session
 from .program import RobotProgram, wheel_frame
@@ -57,7 +58,7 @@ class Agent:
         self.step = -1
         self.perceptions = 0
         self.commands = 0
-        self.rejected: dict[str, int] = {}
+        self.rejections = Rejections(log, f"robot {opts.robot_id} perception")
         self.alive = 0
         self._inbox: queue.Queue[tuple[bytes, float]] = queue.Queue()
         self._session: zenoh.Session | None = None
@@ -67,10 +68,7 @@ class Agent:
     # -- helpers -------------------------------------------------------------------------
 
     def _reject(self, kind: str, detail: str) -> None:
-        n = self.rejected.get(kind, 0)
-        self.rejected[kind] = n + 1
-        if n == 0:
-            log.warning("robot %d: rejected perception (%s): %s", self.id, kind, detail)
+        self.rejections.reject(kind, detail)
 
     def _set_state(self, state: schemas.AgentState, reason: str) -> None:
         if state != self.state:
@@ -82,7 +80,7 @@ class Agent:
         if self._status_pub is None:
             return
         msg = schemas.AgentStatus(id=self.id, state=self.state, reason=self.reason, step=max(self.step, 0),
-                                  perceptions=self.perceptions, commands=self.commands, rejected=dict(self.rejected))
+                                  perceptions=self.perceptions, commands=self.commands, rejected=self.rejections.as_dict())
         self._status_pub.put(schemas.encode(msg))
 
     def _send(self, bus, f1: float, f2: float, step: int, enable: bool) -> None:
@@ -146,17 +144,11 @@ class Agent:
                         self._set_state("safe_stop", f"no perception for {now - last_seen:.2f} s: zero force")
                         self._send(bus, 0.0, 0.0, self.step, enable=False)
                     continue
-                while not self._inbox.empty():  # act on the newest perception only
-                    self._reject("superseded", "a newer perception arrived before this one was used")
-                    payload, _ = self._inbox.get_nowait()
-                try:
-                    msg = schemas.decode(payload, schemas.Perception)
-                    self._check(msg, sc.n, len(sc.obstacles))
-                except schemas.MessageError as err:
-                    self._reject(err.kind, err.detail)
-                    continue
-                if msg.step <= self.step:
-                    self._reject("old_step", f"step {msg.step} after step {self.step}")
+                payloads = [payload]
+                while not self._inbox.empty():
+                    payloads.append(self._inbox.get_nowait()[0])
+                msg = self._newest_valid(payloads, sc)
+                if msg is None:
                     continue
                 cmd = program.step(msg)
                 self.step = msg.step
@@ -175,10 +167,37 @@ class Agent:
             token.undeclare()
             return 0
         finally:
+            self.rejections.flush()
             if bus is not None:
                 bus.shutdown()
             if self._session is not None:
                 self._session.close()
+
+    def _newest_valid(self, payloads: list[bytes], sc: Scenario) -> schemas.Perception | None:
+        """The newest valid perception among those waiting; every other one is counted as rejected.
+
+        Acting on the newest only keeps a slow agent current; choosing among the valid ones
+        means no garbage on the key can displace a real perception.
+        """
+        best: schemas.Perception | None = None
+        for payload in payloads:
+            try:
+                msg = schemas.decode(payload, schemas.Perception)
+                self._check(msg, sc.n, len(sc.obstacles))
+            except schemas.MessageError as err:
+                self._reject(err.kind, err.detail)
+                continue
+            if msg.step <= self.step:
+                self._reject("old_step", f"step {msg.step} after step {self.step}")
+            elif best is not None and msg.step == best.step:
+                self._reject("duplicate", f"step {msg.step} twice")
+            elif best is None or msg.step > best.step:
+                if best is not None:
+                    self._reject("superseded", f"step {best.step}: step {msg.step} arrived before it was used")
+                best = msg
+            else:
+                self._reject("superseded", f"step {msg.step}: step {best.step} arrived before it was used")
+        return best
 
     def _check(self, msg: schemas.Perception, n: int, obstacles: int) -> None:
         """Reject perceptions that are valid messages but not about this robot or this scenario."""

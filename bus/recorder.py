@@ -28,6 +28,7 @@ from .foxglove import FoxgloveViz
 from .keys import Keys
 from .meta import METADATA_PREFIX, InfoServer, ask, config_json, describe
 from .publisher import sequence_of
+from .rejections import Rejections
 from .recording import CONFIG_ATTACHMENT, Recorder
 from .session import ZenohOptions, fetch_scenario, open_session
 
@@ -85,7 +86,7 @@ class RecorderNode:
         self._q: queue.Queue = queue.Queue()
         self.finished = threading.Event()
         self.counts: dict[str, int] = {}
-        self.invalid: dict[str, int] = {}
+        self.rejections = Rejections(log, "recorder: messages")
         self._viz: FoxgloveViz | None = None
         self.gaps: dict[str, int] = {}
         self.first_seq: dict[str, int] = {}
@@ -185,7 +186,7 @@ class RecorderNode:
             info.undeclare()
             token.undeclare()
             log.info("recorder: wrote %d messages (%s); %s", sum(self.counts.values()),
-                     ", ".join(f"{k} {v}" for k, v in sorted(self.invalid.items())) or "none invalid",
+                     ", ".join(f"{k} {v}" for k, v in sorted(self.rejections.counts.items())) or "none invalid",
                      ", ".join(f"{t}: {n} missing" for t, n in sorted(self.gaps.items()) if n)
                      or "no sequence gaps")
             return 0
@@ -218,7 +219,7 @@ class RecorderNode:
             "gaps": json.dumps(self.gaps, sort_keys=True),
             "first_sequence": json.dumps(self.first_seq, sort_keys=True),
             "reordered": json.dumps(self.reordered, sort_keys=True),
-            "invalid": json.dumps(self.invalid, sort_keys=True),
+            "invalid": json.dumps(self.rejections.as_dict(), sort_keys=True),
         })
         rec.add_attachment(CONFIG_ATTACHMENT, "application/json", config_json(self.described))
 
@@ -245,7 +246,7 @@ class RecorderNode:
             try:
                 msg = schemas.decode(data, cls)
             except schemas.MessageError as err:
-                self.invalid[err.kind] = self.invalid.get(err.kind, 0) + 1
+                self.rejections.reject(err.kind, f"{topic}: {err.detail}")
                 return
             pub_ns, seq = extra
             if seq is not None:

@@ -54,6 +54,7 @@ import zenoh
 from can.typechecking import CanFilters
 
 from .keys import Keys, check_run_id
+from .rejections import Rejections
 from .session import ZenohOptions, open_session
 
 log = logging.getLogger(__name__)
@@ -187,6 +188,7 @@ class ZenohCanBus(can.BusABC):
         """Frames lost because the receive queue was full."""
         self.malformed = 0
         """Samples on the key that were not valid frames (ignored)."""
+        self._rejections = Rejections(log, self.channel_info)
         self.last_sender_timestamp: float | None = None
         """The sender's time.time() at send of the frame :meth:`recv` returned last."""
         self._sender = secrets.randbits(64)
@@ -223,7 +225,7 @@ class ZenohCanBus(can.BusABC):
             flags, dlc, can_id, sender, sent, data = decode_frame(sample.payload.to_bytes())
         except ValueError as exc:
             self.malformed += 1
-            log.warning("%s: ignoring a malformed frame: %s", self.key, exc)
+            self._rejections.reject("malformed", f"{self.key}: {exc}")
             return
         own = sender == self._sender
         if own and not self.receive_own_messages:

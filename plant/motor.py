@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from ..agent.potential import FloatArray
 from ..bus.can_frames import DriverStatus, Fault, FrameError, WheelCommand, decode_frame, encode_status, node_of
+from ..bus.rejections import Rejections
 
 
 def apply(f1: FloatArray, f2: FloatArray, limit: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -41,8 +42,10 @@ _FAULT_OF_REJECTION: dict[str, Fault] = {
 class DriverBank:
     """The motor drivers of robots 1..n on one CAN bus: check each WheelCommand frame, apply the latest valid one."""
 
-    def __init__(self, n: int, force_limit: FloatArray, watchdog: float = 0.05) -> None:
+    def __init__(self, n: int, force_limit: FloatArray, watchdog: float = 0.05,
+                 rejections: Rejections | None = None) -> None:
         self.n = n
+        self.rejections = rejections
         self.force_limit = np.broadcast_to(np.asarray(force_limit, dtype=np.float64), (n,)).copy()
         self.watchdog = watchdog
         self.f1 = np.zeros(n)
@@ -65,8 +68,11 @@ class DriverBank:
             return None
         return node - 1 if kind == "command" and node <= self.n else None
 
-    def _count(self, kind: str, robot: int | None) -> None:
+    def _count(self, kind: str, robot: int | None, detail: str = "") -> None:
         self.counts[kind] += 1
+        if self.rejections is not None and kind != "alive_skip":  # a skip is applied, only noted
+            who = f"robot {robot + 1}" if robot is not None else "unattributed frame"
+            self.rejections.reject(kind, f"{who}: {detail}" if detail else who)
         if robot is not None:
             self.robot_counts[robot][kind] += 1
             self.events[robot] |= int(_FAULT_OF_REJECTION.get(kind, 0))
@@ -76,13 +82,13 @@ class DriverBank:
         try:
             cmd = decode_frame(frame)
         except FrameError as e:
-            self._count(e.kind, self._robot_of(frame))
+            self._count(e.kind, self._robot_of(frame), e.detail)
             return None
         if not isinstance(cmd, WheelCommand):
             self._count("not_command", None)
             return None
         if not 1 <= cmd.node <= self.n:
-            self._count("node", None)
+            self._count("node", None, f"node {cmd.node} (robots 1..{self.n})")
             return None
         i = cmd.node - 1
         if now - self.received[i] <= self.watchdog:
@@ -91,7 +97,7 @@ class DriverBank:
             if problem is None and (cmd.step - self.step[i]) % 65536 >= 32768:
                 problem = "stale"
             if problem is not None:
-                self._count(problem, i)
+                self._count(problem, i, f"alive {cmd.alive}, step {cmd.step}")
                 return None
             if delta > 1:
                 self._count("alive_skip", i)

@@ -29,6 +29,7 @@ from ..bus.can_frames import FORCE_MAX, WheelCommand, bus_load, command_filter, 
 from ..bus.keys import Keys
 from ..bus.meta import InfoServer, describe
 from ..bus.publisher import NumberedPublisher
+from ..bus.rejections import Rejections
 from ..bus.scenario import Scenario, ScenarioError
 from ..bus.session import ZenohOptions, open_session
 from ..bus.wire import perception_messages, truth_message
@@ -103,7 +104,8 @@ class Plant:
         self.sc = sc
         self.keys = Keys(opts.run)
         self.world = World(sc)
-        self.drivers = DriverBank(sc.n, self.world.force_limit, watchdog=opts.watchdog)
+        self.drivers = DriverBank(sc.n, self.world.force_limit, watchdog=opts.watchdog,
+                                  rejections=Rejections(log, "plant: motor drivers"))
         self.timing = Timing(sc.n, sc.steps)
         self.live: set[int] = set()
         self._cond = threading.Condition()
@@ -213,6 +215,8 @@ class Plant:
             log.info("plant: %s after %.1f s", self.state, time.monotonic() - start)
             return 0 if self.state == "finished" else 1
         finally:
+            if self.drivers.rejections is not None:
+                self.drivers.rejections.flush()
             self._reader_stop.set()
             if reader is not None:
                 reader.join(timeout=1.0)

@@ -63,6 +63,10 @@ class Report(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     runtime: Annotated[PlantStats | None, _f(
         "distributed runs: the plant's statistics (per-robot latency p50/p99/max, late, missed, timeouts; "
         "motor-driver rejections; CAN frames and bus load); null for formation sim")] = None
+    rejections: Annotated[dict[str, dict[str, int]] | None, _f(
+        "distributed runs: input rejected per process (agent/<id>: perceptions, plant/drivers: CAN frames, "
+        "recorder: messages) and kind (undecodable, invalid, version, old_step, superseded, checksum, dlc, ...); "
+        "null for formation sim")] = None
 
 
 def report_keys() -> dict[str, str]:
@@ -172,5 +176,5 @@ def compute_report(s: RunSeries, *, errors: np.ndarray | None = None, W: np.ndar
         leader_target_distance_final=lead_final, time_to_reach=t_reach,
         lyapunov_initial=float(W[0]), lyapunov_final=float(W[-1]), lyapunov_rises=rises,
         saturated_fraction=float(s.saturated.mean()) if s.saturated is not None else None,
-        runtime=s.plant_stats,
+        runtime=s.plant_stats, rejections=s.rejections,
     )

@@ -61,7 +61,7 @@ def report_table(report: Report) -> Table:
     table.add_column("key", style="bold")
     table.add_column("value", justify="right")
     for key, value in report_dict(report).items():
-        if key == "runtime":
+        if key in ("runtime", "rejections"):
             continue
         style = "red" if key == "outcome" and value in ("local_minimum", "not_settled") else None
         table.add_row(key, fmt(value), style=style)
@@ -95,6 +95,11 @@ def notes(report: Report) -> list[str]:
         out.append("still moving at the end with the goal not reached: a longer duration may be needed")
     elif report.outcome == "reached_not_formed":
         out.append("the leader reached the target but the formation is not within the threshold")
+    rejected = {who: kinds for who, kinds in (report.rejections or {}).items()
+                if sum(n for k, n in kinds.items() if k != "superseded")}
+    if rejected:
+        out.append("rejected input: " + "; ".join(
+            f"{who} " + ", ".join(f"{k} {n}" for k, n in sorted(kinds.items())) for who, kinds in rejected.items()))
     for ch in report.runtime.can if report.runtime is not None else []:
         if ch.load_max > 1.0:
             out.append(f"CAN {ch.channel} carried {ch.frames_per_s:.0f} frames/s = {ch.load_min:.0%}-{ch.load_max:.0%} "

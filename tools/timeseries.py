@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,7 @@ class RunSeries:
     contacts: list[list[schemas.Contact]]
     saturated: np.ndarray | None   # (T, N) bool, from control telemetry where recorded
     plant_stats: schemas.PlantStats | None = None  # distributed runs only
+    rejections: dict[str, dict[str, int]] | None = None  # distributed runs: rejected input per process and kind
 
     @property
     def positions(self) -> np.ndarray:
@@ -68,8 +70,26 @@ def load_series(rec: Recording) -> RunSeries:
     if STATS_TOPIC in rec.topics:
         for r in rec.messages([STATS_TOPIC]):
             stats = r.message
+    rejections = _rejections(rec, stats)
     return RunSeries(
         scenario=rec.scenario, step=step, t=col("t"), x=col("x"), y=col("y"), theta=col("theta"),
         v=col("v"), omega=col("omega"), f1=col("f1"), f2=col("f2"),
-        contacts=[m.contacts for m in rows], saturated=saturated, plant_stats=stats,
+        contacts=[m.contacts for m in rows], saturated=saturated, plant_stats=stats, rejections=rejections,
     )
+
+
+def _rejections(rec: Recording, stats: schemas.PlantStats | None) -> dict[str, dict[str, int]] | None:
+    """Rejected input per process and kind: each agent's last status, the motor drivers, the recorder."""
+    status_topics = [t for t in rec.topics if t.startswith("robot/") and t.endswith("/status")]
+    if stats is None and not status_topics:
+        return None
+    out: dict[str, dict[str, int]] = {}
+    for r in rec.messages(status_topics):
+        assert isinstance(r.message, schemas.AgentStatus)
+        out[f"agent/{r.message.id}"] = dict(r.message.rejected)
+    if stats is not None:
+        out["plant/drivers"] = dict(stats.rejected)
+    recorder = rec.metadata.get("recorder", {}).get("invalid")
+    if recorder:
+        out["recorder"] = {str(k): int(v) for k, v in json.loads(recorder).items()}
+    return {k: v for k, v in sorted(out.items())}
