@@ -1,0 +1,29 @@
+# One image for every process of a distributed run: plant, recorder and agents.
+#
+#   docker build -f docker/Dockerfile -t formation .       # from the repository root
+#   docker run --rm formation --help
+#
+# The build context is either the repository (the project is installed from source, its
+# dependencies from the package index) or a wheelhouse holding a formation wheel and all
+# its dependencies (`pip wheel -w DIR .`), installed offline with no network at all; the
+# CI build (tools/containers.py) uses the latter with --network none.
+ARG BASE=python:3.11-slim
+FROM ${BASE}
+
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
+COPY . /src
+RUN python3 -m venv /opt/formation \
+ && if ls /src/formation-*.whl >/dev/null 2>&1; then \
+        /opt/formation/bin/pip install -q --no-index --find-links /src formation; \
+    else \
+        /opt/formation/bin/pip install -q /src; \
+    fi \
+ && rm -rf /src \
+ && /opt/formation/bin/formation --version
+
+# HOME=/tmp so that any --user works (matplotlib and Zenoh want a writable home).
+ENV PATH=/opt/formation/bin:$PATH PYTHONUNBUFFERED=1 HOME=/tmp MPLBACKEND=Agg
+LABEL org.opencontainers.image.title="formation" \
+      org.opencontainers.image.description="plant, recorder and agent processes of a formation run"
+ENTRYPOINT ["formation"]
+CMD ["--help"]
