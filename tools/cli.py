@@ -236,6 +236,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     sc, _ = read_scenario(args.scenario, args.set)
     run_dir = _run_dir(args.out, sc.name, args.force)
     launcher = Launcher(args.scenario, sc, args.set, run_dir, mode=args.mode, can=args.can, secure=args.secure)
+    if args.spawn == "container":
+        launcher.use_containers(args.image)
+        if not args.quiet:
+            console.print(f"every process in a container of [bold]{escape(args.image)}[/] (host network)")
     if not args.quiet:
         console.print(f"run [bold]{launcher.run_id}[/]: {sc.n} agents, {args.mode}, plant at {launcher.endpoint}")
         if launcher.security:
@@ -281,6 +285,21 @@ def cmd_certs(args: argparse.Namespace) -> int:
                   f"(keys and configs mode 0600)")
     for name in ["plant", "recorder", "launcher", *(f"agent-{i}" for i in sec.agents)]:
         console.print(f"  {name:10} --zenoh-config {sec.config(name)}", highlight=False)
+    return 0
+
+
+def cmd_compose(args: argparse.Namespace) -> int:
+    """Write the docker-compose file of a scenario: plant, recorder and one agent service per robot."""
+    from .containers import compose_for
+
+    sc, _ = read_scenario(args.scenario, args.set)
+    text = compose_for(args.scenario, sc.n, args.output, args.set)
+    if args.output is None:
+        sys.stdout.write(text)
+    else:
+        args.output.write_text(text)
+        err_console.print(f"{args.output}: plant, recorder and {sc.n} agents; start with "
+                          f"'docker-compose -f {args.output} up'", highlight=False)
     return 0
 
 
@@ -512,6 +531,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep: deterministic, equals formation sim; realtime: 5 ms wall-clock steps")
     p.add_argument("--can", default="auto", help="CAN bus for the wheel-force frames (see formation agent --help)")
+    p.add_argument("--spawn", choices=["process", "container"], default="process",
+                   help="process: each child a local process; container: each a 'docker run' of --image "
+                        "(host network, the run directory bind-mounted)")
+    p.add_argument("--image", default="formation:latest",
+                   help="image for --spawn container, built from docker/Dockerfile (default formation:latest)")
     p.add_argument("-o", "--out", type=Path, help="run directory (default runs/<scenario>-<time>/)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, as for sim")
     p.add_argument("--force", action="store_true", help="overwrite a run already in --out")
@@ -561,6 +585,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite --output")
     runtime_args(p, "recorder")
     p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("compose", help="write a docker-compose file for a scenario: plant, recorder and one "
+                                       "agent container per robot (see docker/compose.yml)")
+    p.add_argument("scenario", type=Path, help="scenario TOML file; its directory is mounted into the containers")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, as for sim "
+                   "(passed on to the plant)")
+    p.add_argument("-o", "--output", type=Path, help="compose file to write (default: standard output)")
+    p.set_defaults(func=cmd_compose)
 
     p = sub.add_parser("info", help="what a recording holds: run summary, per-channel counts, rates, gaps")
     p.add_argument("run", type=Path, help="run directory or .mcap file")

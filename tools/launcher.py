@@ -5,13 +5,19 @@ process with its log in ``<run dir>/logs/``, follows the plant's status for the 
 bar, and on any exit (end of run, Ctrl-C, a child's crash) stops every child: SIGTERM,
 then SIGKILL after a grace period. Children also get SIGTERM from the kernel if the
 launcher itself dies (PR_SET_PDEATHSIG), so no agent outlives it.
+
+With ``use_containers`` each child is instead a ``docker run`` of the project image
+(``ContainerSpawn``), supervised the same way; stopping also stops and removes every
+container the run started.
 """
 
 from __future__ import annotations
 
 import ctypes
 import os
+import re
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -30,6 +36,8 @@ from ..bus.session import client_options, open_session
 
 PR_SET_PDEATHSIG = 1
 RECORDER_GRACE = 15.0  # s the recorder may take to finalize after the plant ends
+DEFAULT_IMAGE = "formation:latest"
+CONTAINER_LABEL = "formation.run"  # its value is the run id, on every container of a run
 
 
 def free_port() -> int:
@@ -102,6 +110,75 @@ class ChildFailed(RuntimeError):
     """A process of the run exited with an error before the run finished."""
 
 
+class ProcessSpawn:
+    """Children as local processes, ``python -m formation.tools.cli ...`` (the default)."""
+
+    def prepare(self) -> None:
+        """Nothing to check before the first child."""
+
+    def argv(self, name: str, args: list[str]) -> list[str]:
+        """The command line of child ``name``."""
+        return [sys.executable, "-m", "formation.tools.cli", *args]
+
+    def stop(self, names: list[str], grace: float) -> None:
+        """Nothing beyond the launcher's signals: each child is its own process."""
+
+    def cleanup(self) -> None:
+        """Nothing outlives an exited child."""
+
+
+class ContainerSpawn:
+    """Children as containers of one image, each a foreground ``docker run`` supervised like a process.
+
+    Every container is in the host's network namespace (the plant listens on loopback as a
+    process would), runs as the launcher's user in the launcher's working directory, and
+    sees the run directory and the scenario's directory at their own paths, so every
+    argument means inside what it means outside. ``docker run`` forwards SIGTERM and SIGINT
+    to its container; ``stop`` stops the containers themselves and ``cleanup`` force-removes
+    any left with the run's label, so none outlives the run.
+    """
+
+    def __init__(self, image: str, run_id: str, mounts: list[tuple[Path, bool]], docker: str = "docker") -> None:
+        self.image, self.run_id, self.docker = image, run_id, docker
+        self.mounts = mounts  # (host path, read-only)
+
+    def container(self, name: str) -> str:
+        """The container name of child ``name``."""
+        return re.sub(r"[^A-Za-z0-9_.-]", "-", f"formation-{self.run_id}-{name}")
+
+    def _docker(self, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+        return subprocess.run([self.docker, *args], capture_output=True, text=True, timeout=timeout)
+
+    def prepare(self) -> None:
+        """ChildFailed unless the docker CLI runs and the image is there (no registry to pull from)."""
+        if shutil.which(self.docker) is None:
+            raise ChildFailed(f"--spawn container needs the docker CLI ({self.docker!r} not found)")
+        r = self._docker("image", "inspect", self.image)
+        if r.returncode != 0:
+            raise ChildFailed(f"no image {self.image!r} ({r.stderr.strip()}); build it with "
+                              f"'docker build -f docker/Dockerfile -t {self.image} .'")
+
+    def argv(self, name: str, args: list[str]) -> list[str]:
+        """``docker run`` of child ``name``: host network, the run's label, the mounts, the image's ``formation``."""
+        volumes = [a for path, ro in self.mounts for a in ("-v", f"{path}:{path}{':ro' if ro else ''}")]
+        return [self.docker, "run", "--rm", "--init", "--name", self.container(name),
+                "--label", f"{CONTAINER_LABEL}={self.run_id}", "--network", "host",
+                "--user", f"{os.getuid()}:{os.getgid()}", "-w", os.getcwd(), *volumes,
+                "-e", "PYTHONUNBUFFERED=1", self.image, *args]
+
+    def stop(self, names: list[str], grace: float) -> None:
+        """``docker stop`` (SIGTERM, SIGKILL after ``grace``) the containers of children still running."""
+        if names:
+            self._docker("stop", "--time", str(max(1, round(grace))), *map(self.container, names),
+                         timeout=grace + 30)
+
+    def cleanup(self) -> None:
+        """Force-remove every container that still carries this run's label."""
+        ids = self._docker("ps", "-aq", "--filter", f"label={CONTAINER_LABEL}={self.run_id}").stdout.split()
+        if ids:
+            self._docker("rm", "-f", *ids)
+
+
 class Launcher:
     """Starts and supervises the processes of one distributed run."""
 
@@ -123,12 +200,21 @@ class Launcher:
             self.endpoint = f"tls/127.0.0.1:{port}"
         self.children: list[Child] = []
         self.logs = run_dir / "logs"
+        self.spawner: ProcessSpawn | ContainerSpawn = ProcessSpawn()
+
+    def use_containers(self, image: str = DEFAULT_IMAGE, docker: str = "docker") -> None:
+        """Start every child as a container of ``image`` instead of a process (before ``start``)."""
+        run_dir, scenarios = self.run_dir.resolve(), self.scenario_path.resolve().parent
+        mounts = [(run_dir, False)]
+        if scenarios != run_dir:
+            mounts.append((scenarios, True))
+        self.spawner = ContainerSpawn(image, self.run_id, mounts, docker)
 
     def _spawn(self, name: str, args: list[str]) -> Child:
         self.logs.mkdir(parents=True, exist_ok=True)
         log = self.logs / f"{name}.log"
         with open(log, "wb") as f:
-            proc = subprocess.Popen([sys.executable, "-m", "formation.tools.cli", *args], stdout=f,
+            proc = subprocess.Popen(self.spawner.argv(name, args), stdout=f,
                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     preexec_fn=_die_with_parent, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         child = Child(name, proc, log)
@@ -141,6 +227,7 @@ class Launcher:
 
     def start(self) -> None:
         """Start the plant, the recorder and every agent."""
+        self.spawner.prepare()
         sets = [a for s in self.overrides for a in ("--set", s)]
         common = ["--run", self.run_id, "--can", self.can]
         self.plant = self._spawn("plant", ["plant", str(self.scenario_path), *sets, *common, "--listen",
@@ -192,6 +279,7 @@ class Launcher:
 
     def stop_all(self, grace: float = 2.0) -> None:
         """SIGTERM every child still running, SIGKILL what is left after ``grace`` seconds."""
+        self.spawner.stop([c.name for c in self.children if c.proc.poll() is None], grace)
         for child in self.children:
             if child.proc.poll() is None:
                 child.proc.send_signal(signal.SIGTERM)
@@ -202,3 +290,4 @@ class Launcher:
             except subprocess.TimeoutExpired:
                 child.proc.kill()
                 child.proc.wait()
+        self.spawner.cleanup()
