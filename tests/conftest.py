@@ -44,3 +44,6 @@ def pytest_configure(config: pytest.Config) -> None:
         "(FORMATION_INSIDE_UML=1), started by tests/test_vcan.py on the host")
     config.addinivalue_line(
         "markers", "distributed: starts plant, recorder and agent processes (formation run); slow")
+    config.addinivalue_line(
+        "markers", "container: builds the project image and runs containers on a private dockerd "
+        "(tests/test_containers.py); FORMATION_REQUIRE_CONTAINERS=1 makes it fail instead of skip")
