@@ -18,6 +18,7 @@ import zenoh
 from ..bus import schemas
 from ..bus.can_bus import open_can_bus
 from ..bus.can_frames import database, status_filter
+from ..bus.faults import CanFaults, FaultyPublisher, Injector
 from ..bus.keys import Keys
 from ..bus.meta import InfoServer, describe
 from ..bus.publisher import NumberedPublisher
@@ -56,13 +57,15 @@ class Agent:
         self.state: schemas.AgentState = "booting"
         self.reason = "starting"
         self.step = -1
+        self.t = 0.0  # run time of the perception acted on last
         self.perceptions = 0
         self.commands = 0
         self.rejections = Rejections(log, f"robot {opts.robot_id} perception")
         self.alive = 0
         self._inbox: queue.Queue[tuple[bytes, float]] = queue.Queue()
         self._session: zenoh.Session | None = None
-        self._status_pub: NumberedPublisher | None = None
+        self._status_pub: NumberedPublisher | FaultyPublisher | None = None
+        self._can_faults: CanFaults | None = None
         self.plant_done: str | None = None
 
     # -- helpers -------------------------------------------------------------------------
@@ -85,7 +88,11 @@ class Agent:
 
     def _send(self, bus, f1: float, f2: float, step: int, enable: bool) -> None:
         self.alive = (self.alive + 1) % 16
-        bus.send(wheel_frame(self.id, f1, f2, step, self.alive, enable))
+        frame = wheel_frame(self.id, f1, f2, step, self.alive, enable)
+        if self._can_faults is not None:
+            frame, self.alive = self._can_faults.apply(frame, self.alive, self.t, step)
+        if frame is not None:
+            bus.send(frame)
         self.commands += 1
 
     def _on_perception(self, sample: zenoh.Sample) -> None:
@@ -105,7 +112,7 @@ class Agent:
     def run(self) -> int:
         """Boot, serve perceptions until stopped, clean up. Returns a process exit code."""
         o = self.opts
-        bus = None
+        bus = injector = None
         try:
             log.info("robot %d: starting in run %s, connecting to %s", self.id, o.run, ", ".join(o.zenoh.connect))
             self._session = session = open_session(o.zenoh)
@@ -118,6 +125,10 @@ class Agent:
                 log.error("robot %d: --id %d is not in the scenario, which has robots 1..%d", self.id, self.id, sc.n)
                 return 2
             program = RobotProgram(sc, self.id)
+            injector = Injector.for_agent(sc, self.id, session, self.keys)
+            if injector is not None:
+                self._status_pub = injector.wrap(self._status_pub, "status", self.id)
+                self._can_faults = injector.can
             database()  # load the DBC now, not inside the first step's deadline
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
                                           can_filters=[status_filter(self.id)])
@@ -126,6 +137,8 @@ class Agent:
             sub = session.declare_subscriber(self.keys.perception(self.id), self._on_perception)
             plant_sub = session.declare_subscriber(self.keys.plant_status, self._on_plant_status)
             telemetry = NumberedPublisher(session, self.keys.control(self.id))
+            if injector is not None:
+                telemetry = injector.wrap(telemetry, "control", self.id)
             # Announced only once it can hear its perception: the plant starts on these tokens.
             token = session.liveliness().declare_token(self.keys.alive("agent", self.id))
             self._set_state("waiting", "waiting for the plant's first perception")
@@ -151,7 +164,7 @@ class Agent:
                 if msg is None:
                     continue
                 cmd = program.step(msg)
-                self.step = msg.step
+                self.step, self.t = msg.step, msg.t
                 self.perceptions += 1
                 last_seen = time.monotonic()
                 self._send(bus, cmd.f1, cmd.f2, msg.step, enable=True)
@@ -168,6 +181,8 @@ class Agent:
             return 0
         finally:
             self.rejections.flush()
+            if injector is not None:
+                injector.close()
             if bus is not None:
                 bus.shutdown()
             if self._session is not None:

@@ -28,6 +28,16 @@ class NumberedPublisher:
         self._pub.put(payload, attachment=_SEQ.pack(self.sent))
         self.sent += 1
 
+    def take(self) -> int:
+        """Use up the next sequence number without sending (a message sent later, twice or never: bus.faults)."""
+        seq = self.sent
+        self.sent += 1
+        return seq
+
+    def put_numbered(self, payload: bytes, seq: int) -> None:
+        """Publish ``payload`` with a number taken before by :meth:`take`."""
+        self._pub.put(payload, attachment=_SEQ.pack(seq))
+
     def undeclare(self) -> None:
         """Withdraw the publisher (the session's close does it too)."""
         self._pub.undeclare()

@@ -189,6 +189,7 @@ class FaultEvent(Message):
     kind: str               # e.g. zenoh.drop, can.corrupt, process.kill
     target: str             # what it hit: a key, a CAN id, a process
     detail: str = ""
+    count: Annotated[int, msgspec.Meta(ge=1)] = 1   # messages or frames it stands for (one event per step and kind)
 
 
 SCHEMAS: dict[str, type[Message]] = {

@@ -26,6 +26,7 @@ import zenoh
 from ..bus import schemas
 from ..bus.can_bus import open_can_bus
 from ..bus.can_frames import FORCE_MAX, WheelCommand, bus_load, command_filter, database
+from ..bus.faults import Injector
 from ..bus.keys import Keys
 from ..bus.meta import InfoServer, describe
 from ..bus.publisher import NumberedPublisher
@@ -113,6 +114,7 @@ class Plant:
         self._expected_step = -1
         self._frames = 0
         self._frames_sent = 0
+        self._flood_frames = 0
         self.overruns = 0
         self.recorder_alive = False
         self.state: Literal["waiting", "running", "finished", "stopped"] = "waiting"
@@ -188,6 +190,11 @@ class Plant:
             truth = NumberedPublisher(session, self.keys.truth)
             status = NumberedPublisher(session, self.keys.plant_status)
             stats_pub = NumberedPublisher(session, self.keys.plant_stats)
+            injector = Injector.for_plant(sc, session, self.keys)
+            if injector is not None:
+                handles.append(injector)  # before the publishers: its close sends what it delayed
+                perception = [injector.wrap(p, "perception", i + 1) for i, p in enumerate(perception)]
+                truth = injector.wrap(truth, "truth")
             handles += [*perception, truth, status, stats_pub]
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
                                           can_filters=[command_filter(i) for i in range(1, sc.n + 1)])
@@ -205,8 +212,12 @@ class Plant:
             else:
                 self.state = "running"
                 t_run = time.monotonic()
+                if injector is not None:
+                    injector.start_flood(bus, o.bitrate, lambda: (self.world.time, self.world.step_index))
                 (self._lockstep if o.mode == "lockstep" else self._realtime)(perception, truth, status, bus)
                 wall = time.monotonic() - t_run
+                if injector is not None:
+                    self._flood_frames = injector.stop_flood()
                 self.state = "stopped" if o.stop.is_set() else "finished"
                 stats = self._stats(wall, transport)
                 stats_pub.put(schemas.encode(stats))
@@ -344,7 +355,7 @@ class Plant:
         self._publish_truth(truth, bus, self._apply_and_advance(self.sc.steps, last_t, now), now)
 
     def _stats(self, wall: float, transport: str) -> schemas.PlantStats:
-        frames = self._frames + self._frames_sent
+        frames = self._frames + self._frames_sent + self._flood_frames
         rate = frames / wall if wall > 0 else 0.0
         lo, hi = bus_load(rate, self.opts.bitrate)
         channel = str(self.channel)
