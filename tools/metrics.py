@@ -67,6 +67,10 @@ class Report(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         "distributed runs: input rejected per process (agent/<id>: perceptions, plant/drivers: CAN frames, "
         "recorder: messages) and kind (undecodable, invalid, version, old_step, superseded, checksum, dlc, ...); "
         "null for formation sim")] = None
+    faults_injected: Annotated[dict[str, int] | None, _f(
+        "distributed runs: faults injected on purpose (scenario [faults]) per kind (zenoh.drop, zenoh.delay, "
+        "can.corrupt, can.flood, ...), in messages or frames, from the recorded FaultEvents; null for formation sim"
+        )] = None
 
 
 def report_keys() -> dict[str, str]:
@@ -176,5 +180,5 @@ def compute_report(s: RunSeries, *, errors: np.ndarray | None = None, W: np.ndar
         leader_target_distance_final=lead_final, time_to_reach=t_reach,
         lyapunov_initial=float(W[0]), lyapunov_final=float(W[-1]), lyapunov_rises=rises,
         saturated_fraction=float(s.saturated.mean()) if s.saturated is not None else None,
-        runtime=s.plant_stats, rejections=s.rejections,
+        runtime=s.plant_stats, rejections=s.rejections, faults_injected=s.faults_injected,
     )

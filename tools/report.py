@@ -61,7 +61,7 @@ def report_table(report: Report) -> Table:
     table.add_column("key", style="bold")
     table.add_column("value", justify="right")
     for key, value in report_dict(report).items():
-        if key in ("runtime", "rejections"):
+        if key in ("runtime", "rejections", "faults_injected"):  # tables and notes of their own
             continue
         style = "red" if key == "outcome" and value in ("local_minimum", "not_settled") else None
         table.add_row(key, fmt(value), style=style)
@@ -95,6 +95,9 @@ def notes(report: Report) -> list[str]:
         out.append("still moving at the end with the goal not reached: a longer duration may be needed")
     elif report.outcome == "reached_not_formed":
         out.append("the leader reached the target but the formation is not within the threshold")
+    if report.faults_injected:  # the cause, right before its effects
+        out.append("faults injected (scenario [faults]): "
+                   + ", ".join(f"{k} {n}" for k, n in report.faults_injected.items()))
     rejected = {who: kinds for who, kinds in (report.rejections or {}).items()
                 if sum(n for k, n in kinds.items() if k != "superseded")}
     if rejected:

@@ -30,6 +30,7 @@ class RunSeries:
     saturated: np.ndarray | None   # (T, N) bool, from control telemetry where recorded
     plant_stats: schemas.PlantStats | None = None  # distributed runs only
     rejections: dict[str, dict[str, int]] | None = None  # distributed runs: rejected input per process and kind
+    faults_injected: dict[str, int] | None = None  # distributed runs: messages/frames hit per injected fault kind
 
     @property
     def positions(self) -> np.ndarray:
@@ -49,7 +50,7 @@ def load_series(rec: Recording) -> RunSeries:
     bad = [m.step for m in rows if len(m.x) != n]
     if bad:
         raise RecordingError(f"{rec.path}: {TRUTH_TOPIC} at step {bad[0]} has {len(rows[0].x)} robots, scenario has {n}")
-    rows.sort(key=lambda m: m.step)
+    rows = sorted({m.step: m for m in rows}.values(), key=lambda m: m.step)  # a step received twice counts once
     step = np.array([m.step for m in rows])
     index = {s: i for i, s in enumerate(step.tolist())}
 
@@ -71,11 +72,25 @@ def load_series(rec: Recording) -> RunSeries:
         for r in rec.messages([STATS_TOPIC]):
             stats = r.message
     rejections = _rejections(rec, stats)
+    faults = _faults_injected(rec, stats)
     return RunSeries(
         scenario=rec.scenario, step=step, t=col("t"), x=col("x"), y=col("y"), theta=col("theta"),
         v=col("v"), omega=col("omega"), f1=col("f1"), f2=col("f2"),
         contacts=[m.contacts for m in rows], saturated=saturated, plant_stats=stats, rejections=rejections,
+        faults_injected=faults,
     )
+
+
+def _faults_injected(rec: Recording, stats: schemas.PlantStats | None) -> dict[str, int] | None:
+    """Messages or frames hit per kind of injected fault (scenario [faults]), from the recorded FaultEvents."""
+    topics = [t for t in rec.topics if t.startswith("faults/")]
+    if stats is None and not topics:
+        return None
+    counts: dict[str, int] = {}
+    for r in rec.messages(topics) if topics else ():
+        assert isinstance(r.message, schemas.FaultEvent)
+        counts[r.message.kind] = counts.get(r.message.kind, 0) + r.message.count
+    return dict(sorted(counts.items()))
 
 
 def _rejections(rec: Recording, stats: schemas.PlantStats | None) -> dict[str, dict[str, int]] | None:
