@@ -1,8 +1,9 @@
 """The agent as an embedded program: one robot's controller between Zenoh perception and CAN.
 
 States: booting (session, scenario) -> waiting (for the plant's first perception) ->
-running <-> safe_stop (no perception for ``perception_timeout``: zero force, Enable=0,
-said on the status key) -> stopped (SIGTERM/Ctrl-C, or the plant finished).
+running <-> safe_stop (no perception for ``perception_timeout``, or the plant's liveliness
+token gone: zero force, Enable=0, said on the status key) -> stopped (SIGTERM/Ctrl-C, the
+plant finished, or with ``on_plant_loss="exit"`` the plant gone for ``plant_loss_timeout``).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import zenoh
 
@@ -28,6 +30,7 @@ from ..bus.session import ZenohOptions, fetch_scenario, open_session
 from .program import RobotProgram, wheel_frame
 
 log = logging.getLogger("formation.agent")
+PLANT_LOST_EXIT = 3  # the exit code after giving up on a lost plant (on_plant_loss="exit")
 
 
 @dataclass
@@ -44,6 +47,8 @@ class AgentOptions:
     scenario: Scenario | None = None
     boot_timeout: float = 30.0
     exit_with_plant: bool = True
+    on_plant_loss: Literal["exit", "wait"] = "wait"  # plant gone: leave after plant_loss_timeout, or stay safe
+    plant_loss_timeout: float = 2.0
     stop: threading.Event = field(default_factory=threading.Event)
 
 
@@ -67,6 +72,8 @@ class Agent:
         self._status_pub: NumberedPublisher | FaultyPublisher | None = None
         self._can_faults: CanFaults | None = None
         self.plant_done: str | None = None
+        self._plant_lost: float | None = None  # monotonic time the plant's liveliness token went
+        self.safe_frames = 0  # zero-force frames (Enable=0) sent in safe stop and at the end
 
     # -- helpers -------------------------------------------------------------------------
 
@@ -107,6 +114,14 @@ class Agent:
             self.plant_done = status.state
             self.opts.stop.set()
 
+    def _on_plant_alive(self, sample: zenoh.Sample) -> None:
+        """The plant's liveliness token: it goes when the plant dies (at once) or hangs (after its lease)."""
+        if sample.kind == zenoh.SampleKind.DELETE:
+            log.warning("robot %d: the plant's liveliness token is gone", self.id)
+            self._plant_lost = time.monotonic()
+        else:
+            self._plant_lost = None
+
     # -- main loop -----------------------------------------------------------------------
 
     def run(self) -> int:
@@ -136,6 +151,8 @@ class Agent:
             info.update(can=transport)
             sub = session.declare_subscriber(self.keys.perception(self.id), self._on_perception)
             plant_sub = session.declare_subscriber(self.keys.plant_status, self._on_plant_status)
+            plant_alive = session.liveliness().declare_subscriber(self.keys.alive("plant", "plant"),
+                                                                  self._on_plant_alive, history=True)
             telemetry = NumberedPublisher(session, self.keys.control(self.id))
             if injector is not None:
                 telemetry = injector.wrap(telemetry, "control", self.id)
@@ -153,9 +170,16 @@ class Agent:
                     payload, _ = self._inbox.get(timeout=o.safe_stop_period)
                 except queue.Empty:
                     now = time.monotonic()
-                    if self.state in ("running", "safe_stop") and now - last_seen > o.perception_timeout:
-                        self._set_state("safe_stop", f"no perception for {now - last_seen:.2f} s: zero force")
+                    lost = self._plant_lost
+                    if self.state in ("running", "safe_stop") and (lost is not None
+                                                                   or now - last_seen > o.perception_timeout):
+                        why = "plant lost" if lost is not None else f"no perception for {now - last_seen:.2f} s"
+                        self._set_state("safe_stop", f"{why}: zero force")
                         self._send(bus, 0.0, 0.0, self.step, enable=False)
+                        self.safe_frames += 1
+                    if lost is not None and o.on_plant_loss == "exit" and now - lost > o.plant_loss_timeout:
+                        self.plant_done = "lost"
+                        break
                     continue
                 payloads = [payload]
                 while not self._inbox.empty():
@@ -174,11 +198,15 @@ class Agent:
             self._set_state("stopped", f"plant {self.plant_done}" if self.plant_done else "stop requested")
             if self.step >= 0:
                 self._send(bus, 0.0, 0.0, self.step, enable=False)
+                self.safe_frames += 1
+            log.info("robot %d: %d commands sent, %d of them zero force with Enable=0", self.id, self.commands,
+                     self.safe_frames)
+            plant_alive.undeclare()
             plant_sub.undeclare()
             sub.undeclare()
             info.undeclare()
             token.undeclare()
-            return 0
+            return PLANT_LOST_EXIT if self.plant_done == "lost" else 0
         finally:
             self.rejections.flush()
             if injector is not None:

@@ -209,7 +209,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     _setup_logging()
     sc = read_scenario(args.scenario, args.set)[0] if args.scenario else None
     opts = AgentOptions(robot_id=args.id, run=args.run, zenoh=_zenoh_options(args, "agent"), can=args.can,
-                        perception_timeout=args.perception_timeout, scenario=sc, boot_timeout=args.boot_timeout)
+                        perception_timeout=args.perception_timeout, scenario=sc, boot_timeout=args.boot_timeout,
+                        on_plant_loss=args.on_plant_loss, plant_loss_timeout=args.plant_loss_timeout)
     install_signal_handlers(opts.stop)
     return Agent(opts).run()
 
@@ -577,6 +578,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, with --scenario")
     p.add_argument("--perception-timeout", type=float, default=0.25,
                    help="s without perception before safe stop (zero force)")
+    p.add_argument("--on-plant-loss", choices=["exit", "wait"], default="wait",
+                   help="the plant's liveliness token gone: safe stop at once, then exit (code 3) after "
+                        "--plant-loss-timeout, or wait in safe stop (default) until it returns or SIGTERM")
+    p.add_argument("--plant-loss-timeout", type=float, default=2.0, metavar="S",
+                   help="with --on-plant-loss exit: s in safe stop without the plant before exiting (2)")
     runtime_args(p, "agent")
     p.set_defaults(func=cmd_agent)
 
