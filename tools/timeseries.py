@@ -99,7 +99,7 @@ def _rejections(rec: Recording, stats: schemas.PlantStats | None) -> dict[str, d
     if stats is None and not status_topics:
         return None
     out: dict[str, dict[str, int]] = {}
-    for r in rec.messages(status_topics):
+    for r in rec.messages(status_topics) if status_topics else ():  # an empty list would mean every topic
         assert isinstance(r.message, schemas.AgentStatus)
         out[f"agent/{r.message.id}"] = dict(r.message.rejected)
     if stats is not None:
