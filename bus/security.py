@@ -15,7 +15,7 @@ A subject of the ACL is a certificate common name *and* a username, so a process
 both its key and its password. Agent n may publish only its own robot's keys and read
 only its own perception, the plant's status and its driver's status frame; the recorder
 reads everything and publishes only its liveliness token and description; the launcher
-reads the plant's status. Anything else is dropped by the router (default deny). Private
+reads the plant's status and publishes the process faults it does. Anything else is dropped by the router (default deny). Private
 keys, passwords and the configs holding them are written with mode 0600.
 """
 
@@ -202,6 +202,9 @@ def acl_rules(keys: Keys, name: str, robot: int | None = None) -> list[dict]:
         return [
             _rule(r + "sub", "ingress", ["declare_subscriber"], [keys.plant_status]),
             _rule(r + "hear", "egress", ["put"], [keys.plant_status]),
+            _rule(r + "faults", "ingress", ["put"], [keys.faults("launcher")]),  # the process faults it does
+            # Its publisher sends only while it knows of a matching subscriber: the recorder's.
+            _rule(r + "matching", "egress", ["declare_subscriber"], [keys.everything]),
         ]
     raise ValueError(f"no ACL rules for identity {name!r}")
 

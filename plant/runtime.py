@@ -131,6 +131,10 @@ class Plant:
             if not name.isdigit():
                 return
             rid = int(name)
+            if self.state == "running":  # a process fault or a crash: when the plant noticed
+                log.log(logging.INFO if sample.kind == zenoh.SampleKind.PUT else logging.WARNING,
+                        "plant: agent %d %s at step %d", rid, "joined" if sample.kind == zenoh.SampleKind.PUT
+                        else "left (liveliness token gone)", self.world.step_index)
             if sample.kind == zenoh.SampleKind.PUT:
                 self.live.add(rid)
             else:

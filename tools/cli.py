@@ -230,13 +230,17 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run a scenario distributed: plant, recorder and one agent process per robot."""
-    from .launcher import ChildFailed, Launcher
+    from .launcher import ChildFailed, Launcher, terminate_as_interrupt
+    from .process_faults import with_cli_faults
     from .report import analyse
 
     console = Console()
     sc, _ = read_scenario(args.scenario, args.set)
+    overrides = [*args.set, *with_cli_faults(sc.faults.process, args.fault)]
+    if args.fault:
+        sc, _ = read_scenario(args.scenario, overrides)
     run_dir = _run_dir(args.out, sc.name, args.force)
-    launcher = Launcher(args.scenario, sc, args.set, run_dir, mode=args.mode, can=args.can, secure=args.secure)
+    launcher = Launcher(args.scenario, sc, overrides, run_dir, mode=args.mode, can=args.can, secure=args.secure)
     if args.spawn == "container":
         launcher.use_containers(args.image)
         if not args.quiet:
@@ -246,19 +250,30 @@ def cmd_run(args: argparse.Namespace) -> int:
         if launcher.security:
             console.print(f"secure: mutual TLS, a password per process, access control; keys in "
                           f"{launcher.security.outdir}")
+    if launcher.faults is not None and not args.quiet:
+        console.print(f"process faults: {len(sc.faults.process)} ({', '.join(f.action for f in sc.faults.process)})")
     try:
-        launcher.start()
-        with _progress(console, args.quiet) as bar:
-            task = bar.add_task(f"{args.mode} {sc.name}", total=sc.steps + 1)
-            launcher.supervise(lambda st: bar.update(task, completed=st.step + (st.state == "finished")))
+        with terminate_as_interrupt():  # SIGTERM stops the run as Ctrl-C does
+            try:
+                launcher.start()
+                with _progress(console, args.quiet) as bar:
+                    task = bar.add_task(f"{args.mode} {sc.name}", total=sc.steps + 1)
+                    launcher.supervise(lambda st: bar.update(task, completed=st.step + (st.state == "finished")))
+            finally:
+                launcher.stop_all()
     except ChildFailed as err:
         err_console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
         return 1
     except KeyboardInterrupt:
         err_console.print(f"[red]interrupted[/]: processes stopped; partial run in {run_dir}")
         return 130
-    finally:
-        launcher.stop_all()
+    if launcher.faults is not None:
+        for line in [] if args.quiet else launcher.faults.summary():
+            console.print(f"fault: {escape(line)}", highlight=False)
+        if launcher.faults.recorder_killed:
+            console.print(f"the recorder was killed (scenario fault): {run_dir / 'run.mcap'} is unfinished; "
+                          f"salvage it with 'formation recover {run_dir}'", highlight=False)
+            return 0
     _finish(console, analyse(run_dir / "run.mcap"), run_dir, plots=not args.no_plots, quiet=args.quiet)
     if not args.quiet:
         console.print(f"run directory: [bold]{run_dir}[/]")
@@ -545,6 +560,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--secure", action="store_true",
                    help="mutual TLS, a password per process and the plant's access control (formation certs, "
                         "into <run dir>/security/)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="a process fault besides the scenario's [[faults.process]]: ACTION[:ROBOT]@AT[+AFTER], "
+                        "AT in s of run time: kill:3@5+2 (SIGKILL agent 3, restart it 2 s later), stop:2@4+3 "
+                        "(SIGSTOP agent 2, SIGCONT 3 s later), kill_recorder@6, kill_plant@8 (repeatable)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("certs", help="a run's CA, certificates, passwords and per-process Zenoh configs "
@@ -695,5 +714,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def _exit_now(code: int) -> None:
+    """End the process with ``code`` once its output is flushed, skipping the interpreter's teardown.
+
+    Every command has closed its sessions and files when ``main`` returns; tearing down numpy,
+    scipy and Zenoh's runtime then took 0.2 s, and over 1 s on a loaded machine, of a
+    run's 2 s shutdown budget.
+    """
+    import logging
+    import os
+
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+if __name__ == "__main__":  # how the launcher starts every process of a run (python -m formation.tools.cli)
+    _exit_now(main())

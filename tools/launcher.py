@@ -4,7 +4,9 @@ The launcher picks a free loopback port for the plant's Zenoh router, starts eve
 process with its log in ``<run dir>/logs/``, follows the plant's status for the progress
 bar, and on any exit (end of run, Ctrl-C, a child's crash) stops every child: SIGTERM,
 then SIGKILL after a grace period. Children also get SIGTERM from the kernel if the
-launcher itself dies (PR_SET_PDEATHSIG), so no agent outlives it.
+launcher itself dies (PR_SET_PDEATHSIG), so no agent outlives it. A scenario's process
+faults (``[[faults.process]]``: kill, restart, stop, continue) are done from the
+supervising loop (``process_faults``); the exits they cause are no failures.
 
 With ``use_containers`` each child is instead a ``docker run`` of the project image
 (``ContainerSpawn``), supervised the same way; stopping also stops and removes every
@@ -24,15 +26,17 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..bus import schemas
 from ..bus.keys import Keys
 from ..bus.scenario import Scenario
-from ..bus.security import RunSecurity, write_run_security
+from ..bus.security import RunSecurity, load_config, write_run_security
 from ..bus.session import client_options, open_session
+from .process_faults import PLANT_LOSS_TIMEOUT, ProcessFaults, lease_settings, write_zenoh_config
 
 PR_SET_PDEATHSIG = 1
 RECORDER_GRACE = 15.0  # s the recorder may take to finalize after the plant ends
@@ -53,6 +57,20 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except OSError:
         pass
+
+
+@contextmanager
+def terminate_as_interrupt() -> Iterator[None]:
+    """Meanwhile the first SIGTERM raises KeyboardInterrupt (main thread), so it stops a run as Ctrl-C does."""
+    def handler(_signum: int, _frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not cut the children's stop short
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 @dataclass
@@ -201,6 +219,11 @@ class Launcher:
         self.children: list[Child] = []
         self.logs = run_dir / "logs"
         self.spawner: ProcessSpawn | ContainerSpawn = ProcessSpawn()
+        # Process faults of the scenario, done while supervising; a run with a hung agent gets a short lease.
+        self.faults = ProcessFaults(self, sc.faults.process) if sc.faults.process else None
+        self.zenoh_settings = lease_settings(sc.faults.process)
+        self.status: schemas.PlantStatus | None = None  # the plant's latest, from the status follower
+        self.agent_args: dict[int, list[str]] = {}
 
     def use_containers(self, image: str = DEFAULT_IMAGE, docker: str = "docker") -> None:
         """Start every child as a container of ``image`` instead of a process (before ``start``)."""
@@ -210,10 +233,13 @@ class Launcher:
             mounts.append((scenarios, True))
         self.spawner = ContainerSpawn(image, self.run_id, mounts, docker)
 
-    def _spawn(self, name: str, args: list[str]) -> Child:
+    def _spawn(self, name: str, args: list[str], append: bool = False) -> Child:
         self.logs.mkdir(parents=True, exist_ok=True)
         log = self.logs / f"{name}.log"
-        with open(log, "wb") as f:
+        with open(log, "ab" if append else "wb") as f:
+            if append:
+                f.write(b"--- started again by the launcher (scenario process fault) ---\n")
+                f.flush()
             proc = subprocess.Popen(self.spawner.argv(name, args), stdout=f,
                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     preexec_fn=_die_with_parent, env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -221,12 +247,23 @@ class Launcher:
         self.children.append(child)
         return child
 
+    def _config_file(self, name: str) -> Path | None:
+        """The Zenoh config file of process ``name``: its secure one and/or the fault settings, else None."""
+        base = self.security.config(name) if self.security else None
+        if not self.zenoh_settings:
+            return base
+        return write_zenoh_config(self.run_dir / "zenoh" / f"{name}.json5", load_config(base) if base else {},
+                                  self.zenoh_settings)
+
     def _config(self, name: str) -> list[str]:
-        """``--zenoh-config`` of process ``name`` in a secure run, else nothing."""
-        return ["--zenoh-config", str(self.security.config(name))] if self.security else []
+        """``--zenoh-config`` of process ``name`` if it has a config file, else nothing."""
+        path = self._config_file(name)
+        return ["--zenoh-config", str(path)] if path else []
 
     def start(self) -> None:
         """Start the plant, the recorder and every agent."""
+        if self.faults is not None and not isinstance(self.spawner, ProcessSpawn):
+            raise ChildFailed("process faults ([[faults.process]]) signal processes: they need --spawn process")
         self.spawner.prepare()
         sets = [a for s in self.overrides for a in ("--set", s)]
         common = ["--run", self.run_id, "--can", self.can]
@@ -237,9 +274,18 @@ class Launcher:
                                                  "-o", str(self.run_dir / "run.mcap"), *self._config("recorder")])
         # In lockstep the plant may pause a step for its timeout (1 s); that is not a lost plant.
         timeout = ["--perception-timeout", "2.0"] if self.mode == "lockstep" else []
+        # An agent without its plant safe-stops, then leaves: nothing of the run can resume it.
+        loss = ["--on-plant-loss", "exit", "--plant-loss-timeout", str(PLANT_LOSS_TIMEOUT)]
         for i in range(1, self.sc.n + 1):
-            self._spawn(f"agent-{i}", ["agent", "--id", str(i), *common, "--connect", self.endpoint, *timeout,
-                                       *self._config(f"agent-{i}")])
+            self.agent_args[i] = ["agent", "--id", str(i), *common, "--connect", self.endpoint, *timeout, *loss,
+                                  *self._config(f"agent-{i}")]
+            self._spawn(f"agent-{i}", self.agent_args[i])
+
+    def restart_agent(self, robot: int) -> Child:
+        """Start agent ``robot`` again with its first command line (its log appended to), in place of the old one."""
+        name = f"agent-{robot}"
+        self.children = [c for c in self.children if c.name != name]
+        return self._spawn(name, self.agent_args[robot], append=True)
 
     def supervise(self, on_status: Callable[[schemas.PlantStatus], None] | None = None,
                   stop: threading.Event | None = None) -> None:
@@ -251,19 +297,22 @@ class Launcher:
                 msg = schemas.decode(sample.payload.to_bytes(), schemas.PlantStatus)
             except schemas.MessageError:
                 return
+            self.status = msg
             if on_status:
                 on_status(msg)
 
         follower = _StatusFollower(self.endpoint, Keys(self.run_id).plant_status, on_sample,
                                    alive=lambda: self.plant.proc.poll() is None,
-                                   config_file=self.security.config("launcher") if self.security else None)
+                                   config_file=self._config_file("launcher"))
         follower.start()
         try:
             plant_ended = None
             while not stop.is_set():
+                if self.faults is not None:
+                    self.faults.tick(self.status, follower.session)
                 for child in self.children:
                     code = child.proc.poll()
-                    if code not in (None, 0):
+                    if code not in (None, 0) and not (self.faults is not None and self.faults.expected(child, code)):
                         raise ChildFailed(f"{child.name} exited with code {code}; last lines of "
                                           f"{child.log}:\n{child.tail()}")
                 if self.plant.proc.poll() is not None:
@@ -282,6 +331,7 @@ class Launcher:
         self.spawner.stop([c.name for c in self.children if c.proc.poll() is None], grace)
         for child in self.children:
             if child.proc.poll() is None:
+                child.proc.send_signal(signal.SIGCONT)  # a stopped process would not act on its SIGTERM
                 child.proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + grace
         for child in self.children:
