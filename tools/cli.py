@@ -280,6 +280,53 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_soak(args: argparse.Namespace) -> int:
+    """A long run with every agent: RSS, descriptors and latency over time; exit 1 unless they stay flat."""
+    from rich.table import Table
+
+    from .launcher import ChildFailed, terminate_as_interrupt
+    from .soak import soak
+
+    if not args.minutes > 0 or not args.interval > 0:
+        raise UsageError("--minutes and --interval must be > 0")
+    console = Console()
+    overrides = [*args.set, f"duration={args.minutes * 60:g}"]
+    sc, _ = read_scenario(args.scenario, overrides)
+    run_dir = args.out or Path("runs") / f"{sc.name}-soak-{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = _run_dir(run_dir, sc.name, args.force)
+    try:
+        with terminate_as_interrupt(), _progress(console, args.quiet) as bar:
+            task = bar.add_task(f"soak {sc.name}", total=sc.steps + 1)
+            result = soak(args.scenario, sc, overrides, run_dir, mode=args.mode, can=args.can, interval=args.interval,
+                          on_status=lambda st: bar.update(task, completed=st.step + (st.state == "finished")))
+    except ChildFailed as err:
+        err_console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
+        return 1
+    except KeyboardInterrupt:
+        err_console.print(f"[red]interrupted[/]: processes stopped; partial run in {run_dir}")
+        return 130
+    table = Table(title=f"soak: {sc.name}, {args.mode}, {args.minutes:g} min (RSS in MiB, first and last third)")
+    for col in ["process", "RSS first", "RSS last", "growth", "MiB/min", "FDs first", "FDs last", "flat"]:
+        table.add_column(col, justify="right")
+    for name, p in result["processes"].items():
+        if p["flat"] is None:
+            table.add_row(name, *["-"] * 6, "too few samples")
+            continue
+        table.add_row(name, f"{p['rss_first_mb']:.1f}", f"{p['rss_last_mb']:.1f}", f"{p['rss_growth_mb']:+.1f}",
+                      f"{p['rss_slope_mb_per_min']:+.2f}", str(p["fds_first"]), str(p["fds_last"]),
+                      "yes" if p["flat"] else "[red]no[/]")
+    console.print(table)
+    lat = result["latency"]
+    first, last = lat["first_third"], lat["last_third"]
+    if first["n"] and last["n"]:
+        console.print(f"perception to command: first third p50 {first['p50_ms']:.2f} ms p99 {first['p99_ms']:.2f} ms, "
+                      f"last third p50 {last['p50_ms']:.2f} ms p99 {last['p99_ms']:.2f} ms: "
+                      + ("not growing" if lat["flat"] else "[red]growing[/]"))
+    console.print(("[green]flat[/]" if result["ok"] else "[red]not flat[/]")
+                  + f": {run_dir / 'soak.json'}, {run_dir / 'soak.png'}")
+    return 0 if result["ok"] else 1
+
+
 def cmd_certs(args: argparse.Namespace) -> int:
     """Write a run's CA, certificates, passwords and per-process Zenoh configs."""
     from ..bus.keys import check_run_id
@@ -565,6 +612,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "AT in s of run time: kill:3@5+2 (SIGKILL agent 3, restart it 2 s later), stop:2@4+3 "
                         "(SIGSTOP agent 2, SIGCONT 3 s later), kill_recorder@6, kill_plant@8 (repeatable)")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("soak", help="a long distributed run (default V-B, realtime, 10 min): every process's RSS "
+                                    "and open descriptors and the latency over time, judged flat or not")
+    p.add_argument("scenario", type=Path, nargs="?", default=Path("scenarios/flocking.toml"),
+                   help="scenario TOML file (default scenarios/flocking.toml); its duration becomes --minutes")
+    p.add_argument("--minutes", type=float, default=10.0, help="run time in minutes (default 10)")
+    p.add_argument("--interval", type=float, default=5.0, help="s between samples of the processes (default 5)")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
+    p.add_argument("--can", default="auto", help="CAN bus for the wheel-force frames (see formation agent --help)")
+    p.add_argument("-o", "--out", type=Path, help="run directory (default runs/<scenario>-soak-<time>/)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, as for sim")
+    p.add_argument("--force", action="store_true", help="overwrite a run already in --out")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_soak)
 
     p = sub.add_parser("certs", help="a run's CA, certificates, passwords and per-process Zenoh configs "
                                      "(mutual TLS and access control: who may talk)")
