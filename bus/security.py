@@ -177,6 +177,10 @@ def acl_rules(keys: Keys, name: str, robot: int | None = None) -> list[dict]:
             _rule(r + "put", "ingress", ["put"], own),
             _rule(r + "sub", "ingress", ["declare_subscriber"], hears),
             _rule(r + "alive", "ingress", ["liveliness_token"], [keys.alive("agent", robot)]),
+            # The plant's token: its going means safe stop at once (plant killed or hung).
+            _rule(r + "watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                  [keys.alive("plant", "plant")]),
+            _rule(r + "plant-alive", "egress", ["liveliness_token"], [keys.alive("plant", "plant")]),
             _rule(r + "info", "ingress", ["declare_queryable", "reply"], [info]),
             _rule(r + "ask", "ingress", ["query"], [keys.scenario]),
             _rule(r + "hear", "egress", ["put"], hears),
