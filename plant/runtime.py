@@ -65,7 +65,8 @@ class Timing:
 
     def __init__(self, n: int, steps: int) -> None:
         self.published = np.full(steps + 1, np.nan)
-        self.latency: list[list[float]] = [[] for _ in range(n)]
+        # One slot per robot and step, allocated now: a growing list took 2 MiB a minute (formation soak).
+        self.latency = np.full((n, steps + 1), np.nan)
         self.late = np.zeros(n, dtype=int)
         self.missed = np.zeros(n, dtype=int)
         self.timeouts = np.zeros(n, dtype=int)
@@ -77,14 +78,14 @@ class Timing:
         self.counted[robot] = step
         if 0 <= step < len(self.published) and np.isfinite(self.published[step]):
             lat = now - self.published[step]
-            self.latency[robot].append(lat)
+            self.latency[robot, step] = lat
             if lat > dt:
                 self.late[robot] += 1
 
     def summary(self, ids: list[int]) -> list[schemas.RobotTiming]:
         out = []
         for i, rid in enumerate(ids):
-            lat = np.asarray(self.latency[i]) * 1e3
+            lat = self.latency[i][np.isfinite(self.latency[i])] * 1e3
             p50, p99, top = (float(x) for x in np.percentile(lat, [50, 99, 100])) if len(lat) else (None,) * 3
             out.append(schemas.RobotTiming(id=rid, commands=len(lat), latency_p50_ms=p50, latency_p99_ms=p99,
                                            latency_max_ms=top, late=int(self.late[i]), missed=int(self.missed[i]),
