@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..bus.scenario import Scenario
+from ..bus.scenario import LatticeLinks, Scenario
 from .perception import OMEGA, THETA, V, X, Y, PerceptionBatch
 from .potential import FloatArray, IntArray, accumulate, edge_forces
 from . import wheels
@@ -33,8 +33,8 @@ class ControllerConfig:
     """What each robot of a batch knows about itself and its formation (arrays of B rows)."""
 
     robots: IntArray          # 0-based robot indices (B,)
-    d: FloatArray             # (B, N) desired distances to every robot
-    K: FloatArray             # (B, N) structural gains
+    d: FloatArray             # (B, N) desired distances to every robot; (B, 0) for a lattice
+    K: FloatArray             # (B, N) structural gains; (B, 0) for a lattice
     target: FloatArray        # (B, 2) goal position (unused where K_target == 0)
     K_target: FloatArray      # (B,)
     K_obstacle: FloatArray    # (B,)
@@ -53,6 +53,13 @@ class ControllerConfig:
     use_ddphi: bool
     saturation: str           # "translation_first" or "clip" (agent.wheels.command)
     dt: float
+    lattice: LatticeLinks | None = None  # a lattice formation: d_ij, K_ij looked up per perceived pair
+
+    def pair_terms(self, rows: IntArray, robots: IntArray) -> tuple[FloatArray, FloatArray]:
+        """d_ij and K_ij of edges from batch rows to 0-based robots, O(edges) for a lattice."""
+        if self.lattice is None:
+            return self.d[rows, robots], self.K[rows, robots]
+        return self.lattice.pair_terms(self.robots[rows], robots)
 
     @classmethod
     def from_scenario(cls, sc: Scenario, robots: IntArray | None = None) -> "ControllerConfig":
@@ -70,10 +77,11 @@ class ControllerConfig:
         def full(value: float) -> FloatArray:
             return np.full(b, float(value))
 
+        lattice = sc.lattice_links()
         return cls(
             robots=idx,
-            d=sc.distance_matrix()[idx],
-            K=sc.gain_matrix()[idx],
+            d=sc.distance_matrix()[idx] if lattice is None else np.zeros((b, 0)),
+            K=sc.gain_matrix()[idx] if lattice is None else np.zeros((b, 0)),
             target=target,
             K_target=K_target,
             K_obstacle=full(g.K_obstacle),
@@ -92,6 +100,7 @@ class ControllerConfig:
             use_ddphi=c.ddphi == "filtered",
             saturation=c.saturation,
             dt=sc.dt,
+            lattice=lattice,
         )
 
 
@@ -131,9 +140,8 @@ def synthesized_force(cfg: ControllerConfig, p: PerceptionBatch) -> FloatArray:
     """F_i = -grad U_i over perceived neighbours, the leader's target and obstacle projections."""
     b = p.size
     r = p.state[:, [X, Y]]
-    own = r[p.nb_owner]
-    F = accumulate(p.nb_owner, edge_forces(p.nb_pos - own, cfg.d[p.nb_owner, p.nb_robot],
-                                           cfg.K[p.nb_owner, p.nb_robot]), b)
+    own = np.take(r, p.nb_owner, axis=0)  # = r[p.nb_owner], three times faster for (B, 2)
+    F = accumulate(p.nb_owner, edge_forces(p.nb_pos - own, *cfg.pair_terms(p.nb_owner, p.nb_robot)), b)
     F_target = edge_forces(cfg.target - r, np.zeros(b), cfg.K_target)
     F_obstacle = accumulate(
         p.ob_owner,

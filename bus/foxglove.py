@@ -287,7 +287,7 @@ class FoxgloveViz:
         self.static_every = self.steps_between(static_rate, sc.dt)
         self.energy = Lyapunov(sc)
         self.pairs = linked_pairs(sc)
-        self.link_d = sc.distance_matrix()[self.pairs]
+        self.link_d = sc.pair_terms(*self.pairs)[0]
         self.linked = np.zeros(sc.n, dtype=bool)
         self.linked[self.pairs[0]] = self.linked[self.pairs[1]] = True
         self.trails: list[deque] = [deque(maxlen=trail_length) for _ in range(sc.n)]

@@ -17,6 +17,8 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
+from dataclasses import dataclass
+
 import msgspec
 import numpy as np
 
@@ -80,11 +82,84 @@ class Controller(_Table):
     saturation: Literal["translation_first", "clip"] = "translation_first"
 
 
-class Formation(_Table):
-    """Desired distances d_ij (N x N, symmetric, zero diagonal) and the leader (1-based)."""
+class Lattice(_Table):
+    """A sparse formation: robot i's slot is the i-th point of a lattice, filled row by row.
 
-    d: Matrix
+    d_ij = |slot_i - slot_j| for every pair; K_ij = gains.K for lattice links and 0 otherwise.
+    Links join slots within ``spacing * 1.01`` on a hex lattice (6 neighbours) and within
+    ``sqrt(2) * spacing * 1.01`` on a square one (8 neighbours, with the diagonals: a square
+    grid without them could shear), so both are rigid. Rows have ceil(sqrt(count)) slots.
+    """
+
+    spacing: Positive = 1.0
+    kind: Literal["square", "hex"] = "square"
+    count: Annotated[int, msgspec.Meta(ge=1, le=10_000_000)] | None = None  # robots (default: the [[robots]])
+    jitter: NonNegative = 0.25  # start without poses or box: slot + uniform noise of +-jitter*spacing
+
+
+class Formation(_Table):
+    """The formation: either desired distances d_ij (N x N, symmetric, zero diagonal) or a lattice, and the leader (1-based)."""
+
+    d: Matrix | None = None
+    lattice: Lattice | None = None
     leader: int | None = None
+
+
+def lattice_slots(kind: str, spacing: float, n: int) -> np.ndarray:
+    """(n, 2) slots of a square or hex lattice, ceil(sqrt(n)) per row, row by row from the origin."""
+    cols = max(1, math.ceil(math.sqrt(n)))
+    row, col = np.divmod(np.arange(n), cols)
+    if kind == "square":
+        return np.stack([col * spacing, row * spacing], axis=1).astype(float)
+    return np.stack([(col + 0.5 * (row % 2)) * spacing, row * (spacing * math.sqrt(3.0) / 2.0)], axis=1)
+
+
+def lattice_reach(kind: str, spacing: float) -> float:
+    """Largest slot distance that is a lattice link (see :class:`Lattice`)."""
+    return spacing * 1.01 * (math.sqrt(2.0) if kind == "square" else 1.0)
+
+
+@dataclass(frozen=True, slots=True)
+class LatticeLinks:
+    """d_ij and K_ij of a lattice formation for the pairs at hand, O(pairs), never an N x N array."""
+
+    x: np.ndarray   # (N,) slot coordinates, contiguous (1-D gathers are the fast ones)
+    y: np.ndarray
+    reach: float
+    gain: float
+
+    @classmethod
+    def of(cls, slots: np.ndarray, reach: float, gain: float) -> "LatticeLinks":
+        """The lookup for slots (N, 2)."""
+        return cls(np.ascontiguousarray(slots[:, 0]), np.ascontiguousarray(slots[:, 1]), reach, gain)
+
+    @property
+    def slots(self) -> np.ndarray:
+        """(N, 2) slot positions."""
+        return np.stack([self.x, self.y], axis=1)
+
+    def _terms(self, dx: np.ndarray, dy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d2 = dx * dx + dy * dy
+        return np.sqrt(d2), np.where((d2 <= self.reach * self.reach) & (d2 > 0.0), self.gain, 0.0)
+
+    def pair_terms(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """d_ij and K_ij of the pairs (i[k], j[k]), 0-based robot indices."""
+        return self._terms(self.x.take(j) - self.x.take(i), self.y.take(j) - self.y.take(i))
+
+    def dense(self) -> tuple[np.ndarray, np.ndarray]:
+        """The equivalent (N, N) d and K, with the same arithmetic as :meth:`pair_terms` (small N only)."""
+        return self._terms(self.x[None, :] - self.x[:, None], self.y[None, :] - self.y[:, None])
+
+    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """The linked pairs i < j, sorted by (i, j)."""
+        from scipy.spatial import cKDTree
+
+        p = cKDTree(self.slots).query_pairs(self.reach, output_type="ndarray").reshape(-1, 2)
+        p = np.sort(p, axis=1)
+        p = p[np.lexsort((p[:, 1], p[:, 0]))]
+        i, j = p[:, 0].astype(np.intp), p[:, 1].astype(np.intp)
+        keep = self.pair_terms(i, j)[1] > 0  # the tree's distance test may round differently at the edge
+        return i[keep], j[keep]
 
 
 class Target(_Table):
@@ -197,7 +272,11 @@ class Scenario(_Table):
     @property
     def n(self) -> int:
         """Number of robots."""
-        return len(self.formation.d)
+        f = self.formation
+        if f.d is not None:
+            return len(f.d)
+        assert f.lattice is not None
+        return f.lattice.count if f.lattice.count is not None else len(self.robots)
 
     @property
     def leader_index(self) -> int | None:
@@ -209,12 +288,34 @@ class Scenario(_Table):
         """Number of control steps in the run."""
         return int(round(self.duration / self.dt))
 
+    def lattice_links(self) -> LatticeLinks | None:
+        """The per-pair lookup of a lattice formation; None for a dense ``formation.d``."""
+        lat = self.formation.lattice
+        if lat is None:
+            return None
+        assert not isinstance(self.gains.K, list)
+        return LatticeLinks.of(lattice_slots(lat.kind, lat.spacing, self.n), lattice_reach(lat.kind, lat.spacing),
+                               float(self.gains.K))
+
+    def pair_terms(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """d_ij and K_ij of the pairs (i[k], j[k]): from the matrices, or per pair for a lattice."""
+        links = self.lattice_links()
+        if links is not None:
+            return links.pair_terms(np.asarray(i, dtype=np.intp), np.asarray(j, dtype=np.intp))
+        return self.distance_matrix()[i, j], self.gain_matrix()[i, j]
+
     def distance_matrix(self) -> np.ndarray:
-        """d_ij as an (N, N) array."""
+        """d_ij as an (N, N) array (for a lattice the dense equivalent: small N only)."""
+        links = self.lattice_links()
+        if links is not None:
+            return links.dense()[0]
         return np.asarray(self.formation.d, dtype=float)
 
     def gain_matrix(self) -> np.ndarray:
-        """K_ij as an (N, N) array with a zero diagonal."""
+        """K_ij as an (N, N) array with a zero diagonal (for a lattice the dense equivalent: small N only)."""
+        links = self.lattice_links()
+        if links is not None:
+            return links.dense()[1]
         K = self.gains.K
         if isinstance(K, list):
             return np.asarray(K, dtype=float)
@@ -230,9 +331,16 @@ class Scenario(_Table):
         return np.array([default if getattr(r, name) is None else getattr(r, name) for r in self.robots], dtype=float)
 
     def initial_poses(self) -> np.ndarray:
-        """(N, 3) initial [x, y, theta]: as listed, or drawn from ``initial.box`` with the seed."""
+        """(N, 3) initial [x, y, theta]: as listed, drawn from ``initial.box`` with the seed, or lattice slots plus noise."""
         if self.robots and self.initial is None:
             return np.array([r.pose for r in self.robots], dtype=float)
+        lat = self.formation.lattice
+        if self.initial is None and lat is not None:
+            rng = np.random.default_rng(self.seed)
+            spread = lat.jitter * lat.spacing
+            xy = lattice_slots(lat.kind, lat.spacing, self.n) + rng.uniform(-spread, spread, size=(self.n, 2))
+            theta = rng.uniform(-math.pi, math.pi, size=(self.n, 1))
+            return np.hstack([xy, theta])
         assert self.initial is not None
         xmin, ymin, xmax, ymax = self.initial.box
         rng = np.random.default_rng(self.seed)
@@ -267,16 +375,39 @@ def _check_matrix(key: str, m: list[list[float]], n: int) -> None:
         _fail(key, f"must be symmetric, [{i}][{j}] is {a[i, j]} but [{j}][{i}] is {a[j, i]}")
 
 
-def _check(s: Scenario) -> None:
-    n = len(s.robots) if s.robots else len(s.formation.d)
-    if n < 1:
-        _fail("formation.d", "needs at least one robot")
-    _check_matrix("formation.d", s.formation.d, n)
+def _check_lattice(s: Scenario) -> int:
+    """The number of robots of a lattice formation, after its cross-checks."""
+    lat = s.formation.lattice
+    assert lat is not None
+    if lat.count is None and not s.robots:
+        _fail("formation.lattice.count", "required without [[robots]]: the number of robots")
+    if lat.count is not None and s.robots and lat.count != len(s.robots):
+        _fail("formation.lattice.count", f"is {lat.count} but {len(s.robots)} [[robots]] are listed")
     if isinstance(s.gains.K, list):
-        _check_matrix("gains.K", s.gains.K, n)
+        _fail("gains.K", "a lattice formation takes a scalar K (K_ij = K on lattice links, 0 otherwise)")
+    return s.n
+
+
+def _check(s: Scenario) -> None:
+    f = s.formation
+    if f.d is None and f.lattice is None:
+        _fail("formation.d", "required key is missing: give formation.d (N x N desired distances) or "
+              "formation.lattice ({spacing, kind, count})")
+    if f.d is not None and f.lattice is not None:
+        _fail("formation", "give exactly one of d (N x N desired distances) or lattice, not both")
+    if f.lattice is not None:
+        n = _check_lattice(s)
+    else:
+        assert f.d is not None
+        n = len(s.robots) if s.robots else len(f.d)
+        if n < 1:
+            _fail("formation.d", "needs at least one robot")
+        _check_matrix("formation.d", f.d, n)
+        if isinstance(s.gains.K, list):
+            _check_matrix("gains.K", s.gains.K, n)
     if s.robots and s.initial is not None:
         _fail("initial", "give either [[robots]] poses or [initial] box, not both")
-    if not s.robots and s.initial is None:
+    if not s.robots and s.initial is None and f.lattice is None:
         _fail("robots", "no robots: give [[robots]] with poses or an [initial] box")
     if s.initial is not None:
         xmin, ymin, xmax, ymax = s.initial.box

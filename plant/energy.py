@@ -16,7 +16,10 @@ from .sensing import obstacle_projections
 
 
 def linked_pairs(sc: Scenario) -> tuple[IntArray, IntArray]:
-    """Pairs i < j joined in the formation (K_ij > 0)."""
+    """Pairs i < j joined in the formation (K_ij > 0), sorted; a lattice's without an N x N array."""
+    links = sc.lattice_links()
+    if links is not None:
+        return links.pairs()
     K = sc.gain_matrix()
     i, j = np.triu_indices(sc.n, 1)
     keep = K[i, j] > 0
@@ -35,9 +38,14 @@ class Lyapunov:
     def __init__(self, sc: Scenario) -> None:
         n = sc.n
         self.radius = sc.sensing.radius
-        self.i, self.j = np.triu_indices(n, 1)
-        self.K = sc.gain_matrix()[self.i, self.j]
-        self.d = sc.distance_matrix()[self.i, self.j]
+        links = sc.lattice_links()
+        if links is None:
+            self.i, self.j = np.triu_indices(n, 1)
+            self.K = sc.gain_matrix()[self.i, self.j]
+            self.d = sc.distance_matrix()[self.i, self.j]
+        else:  # only linked pairs carry potential (K_ij = 0 elsewhere): O(links), not O(N^2)
+            self.i, self.j = links.pairs()
+            self.d, self.K = links.pair_terms(self.i, self.j)
         lead = sc.leader_index
         self.leader = lead if sc.target is not None else None
         self.goal = np.asarray(sc.target.position, dtype=float) if sc.target is not None else None

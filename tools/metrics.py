@@ -15,6 +15,7 @@ import numpy as np
 from ..bus.schemas import PlantStats
 from ..plant import energy
 from ..plant.energy import linked_pairs
+from ..plant.sensing import DENSE_LIMIT
 from .timeseries import RunSeries
 
 # A rise of W_trans smaller than this share of its initial value is integration round-off
@@ -84,7 +85,7 @@ def formation_errors(s: RunSeries) -> np.ndarray:
     i, j = linked_pairs(s.scenario)
     if len(i) == 0:
         return np.full((len(s.t), 2), np.nan)
-    q = energy.link_errors(s.positions, i, j, s.scenario.distance_matrix()[i, j])
+    q = energy.link_errors(s.positions, i, j, s.scenario.pair_terms(i, j)[0])
     return np.stack([q.max(axis=1), q.mean(axis=1)], axis=1)
 
 
@@ -134,7 +135,11 @@ def compute_report(s: RunSeries, *, errors: np.ndarray | None = None, W: np.ndar
 
     pos = s.positions
     n = sc.n
-    if n >= 2:
+    if n > DENSE_LIMIT:  # nearest neighbour per step through a k-d tree, not all pairs
+        from scipy.spatial import cKDTree
+
+        min_dist = float(min(cKDTree(p).query(p, k=2)[0][:, 1].min() for p in pos))
+    elif n >= 2:
         i, j = np.triu_indices(n, 1)
         min_dist = float(np.hypot(*(pos[:, j] - pos[:, i]).transpose(2, 0, 1)).min())
     else:
