@@ -43,7 +43,10 @@ def edge_forces(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: bool 
     dist, q = edge_error(diff, d, one_sided)
     mag = K * np.tanh(q)
     nonzero = dist > 0.0
-    scale = np.where(nonzero, mag / np.where(nonzero, dist, 1.0), 0.0)
+    if nonzero.all():  # the common case, same bits: no masking passes over every edge
+        scale = mag / dist
+    else:
+        scale = np.where(nonzero, mag / np.where(nonzero, dist, 1.0), 0.0)
     return diff * scale[:, None]
 
 

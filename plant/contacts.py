@@ -25,10 +25,14 @@ class Contacts:
         return len(self.robot_pairs) + len(self.obstacle_pairs)
 
 
-def detect(pos: FloatArray, robot_radius: FloatArray, centers: FloatArray, radii: FloatArray) -> Contacts:
-    """All robot-robot and robot-obstacle overlaps (distance < sum of radii)."""
+def detect(pos: FloatArray, robot_radius: FloatArray, centers: FloatArray, radii: FloatArray,
+           pairs: tuple[np.ndarray, np.ndarray] | None = None) -> Contacts:
+    """All robot-robot and robot-obstacle overlaps (distance < sum of radii).
+
+    ``pairs``: the ordered pairs within twice the largest radius, if already known.
+    """
     reach = 2.0 * float(robot_radius.max()) if len(robot_radius) else 0.0
-    i, j = close_pairs(pos, reach)
+    i, j = close_pairs(pos, reach) if pairs is None else pairs
     keep = i < j
     i, j = i[keep], j[keep]
     depth = robot_radius[i] + robot_radius[j] - np.hypot(*(pos[j] - pos[i]).T)

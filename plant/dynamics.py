@@ -16,7 +16,13 @@ def derivative(state: FloatArray, u: FloatArray, tau: FloatArray, mass: FloatArr
                inertia: FloatArray) -> FloatArray:
     """Eq. 1: d/dt [x, y, theta, v, omega] for every robot, shape (N, 5)."""
     theta, v, omega = state[:, 2], state[:, 3], state[:, 4]
-    return np.stack([v * np.cos(theta), v * np.sin(theta), omega, u / mass, tau / inertia], axis=1)
+    out = np.empty_like(state)  # written column by column: no five temporaries and a stack per call
+    np.multiply(v, np.cos(theta), out=out[:, 0])
+    np.multiply(v, np.sin(theta), out=out[:, 1])
+    out[:, 2] = omega
+    np.divide(u, mass, out=out[:, 3])
+    np.divide(tau, inertia, out=out[:, 4])
+    return out
 
 
 def step(state: FloatArray, f1: FloatArray, f2: FloatArray, dt: float, mass: FloatArray,

@@ -9,6 +9,7 @@ from ..agent.perception import PerceptionBatch
 from ..agent.potential import FloatArray, IntArray
 
 DENSE_LIMIT = 64  # below this many robots all pairs are cheaper than a k-d tree
+SKIN = 0.1  # share of the radius added to the cached candidate pairs of NeighbourSearch
 
 
 def close_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
@@ -34,6 +35,58 @@ def close_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     return i[order].astype(np.intp), j[order].astype(np.intp)
 
 
+class NeighbourSearch:
+    """:func:`close_pairs` for a fleet that moves a little each step: a Verlet list.
+
+    Above DENSE_LIMIT robots a k-d tree lists the candidate pairs within ``radius + skin``
+    once, sorted; each step only their distances are checked (O(pairs)), and the tree is
+    rebuilt when some robot has moved more than ``skin / 2`` since, so no pair within
+    ``radius`` can be missing. Pairs are those with dx^2 + dy^2 <= r^2, the k-d tree's test.
+    """
+
+    def __init__(self, radius: float, skin: float | None = None) -> None:
+        self.radius = float(radius)
+        self.skin = SKIN * self.radius if skin is None else float(skin)
+        self.rebuilds = 0
+        self._ref: FloatArray | None = None
+        self._ci = self._cj = np.zeros(0, dtype=np.intp)
+
+    def update(self, pos: FloatArray) -> bool:
+        """Make the candidates valid for ``pos``; True if the tree was (re)built."""
+        if self._ref is not None and self._ref.shape == pos.shape:
+            moved = pos - self._ref
+            # 0.49, not 0.5: room for rounding in the tree's own distance test.
+            if float(np.max(moved[:, 0] ** 2 + moved[:, 1] ** 2)) <= (0.49 * self.skin) ** 2:
+                return False
+        pairs = cKDTree(pos).query_pairs(self.radius + self.skin, output_type="ndarray")
+        i = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        j = np.concatenate([pairs[:, 1], pairs[:, 0]])
+        order = np.lexsort((j, i))
+        self._ci, self._cj = i[order].astype(np.intp), j[order].astype(np.intp)
+        self._ref = pos.copy()
+        self.rebuilds += 1
+        return True
+
+    def within(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
+        """Ordered pairs (i, j) with |r_i - r_j| <= reach (<= radius), sorted; after :meth:`update`."""
+        x, y = pos[:, 0].copy(), pos[:, 1].copy()
+        dx = x.take(self._cj) - x.take(self._ci)
+        dy = y.take(self._cj) - y.take(self._ci)
+        keep = np.flatnonzero(dx * dx + dy * dy <= reach * reach)
+        return self._ci.take(keep), self._cj.take(keep)
+
+    def pairs(self, pos: FloatArray) -> tuple[IntArray, IntArray]:
+        """What :func:`close_pairs` (pos, radius) gives, sorted by (i, j)."""
+        if len(pos) <= DENSE_LIMIT or not np.isfinite(self.radius):
+            return close_pairs(pos, self.radius)
+        self.update(pos)
+        return self.within(pos, self.radius)
+
+    def covers(self, n: int, reach: float) -> bool:
+        """Whether :meth:`within` can answer ``reach`` for n robots (after :meth:`pairs`)."""
+        return n > DENSE_LIMIT and np.isfinite(self.radius) and reach <= self.radius
+
+
 def obstacle_projections(pos: FloatArray, centers: FloatArray,
                          radii: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Projection of every robot onto every obstacle surface (N, M, 2) and its distance (N, M).
@@ -47,11 +100,15 @@ def obstacle_projections(pos: FloatArray, centers: FloatArray,
     return proj, np.abs(dist - radii[None, :])
 
 
-def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArray) -> PerceptionBatch:
-    """What every robot perceives: its own state, neighbours and obstacle points within range."""
+def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArray,
+          search: NeighbourSearch | None = None) -> PerceptionBatch:
+    """What every robot perceives: its own state, neighbours and obstacle points within range.
+
+    ``search`` (for ``radius``) keeps the neighbour candidates from one step to the next.
+    """
     pos = state[:, :2]
     n = len(state)
-    owner, nb = close_pairs(pos, radius)
+    owner, nb = close_pairs(pos, radius) if search is None else search.pairs(pos)
     if len(centers):
         proj, gap = obstacle_projections(pos, centers, radii)
         ob_owner, ob_id = np.nonzero(gap <= radius)
@@ -64,7 +121,7 @@ def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArr
         state=state.copy(),
         nb_owner=owner,
         nb_robot=nb,
-        nb_pos=pos[nb],
+        nb_pos=np.take(pos, nb, axis=0),  # = pos[nb], three times faster for (N, 2)
         ob_owner=ob_owner.astype(np.intp),
         ob_obstacle=ob_id.astype(np.intp),
         ob_pos=ob_pos,

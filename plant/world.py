@@ -22,6 +22,7 @@ class World:
         self.radius = sc.robot_param("radius")
         self.force_limit = sc.robot_param("force_limit")
         self.sensing_radius = float(sc.sensing.radius)
+        self.search = sensing.NeighbourSearch(self.sensing_radius)
         self.obstacle_centers = np.array([o.center for o in sc.obstacles], dtype=float).reshape(-1, 2)
         self.obstacle_radii = np.array([o.radius for o in sc.obstacles], dtype=float)
         self.state = np.zeros((sc.n, 5))
@@ -35,11 +36,18 @@ class World:
 
     def sense(self) -> PerceptionBatch:
         """What every robot perceives in the current state."""
-        return sensing.sense(self.state, self.sensing_radius, self.obstacle_centers, self.obstacle_radii)
+        return sensing.sense(self.state, self.sensing_radius, self.obstacle_centers, self.obstacle_radii,
+                             self.search)
 
     def contacts(self) -> contacts.Contacts:
-        """Overlaps in the current state."""
-        return contacts.detect(self.state[:, :2], self.radius, self.obstacle_centers, self.obstacle_radii)
+        """Overlaps in the current state (robot pairs from the sensing candidates where they cover the reach)."""
+        pos = self.state[:, :2]
+        reach = 2.0 * float(self.radius.max()) if len(self.radius) else 0.0
+        pairs = None
+        if self.search.covers(len(pos), reach):
+            self.search.update(pos)
+            pairs = self.search.within(pos, reach)
+        return contacts.detect(pos, self.radius, self.obstacle_centers, self.obstacle_radii, pairs)
 
     def apply_commands(self, f1: FloatArray, f2: FloatArray) -> tuple[FloatArray, FloatArray]:
         """What the motor drivers apply of the wheel forces they received (clipped to the limit)."""
