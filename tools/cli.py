@@ -65,8 +65,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     console = Console()
     sc, text = read_scenario(args.scenario, args.set)
-    run_dir = _run_dir(args.out, sc.name, args.force)
-    mcap_path = run_dir / "run.mcap"
+    if args.record_every < 1 or (args.record_every > 1 and args.record != "truth"):
+        raise UsageError("--record-every K (K >= 1) decimates --record truth only")
+    run_dir = None if args.record == "none" else _run_dir(args.out, sc.name, args.force)
+    mcap_path = None if run_dir is None else run_dir / "run.mcap"
+    started = time.perf_counter()
     with _progress(console, args.quiet) as bar:
         task = bar.add_task(f"sim {sc.name}", total=sc.steps + 1)
         every = max(1, (sc.steps + 1) // 200)
@@ -75,7 +78,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
             if k % every == 0 or k == sc.steps:
                 bar.update(task, completed=k + 1)
 
-        run_sim(sc, mcap_path, source_text=text, progress=tick)
+        run_sim(sc, mcap_path, source_text=text, progress=tick, record=args.record, record_every=args.record_every)
+    if mcap_path is None:
+        wall = time.perf_counter() - started
+        if not args.quiet:
+            console.print(f"{sc.n} robots, {sc.steps + 1} steps in {wall:.2f} s = {(sc.steps + 1) / wall:.0f} "
+                          f"steps/s ({(sc.steps + 1) * sc.dt / wall:.2f}x real time); nothing recorded (--record none)")
+        return 0
     _finish(console, analyse(mcap_path), run_dir, plots=not args.no_plots, quiet=args.quiet)
     if not args.quiet:
         console.print(f"run directory: [bold]{run_dir}[/]")
@@ -551,6 +560,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite a run already in --out")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
+    p.add_argument("--record", choices=["all", "truth", "none"], default="all",
+                   help="all: truth, every perception and control, Foxglove views (default); truth: the plant "
+                        "truth only; none: no run directory, just the speed (big fleets: measure the math)")
+    p.add_argument("--record-every", type=int, default=1, metavar="K",
+                   help="with --record truth: every K-th step's truth (and the last)")
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("report", help="recompute the metrics of a run from its recording alone")

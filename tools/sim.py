@@ -4,14 +4,17 @@ Every step: the plant senses, the controller (all robots as one batch, each seei
 its own perception) computes wheel forces, they are quantized as the CAN command frame
 carries them (bus.can_frames), the motor drivers clip them, the plant integrates. Truth,
 every perception and every control output are recorded, and the Foxglove views of the
-truth (bus.foxglove).
+truth (bus.foxglove) -- or, for big fleets, only every k-th truth (``record="truth"``) or
+nothing (``record="none"``), so that a run measures the math, not the recording.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from pathlib import Path
+from typing import Literal
 
 from ..agent.controller import ControllerConfig, ControllerState, control_step
 from ..bus.can_frames import quantize_force
@@ -23,22 +26,42 @@ from ..bus.wire import control_messages, perception_messages, truth_message
 from ..plant.world import World
 
 ProgressFn = Callable[[int], None]
+RecordMode = Literal["all", "truth", "none"]
+RECORD_MODES: tuple[RecordMode, ...] = ("all", "truth", "none")
 
 
-def run_sim(sc: Scenario, mcap_path: Path, *, source_text: str | None = None,
-            progress: ProgressFn | None = None, scene_rate: float = DEFAULT_SCENE_RATE) -> World:
-    """Run ``sc`` to its end, recording to ``mcap_path`` (3D views at ``scene_rate`` Hz); return the final world."""
+def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = None,
+            progress: ProgressFn | None = None, scene_rate: float = DEFAULT_SCENE_RATE,
+            record: RecordMode = "all", record_every: int = 1) -> World:
+    """Run ``sc`` to its end, recording to ``mcap_path`` (3D views at ``scene_rate`` Hz); return the final world.
+
+    ``record``: ``all`` (truth, every perception and control, the Foxglove views), ``truth``
+    (the plant truth of every ``record_every``-th step and the last), ``none`` (no file).
+    """
+    if record not in RECORD_MODES:
+        raise ValueError(f"record: {record!r} is not one of {', '.join(RECORD_MODES)}")
+    if record_every < 1 or (record_every > 1 and record != "truth"):
+        raise ValueError(f"record_every: {record_every} (decimation is for record='truth' only, >= 1)")
+    if record != "none" and mcap_path is None:
+        raise ValueError(f"record={record!r} needs an MCAP path")
     world = World(sc)
     cfg = ControllerConfig.from_scenario(sc)
     mem = ControllerState.initial(sc.n)
     start_ns = time.time_ns()
     dt_ns = int(round(sc.dt * 1e9))
     meta = {"mode": "sim", "dt": repr(sc.dt), "robots": str(sc.n), "start_ns": str(start_ns)}
-    with Recorder(mcap_path, sc, source_text=source_text, metadata=meta) as rec:
-        viz = FoxgloveViz(sc, rec, scene_rate)
-        me = describe("sim", "sim", options={"scene_rate": scene_rate}, mode="sim")
-        rec.add_metadata(METADATA_PREFIX + "sim/sim", me)
-        rec.add_attachment(CONFIG_ATTACHMENT, "application/json", config_json({"sim/sim": me}))
+    if record != "all":
+        meta.update(record=record, record_every=str(record_every))
+    recording = (nullcontext(None) if record == "none" else
+                 Recorder(mcap_path, sc, source_text=source_text, metadata=meta))
+    with recording as rec:
+        viz = FoxgloveViz(sc, rec, scene_rate) if record == "all" else None
+        if rec is not None:
+            options = ({"scene_rate": scene_rate} if record == "all" else
+                       {"record": record, "record_every": record_every})
+            me = describe("sim", "sim", options=options, mode="sim")
+            rec.add_metadata(METADATA_PREFIX + "sim/sim", me)
+            rec.add_attachment(CONFIG_ATTACHMENT, "application/json", config_json({"sim/sim": me}))
         for k in range(sc.steps + 1):
             t = world.time
             log_ns = start_ns + k * dt_ns
@@ -46,13 +69,15 @@ def run_sim(sc: Scenario, mcap_path: Path, *, source_text: str | None = None,
             out, mem = control_step(cfg, mem, p)
             # What the CAN frame carries, then what the motor driver applies of it.
             f1, f2 = world.apply_commands(quantize_force(out.f1), quantize_force(out.f2))
-            truth = truth_message(k, t, world.state, f1, f2, world.contacts())
-            rec.write(TRUTH_TOPIC, truth, log_ns)
-            viz.on_truth(truth, log_ns)
-            for msg in perception_messages(k, t, p):
-                rec.write(perception_topic(msg.id), msg, log_ns)
-            for msg in control_messages(k, t, p.robots, out):
-                rec.write(control_topic(msg.id), msg, log_ns)
+            if rec is not None and (k % record_every == 0 or k == sc.steps):
+                truth = truth_message(k, t, world.state, f1, f2, world.contacts())
+                rec.write(TRUTH_TOPIC, truth, log_ns)
+            if viz is not None:
+                viz.on_truth(truth, log_ns)
+                for msg in perception_messages(k, t, p):
+                    rec.write(perception_topic(msg.id), msg, log_ns)
+                for msg in control_messages(k, t, p.robots, out):
+                    rec.write(control_topic(msg.id), msg, log_ns)
             if k < sc.steps:
                 world.advance(f1, f2)
             if progress is not None:
