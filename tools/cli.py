@@ -330,7 +330,9 @@ def cmd_soak(args: argparse.Namespace) -> int:
     if first["n"] and last["n"]:
         console.print(f"perception to command: first third p50 {first['p50_ms']:.2f} ms p99 {first['p99_ms']:.2f} ms, "
                       f"last third p50 {last['p50_ms']:.2f} ms p99 {last['p99_ms']:.2f} ms: "
-                      + ("not growing" if lat["flat"] else "[red]growing[/]"))
+                      + ("not growing" if lat["flat"] else "[red]growing[/]")
+                      + (f" (machine load {result['load']['first_third']:.1f} then {result['load']['last_third']:.1f})"
+                         if result["load"]["first_third"] is not None else ""))
     console.print(("[green]flat[/]" if result["ok"] else "[red]not flat[/]")
                   + f": {run_dir / 'soak.json'}, {run_dir / 'soak.png'}")
     return 0 if result["ok"] else 1

@@ -4,7 +4,8 @@ While the run goes, every child process's resident memory (RSS) and open file de
 are sampled with psutil every ``interval`` s, with the plant's run time. Afterwards the
 perception-to-command latency is read per interval from the recording (each robot's
 control message's publish time minus that of the perception it answers, both stamped by
-their sender's Zenoh clock) and the plant's own statistics (``plant/stats``). The verdict
+their sender's Zenoh clock) and the plant's own statistics (``plant/stats``); the machine's
+load average is sampled too, since other jobs on the cores show up as latency. The verdict
 compares the first and the last third of the run (samples taken while the plant was
 running):
 
@@ -21,6 +22,7 @@ running):
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -47,10 +49,14 @@ BINS = 20  # latency intervals over the run
 
 @dataclass
 class Sample:
-    """One look at every child: wall s since start, the plant's run time, RSS (bytes) and FDs by process."""
+    """One look at every child: wall s since start, the plant's run time, RSS (bytes) and FDs by process.
+
+    ``load`` is the machine's 1-minute load average: what else competes for the cores.
+    """
 
     wall: float
     t: float | None
+    load: float = 0.0
     rss: dict[str, int] = field(default_factory=dict)
     fds: dict[str, int] = field(default_factory=dict)
     cpu: dict[str, float] = field(default_factory=dict)
@@ -70,7 +76,8 @@ class Sampler(threading.Thread):
     def sample(self) -> Sample:
         """RSS, FDs and CPU share of every running child now."""
         st = self.launcher.status
-        s = Sample(wall=time.monotonic() - self._start, t=st.t if st and st.state == "running" else None)
+        s = Sample(wall=time.monotonic() - self._start, t=st.t if st and st.state == "running" else None,
+                   load=os.getloadavg()[0])
         for child in list(self.launcher.children):
             try:
                 p = self._procs.setdefault(child.proc.pid, psutil.Process(child.proc.pid))
@@ -132,6 +139,15 @@ def judge_latency(lat: np.ndarray, dt: float) -> dict:
     return {"bins": bins, "first_third": first, "last_third": last, "flat": ok}
 
 
+def _load_thirds(samples: list[Sample]) -> dict[str, float | None]:
+    """The machine's mean load average over the first and the last third of the run (context for the latency)."""
+    loads = [s.load for s in samples if s.t is not None]
+    k = len(loads) // 3
+    if k < 1:
+        return {"first_third": None, "last_third": None, "max": None}
+    return {"first_third": float(np.mean(loads[:k])), "last_third": float(np.mean(loads[-k:])), "max": max(loads)}
+
+
 def judge_processes(samples: list[Sample]) -> dict[str, dict]:
     """Per process: RSS and FDs of the first and last third of the samples taken while the plant ran."""
     running = [s for s in samples if s.t is not None]
@@ -181,7 +197,10 @@ def plot_soak(result: dict, samples: list[Sample], path: Path) -> Path:
     c.plot(mid, [x["p99_ms"] for x in bins], "s-", label="p99")
     c.set_ylabel("perception to command, ms")
     c.set_xlabel("run time, min")
-    c.legend(fontsize=8)
+    c.legend(fontsize=8, loc="upper left")
+    load = c.twinx()
+    load.plot([s.t / 60 for s in running], [s.load for s in running], color="0.6", lw=1)
+    load.set_ylabel("machine load, 1 min average", color="0.4")
     verdict = "flat" if result["ok"] else "NOT flat"
     fig.suptitle(f"soak {result['scenario']} ({result['mode']}, {result['minutes']:g} min): {verdict}")
     fig.tight_layout()
@@ -212,6 +231,7 @@ def soak(scenario_path: Path, sc: Scenario, overrides: list[str], run_dir: Path,
                      "p50": [P50_REL, P50_ABS_MS], "p99": [P99_REL, P99_ABS_MS]},
         "processes": judge_processes(sampler.samples),
         "latency": judge_latency(latency_by_step(rec.path, sc.n, sc.steps), sc.dt),
+        "load": _load_thirds(sampler.samples),
         "plant_stats": msgspec.to_builtins(stats[-1]) if stats else None,
         "samples": [asdict(s) for s in sampler.samples],
     }
