@@ -117,7 +117,7 @@ def test_certs_command_writes_private_files_and_the_acl(tmp_path: Path) -> None:
     assert acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
     assert rules["agent-2-put"]["key_exprs"] == ["formation/bench1/robot/2/control", "formation/bench1/robot/2/status",
-                                                 "formation/bench1/can/*/202"]
+                                                 "formation/bench1/faults/agent/2", "formation/bench1/can/*/202"]
     assert {"id": "agent-2", "cert_common_names": ["agent-2"], "usernames": ["agent-2"]} in acl["subjects"]
 
 
