@@ -1,0 +1,181 @@
+"""Lattice formations (declared, sparse), the Verlet neighbour search, big-fleet sim recording modes and
+``formation bench``: parsed and validated, equal to the dense formulation, no N x N arrays, bench.json written.
+
+No timing assertions: these machines are shared and noisy; the bench itself reports ratios.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from formation.agent.controller import ControllerConfig, ControllerState, control_step
+from formation.bus.can_frames import database
+from formation.bus.recording import Recording
+from formation.bus.scenario import ScenarioError, lattice_slots, parse_scenario, read_scenario
+from formation.plant import sensing
+from formation.plant.energy import Lyapunov, linked_pairs
+from formation.plant.world import World
+from formation.tools.cli import main
+from formation.tools.report import analyse
+from formation.tools.sim import run_sim
+
+from conftest import SCENARIOS
+
+LATTICE = SCENARIOS / "lattice.toml"
+
+
+def _lattice(count: int = 9, kind: str = "square", **top: object) -> dict:
+    data = {"name": "lattice", "duration": 0.5, "dt": 0.005, "sensing": {"radius": 2.0},
+            "formation": {"lattice": {"spacing": 1.0, "kind": kind, "count": count}}}
+    data.update(top)
+    return data
+
+
+def _dense_twin(sc) -> object:
+    """The same scenario with the lattice written out as dense d and K matrices and the start as poses."""
+    data = sc.to_dict()
+    data["formation"] = {"d": sc.distance_matrix().tolist(), "leader": sc.formation.leader}
+    data["gains"]["K"] = sc.gain_matrix().tolist()
+    data["robots"] = [{"pose": p} for p in sc.initial_poses().tolist()]
+    data["initial"] = None
+    return parse_scenario(data, "dense twin")
+
+
+def test_lattice_parses_with_slots_links_and_a_default_start() -> None:
+    sc = parse_scenario(_lattice(9), "lat.toml")
+    assert sc.n == 9 and sc.formation.d is None
+    slots = lattice_slots("square", 1.0, 9)
+    assert slots.tolist() == [[0, 0], [1, 0], [2, 0], [0, 1], [1, 1], [2, 1], [0, 2], [1, 2], [2, 2]]
+    poses = sc.initial_poses()
+    assert poses.shape == (9, 3) and np.abs(poses[:, :2] - slots).max() <= 0.25
+    assert (poses == sc.initial_poses()).all()  # the seed makes it repeatable
+    i, j = linked_pairs(sc)
+    assert len(i) == 12 + 8  # 3 x 3: six horizontal, six vertical, eight diagonal links
+    K = sc.gain_matrix()
+    dense_pairs = [(a, b) for a in range(9) for b in range(a + 1, 9) if K[a, b] > 0]
+    assert list(zip(i.tolist(), j.tolist())) == dense_pairs
+    hexa = parse_scenario(_lattice(9, "hex"), "hex.toml")
+    hi, hj = linked_pairs(hexa)
+    d = hexa.pair_terms(hi, hj)[0]
+    assert len(hi) == 16 and np.allclose(d, 1.0)  # every hex link is one spacing long
+    assert parse_scenario(_lattice(None, robots=[{"pose": [0, 0, 0]}, {"pose": [1, 0, 0]}]), "r").n == 2
+
+
+@pytest.mark.parametrize("change,message", [
+    (lambda d: d["formation"].update(d=[[0.0]]), "formation: give exactly one of d (N x N desired distances) or lattice"),
+    (lambda d: d["formation"].pop("lattice"), "formation.d: required key is missing"),
+    (lambda d: d["formation"]["lattice"].pop("count"), "formation.lattice.count: required without [[robots]]"),
+    (lambda d: d.update(robots=[{"pose": [0, 0, 0]}]), "formation.lattice.count: is 9 but 1 [[robots]] are listed"),
+    (lambda d: d.update(gains={"K": [[0.0] * 9] * 9}), "gains.K: a lattice formation takes a scalar K"),
+    (lambda d: d["formation"]["lattice"].update(kind="triangle"), "formation.lattice.kind: Invalid enum value"),
+    (lambda d: d["formation"]["lattice"].update(spacing=0), "formation.lattice.spacing: Expected `float` > 0.0"),
+])
+def test_lattice_or_d_one_clear_error(change, message: str) -> None:
+    data = copy.deepcopy(_lattice(9))
+    change(data)
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(data, "bad.toml")
+    text = str(err.value)
+    assert text.startswith("bad.toml: ") and message in text and "\n" not in text, text
+
+
+@pytest.mark.parametrize("kind", ["square", "hex"])
+def test_lattice_controller_equals_the_dense_matrices_bit_for_bit(kind: str) -> None:
+    lat = parse_scenario(_lattice(9, kind, duration=0.25, target={"position": [6.0, 5.0]},
+                                  formation={"lattice": {"spacing": 1.0, "kind": kind, "count": 9}, "leader": 5}),
+                         "lat")
+    dense = _dense_twin(lat)
+    assert lat.lattice_links() is not None and dense.lattice_links() is None
+    worlds = [World(lat), World(dense)]
+    cfgs = [ControllerConfig.from_scenario(lat), ControllerConfig.from_scenario(dense)]
+    assert cfgs[0].d.shape == (9, 0) and cfgs[1].d.shape == (9, 9)  # the lattice carries no matrix
+    singles = [(ControllerConfig.from_scenario(lat, [r]), ControllerState.initial(1)) for r in range(9)]
+    mems = [ControllerState.initial(9), ControllerState.initial(9)]
+    for _ in range(lat.steps):
+        outs = []
+        for k in range(2):
+            p = worlds[k].sense()
+            out, mems[k] = control_step(cfgs[k], mems[k], p)
+            outs.append(out)
+            if k == 0:  # each robot alone, as its agent runs it, gives the same bits
+                for r, (cfg, mem) in enumerate(singles):
+                    one, mem = control_step(cfg, mem, p.select(r))
+                    singles[r] = (cfg, mem)
+                    assert one.f1[0] == out.f1[r] and one.f2[0] == out.f2[r]
+            worlds[k].advance(out.f1, out.f2)
+        for name in ("force", "phi", "e", "u", "tau", "f1", "f2"):
+            assert np.array_equal(getattr(outs[0], name), getattr(outs[1], name)), name
+    assert np.array_equal(worlds[0].state, worlds[1].state)
+    pos = worlds[0].state[None, :, :2]
+    v = worlds[0].state[None, :, 3]
+    assert Lyapunov(lat)(pos, v)[0] == pytest.approx(Lyapunov(dense)(pos, v)[0], rel=1e-12)
+
+
+def test_neighbour_search_equals_close_pairs_as_robots_move() -> None:
+    rng = np.random.default_rng(7)
+    pos = rng.uniform(0, 30, size=(400, 2))
+    search = sensing.NeighbourSearch(2.0)
+    for _ in range(60):
+        pos = pos + rng.normal(0, 0.02, size=pos.shape)
+        i, j = search.pairs(pos)
+        ei, ej = sensing.close_pairs(pos, 2.0)
+        assert np.array_equal(i, ei) and np.array_equal(j, ej)
+    assert 1 <= search.rebuilds < 60  # the candidate list is reused between rebuilds
+    small = sensing.NeighbourSearch(2.0)
+    few = pos[:30]
+    assert all(np.array_equal(a, b) for a, b in zip(small.pairs(few), sensing.close_pairs(few, 2.0)))
+    assert small.rebuilds == 0  # below DENSE_LIMIT all pairs, as before
+
+
+def test_sim_of_1000_robots_records_truth_and_builds_no_n_by_n_array(tmp_path: Path) -> None:
+    sc, text = read_scenario(LATTICE, ["formation.lattice.count=1000", "duration=0.02"])
+    n = sc.n
+    database()  # the DBC (3 MB of parsed objects) is loaded once per process, not per run
+    run_sim(read_scenario(LATTICE, ["formation.lattice.count=1000", "duration=0.005"])[0], None, record="none")
+    tracemalloc.start()
+    try:
+        world = run_sim(sc, tmp_path / "run.mcap", source_text=text, record="truth", record_every=2)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert world.step_index == sc.steps == 4
+    assert peak < 8 * n * n / 2, f"peak {peak / 1e6:.1f} MB: something of N x N floats (8 MB) was built"
+    rec = Recording(tmp_path / "run.mcap")
+    assert [t for t in rec.topics if not t.startswith("viz/")] == ["plant/truth"]
+    steps = [r.message.step for r in rec.messages(["plant/truth"])]
+    assert steps == [0, 2, 4]  # every second step and the last
+    report = analyse(tmp_path / "run.mcap").report
+    assert report.robots == n and report.formation_error_final is not None and report.contacts == 0
+
+
+def test_sim_record_modes(tmp_path: Path, capsys) -> None:
+    sc, _ = read_scenario(LATTICE, ["formation.lattice.count=100", "duration=0.02"])
+    assert run_sim(sc, None, record="none").step_index == sc.steps
+    with pytest.raises(ValueError, match="record_every"):
+        run_sim(sc, tmp_path / "x.mcap", record="all", record_every=2)
+    assert main(["sim", str(LATTICE), "--set", "formation.lattice.count=100", "--set", "duration=0.02",
+                 "--record", "none", "-o", str(tmp_path / "none")]) == 0
+    assert "nothing recorded" in capsys.readouterr().out and not (tmp_path / "none").exists()
+    assert main(["sim", str(LATTICE), "--record-every", "3", "-o", str(tmp_path / "bad"), "-q"]) == 2
+
+
+def test_bench_scale_quick_writes_figures_with_baselines(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--only", "scale", "--quick", "--sizes", "30,80", "-o", str(out), "-q"]) == 0
+    result = json.loads(out.read_text())
+    assert result["items"] == ["scale"] and result["errors"] == {}
+    assert len(result["machine"]["loadavg_before"]) == 3
+    figures = result["figures"]
+    assert {f["item"] for f in figures} == {"scale"} and len(figures) >= 7
+    for f in figures:
+        assert {"value", "baseline", "baseline_name", "ratio", "goal", "met"} <= set(f)
+        assert f["baseline"] is not None and f["ratio"] is not None
+    rates = [f for f in figures if f["name"].startswith("sim steps/s")]
+    assert [f["detail"]["edges"] > 0 for f in rates] == [True, True]
+    assert main(["bench", "--only", "scale,warp", "-o", str(out)]) == 2
