@@ -98,7 +98,7 @@ class Lattice(_Table):
 
 
 class Formation(_Table):
-    """The formation: either desired distances d_ij (N x N, symmetric, zero diagonal) or a lattice, and the leader (1-based)."""
+    """Desired distances d_ij (N x N, symmetric, zero diagonal) or a lattice, and the leader (1-based)."""
 
     d: Matrix | None = None
     lattice: Lattice | None = None
@@ -331,7 +331,7 @@ class Scenario(_Table):
         return np.array([default if getattr(r, name) is None else getattr(r, name) for r in self.robots], dtype=float)
 
     def initial_poses(self) -> np.ndarray:
-        """(N, 3) initial [x, y, theta]: as listed, drawn from ``initial.box`` with the seed, or lattice slots plus noise."""
+        """(N, 3) initial [x, y, theta]: as listed, drawn from ``initial.box``, or lattice slots plus noise (seeded)."""
         if self.robots and self.initial is None:
             return np.array([r.pose for r in self.robots], dtype=float)
         lat = self.formation.lattice

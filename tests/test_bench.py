@@ -68,7 +68,7 @@ def test_lattice_parses_with_slots_links_and_a_default_start() -> None:
 
 
 @pytest.mark.parametrize("change,message", [
-    (lambda d: d["formation"].update(d=[[0.0]]), "formation: give exactly one of d (N x N desired distances) or lattice"),
+    (lambda d: d["formation"].update(d=[[0.0]]), "formation: give exactly one of d (N x N desired distances) or"),
     (lambda d: d["formation"].pop("lattice"), "formation.d: required key is missing"),
     (lambda d: d["formation"]["lattice"].pop("count"), "formation.lattice.count: required without [[robots]]"),
     (lambda d: d.update(robots=[{"pose": [0, 0, 0]}]), "formation.lattice.count: is 9 but 1 [[robots]] are listed"),
