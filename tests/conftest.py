@@ -37,6 +37,26 @@ def star() -> Scenario:
     return make_scenario("formation")
 
 
+def leftover_children() -> list:
+    """This test process's live children, except multiprocessing's resource tracker.
+
+    ``formation sweep`` runs its pool with the spawn context, which starts the
+    interpreter-wide resource tracker; it lives until the test process exits and is not a
+    process of ours.
+    """
+    import psutil
+
+    out = []
+    for child in psutil.Process().children(recursive=True):
+        try:
+            if child.status() == psutil.STATUS_ZOMBIE or "multiprocessing.resource_tracker" in " ".join(child.cmdline()):
+                continue
+        except psutil.NoSuchProcess:
+            continue
+        out.append(child)
+    return out
+
+
 def pytest_configure(config: pytest.Config) -> None:
     """Register the markers used by the tests."""
     config.addinivalue_line(

@@ -18,7 +18,7 @@ from formation.bus.recording import Recording
 from formation.tools.cli import main
 from formation.tools.timeseries import load_series
 
-from conftest import SCENARIOS
+from conftest import SCENARIOS, leftover_children
 
 pytestmark = pytest.mark.distributed
 
@@ -39,7 +39,7 @@ def _truth(run_dir: Path) -> np.ndarray:
 
 
 def _no_children_left() -> None:
-    assert psutil.Process().children(recursive=True) == []
+    assert leftover_children() == []
     assert not list(Path("/dev/shm").glob("*zenoh*")), "no shared-memory file is left behind"
 
 

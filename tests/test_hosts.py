@@ -27,7 +27,7 @@ from formation.tools.cli import main
 from formation.tools.netns import Hosts, namespaces, unavailable
 from formation.tools.timeseries import load_series
 
-from conftest import SCENARIOS
+from conftest import SCENARIOS, leftover_children
 
 pytestmark = pytest.mark.distributed
 
@@ -118,7 +118,7 @@ def _nothing_left(hosts: Hosts, links_before: list[str], pids: list[int]) -> Non
     assert not [n for n in namespaces() if n.startswith(hosts.tag)], "every namespace is deleted"
     assert _links() == links_before, "the default namespace's interfaces are unchanged (no veth left)"
     assert not [p for p in pids if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
-    assert psutil.Process().children(recursive=True) == []
+    assert leftover_children() == []
 
 
 def _cut(hosts: Hosts, host: str, seconds: float = 1.0) -> tuple[float, float, list, list]:

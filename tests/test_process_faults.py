@@ -29,7 +29,7 @@ from formation.tools.cli import main
 from formation.tools.launcher import Launcher
 from formation.tools.process_faults import PLANT_LOST_EXIT, parse_fault
 
-from conftest import SCENARIOS
+from conftest import SCENARIOS, leftover_children
 
 pytestmark = pytest.mark.distributed
 FORMATION = SCENARIOS / "formation.toml"
@@ -49,7 +49,7 @@ def _collapse(items: list[str]) -> list[str]:
 
 
 def _no_children_left() -> None:
-    assert psutil.Process().children(recursive=True) == []
+    assert leftover_children() == []
 
 
 def test_the_command_line_form_of_a_fault() -> None:
