@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -87,8 +87,7 @@ class Recorder:
         self._file: IO[bytes] = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"formation {project_version()}")
-        self._schemas: dict[type[Message], int] = {}
-        self._json_schemas: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}  # by schema name, msgpack and JSON channels alike
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
         now = time.time_ns()
@@ -102,29 +101,22 @@ class Recorder:
         self._writer.add_metadata(METADATA_NAME, meta)
         self._closed = False
 
-    def _channel(self, topic: str, cls: type[Message]) -> int:
-        channel = self._channels.get(topic)
-        if channel is None:
-            schema = self._schemas.get(cls)
-            if schema is None:
-                schema = self._writer.register_schema(schema_name(cls), SCHEMA_ENCODING, json_schema_bytes(cls))
-                self._schemas[cls] = schema
-            channel = self._writer.register_channel(topic, MESSAGE_ENCODING, schema)
-            self._channels[topic] = channel
-            self._sequence[topic] = 0
+    def _register(self, topic: str, encoding: str, name: str, schema_data: Callable[[], bytes]) -> int:
+        """Register ``topic``'s channel, and its schema once per name (``schema_data`` is only called then)."""
+        schema = self._schemas.get(name)
+        if schema is None:
+            schema = self._schemas[name] = self._writer.register_schema(name, SCHEMA_ENCODING, schema_data())
+        channel = self._channels[topic] = self._writer.register_channel(topic, encoding, schema)
+        self._sequence[topic] = 0
         return channel
 
-    def _json_channel(self, topic: str, schema_name: str, schema_data: bytes) -> int:
-        channel = self._channels.get(topic)
-        if channel is None:
-            schema = self._json_schemas.get(schema_name)
-            if schema is None:
-                schema = self._writer.register_schema(schema_name, SCHEMA_ENCODING, schema_data)
-                self._json_schemas[schema_name] = schema
-            channel = self._writer.register_channel(topic, JSON_ENCODING, schema)
-            self._channels[topic] = channel
-            self._sequence[topic] = 0
-        return channel
+    def _append(self, topic: str, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int | None,
+                sequence: int | None) -> None:
+        seq = self._sequence[topic] if sequence is None else sequence
+        self._sequence[topic] = seq + 1
+        self._writer.add_message(channel, log_time_ns, data,
+                                 log_time_ns if publish_time_ns is None else publish_time_ns, seq)
+        self.maybe_flush()
 
     def write_json(self, topic: str, schema_name: str, schema_data: bytes, obj: object, log_time_ns: int,
                    publish_time_ns: int | None = None) -> None:
@@ -133,11 +125,10 @@ class Recorder:
         Channel and schema are registered on first use, the schema once per name; NaN and
         infinities become null (JSON has no such numbers).
         """
-        channel = self._json_channel(topic, schema_name, schema_data)
-        seq = self._sequence[topic]
-        self._sequence[topic] = seq + 1
-        self._writer.add_message(channel, log_time_ns, msgspec.json.encode(obj),
-                                 log_time_ns if publish_time_ns is None else publish_time_ns, seq)
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._register(topic, JSON_ENCODING, schema_name, lambda: schema_data)
+        self._append(topic, channel, msgspec.json.encode(obj), log_time_ns, publish_time_ns, None)
 
     def write(self, topic: str, msg: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Append one message on ``topic`` (its channel and schema are registered on first use)."""
@@ -150,12 +141,10 @@ class Recorder:
         ``sequence`` is the publisher's number of the message where it has one; otherwise the
         recorder numbers the topic's messages 0, 1, 2, ...
         """
-        channel = self._channel(topic, cls)
-        seq = self._sequence[topic] if sequence is None else sequence
-        self._sequence[topic] = seq + 1
-        self._writer.add_message(channel, log_time_ns, data,
-                                 log_time_ns if publish_time_ns is None else publish_time_ns, seq)
-        self.maybe_flush()
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._register(topic, MESSAGE_ENCODING, schema_name(cls), lambda: json_schema_bytes(cls))
+        self._append(topic, channel, data, log_time_ns, publish_time_ns, sequence)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Append a metadata record (e.g. one process's description)."""
