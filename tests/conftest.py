@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -35,6 +36,20 @@ def make_scenario(name: str, **changes: dict) -> Scenario:
 def star() -> Scenario:
     """The Sec. V-A scenario as shipped."""
     return make_scenario("formation")
+
+
+@pytest.fixture(scope="module")
+def endpoint() -> Iterator[str]:
+    """A Zenoh router (the plant's role in a run) on a free loopback port, for a test module's clients."""
+    from formation.bus.session import open_session, router_options
+    from formation.tools.launcher import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(router_options(ep))
+    try:
+        yield ep
+    finally:
+        router.close()
 
 
 def leftover_children() -> list:

@@ -26,7 +26,7 @@ from formation.bus.can_frames import (DriverStatus, WheelCommand, database, deco
                                       encode_command, encode_status)
 from formation.bus.recording import Recorder
 from formation.bus.schemas import SCHEMAS, CanFrame, decode, encode
-from formation.bus.session import client_options, open_session, router_options
+from formation.bus.session import client_options, open_session
 from formation.bus.zenoh_can import ZenohCanBus
 from formation.tools.cli import main
 from formation.tools.launcher import free_port
@@ -116,17 +116,6 @@ class Sink:
         for s in self.subs:
             s.undeclare()
         self.session.close()
-
-
-@pytest.fixture(scope="module")
-def endpoint() -> Iterator[str]:
-    """A Zenoh router (a live run's plant) on a free loopback port."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(router_options(ep))
-    try:
-        yield ep
-    finally:
-        router.close()
 
 
 @pytest.fixture

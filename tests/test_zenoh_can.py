@@ -7,7 +7,6 @@ explicit 127.0.0.1 endpoints). Other processes are started with subprocess, neve
 from __future__ import annotations
 
 import importlib.metadata
-import socket
 import statistics
 import subprocess
 import sys
@@ -21,7 +20,7 @@ import pytest
 
 from formation.bus.can_bus import open_can_bus, parse_can_spec, socketcan_available
 from formation.bus.keys import Keys
-from formation.bus.session import client_options, open_session, router_options
+from formation.bus.session import client_options, open_session
 from formation.bus.zenoh_can import HEADER, ZenohCanBus, decode_frame, encode_frame
 
 PROBE = 0x7FF  # std id the sync handshake uses
@@ -51,23 +50,6 @@ CHILD = textwrap.dedent(
         bus.shutdown()
     """
 ).replace("STOP", str(STOP)).replace("GO", str(GO))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def endpoint() -> Iterator[str]:
-    """A Zenoh router (the plant's role) on a free loopback port; each test has its own run id."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(router_options(ep))
-    try:
-        yield ep
-    finally:
-        router.close()
 
 
 @pytest.fixture
