@@ -573,6 +573,11 @@ def cmd_schema(args: argparse.Namespace) -> int:
     return 0
 
 
+def _set_arg(p: argparse.ArgumentParser, help: str = "override, as for sim") -> None:
+    """The repeatable ``--set KEY=VALUE`` scenario override every scenario-taking command has."""
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=help)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     parser = argparse.ArgumentParser(prog="formation", description=__doc__.strip() + " "
@@ -583,9 +588,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="run a scenario in one process; write run.mcap, report.json and plots")
     p.add_argument("scenario", type=Path, help="scenario TOML file (see scenarios/)")
     p.add_argument("-o", "--out", type=Path, help="run directory (default runs/<scenario>-<time>/)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario value, TOML syntax, e.g. --set gains.k_v=0.5 "
-                        "--set 'initial.box=[0,0,4,4]' --set robots=[] --set seed=3 (repeatable)")
+    _set_arg(p, "override a scenario value, TOML syntax, e.g. --set gains.k_v=0.5 "
+                "--set 'initial.box=[0,0,4,4]' --set robots=[] --set seed=3 (repeatable)")
     p.add_argument("--force", action="store_true", help="overwrite a run already in --out")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
@@ -611,7 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sweep", help="run a scenario over many seeds (random starts) and count the outcomes")
     p.add_argument("scenario", type=Path, help="scenario TOML file")
     p.add_argument("--seeds", default="0-9", help="seeds, e.g. 0-19 or 1,4,7 (default 0-9)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, as for sim")
+    _set_arg(p)
     p.add_argument("-j", "--jobs", type=int, default=2, help="parallel runs (default 2)")
     p.add_argument("-o", "--out", type=Path, help="directory for sweep.json (default runs/<scenario>-sweep-<time>/)")
     p.add_argument("--keep-runs", action="store_true", help="keep every seed's run directory under --out")
@@ -659,7 +663,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image", default="formation:latest",
                    help="image for --spawn container, built from docker/Dockerfile (default formation:latest)")
     p.add_argument("-o", "--out", type=Path, help="run directory (default runs/<scenario>-<time>/)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, as for sim")
+    _set_arg(p)
     p.add_argument("--force", action="store_true", help="overwrite a run already in --out")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
@@ -681,7 +685,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
     p.add_argument("--can", default="auto", help="CAN bus for the wheel-force frames (see formation agent --help)")
     p.add_argument("-o", "--out", type=Path, help="run directory (default runs/<scenario>-soak-<time>/)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, as for sim")
+    _set_arg(p)
     p.add_argument("--force", action="store_true", help="overwrite a run already in --out")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_soak)
@@ -701,7 +705,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("plant", help="the plant process alone (world, sensors, motor drivers; Zenoh router)")
     p.add_argument("scenario", type=Path, help="scenario TOML file")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, as for sim")
+    _set_arg(p)
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument("--bitrate", type=int, default=500_000, help="CAN bitrate for the bus-load figures (bit/s)")
     p.add_argument("--watchdog", type=float, default=0.05, help="motor-driver watchdog, s without a valid command")
@@ -714,7 +718,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("agent", help="one robot's agent process alone")
     p.add_argument("--id", type=int, required=True, help="robot number, 1-based")
     p.add_argument("--scenario", type=Path, help="scenario TOML (default: ask the plant)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, with --scenario")
+    _set_arg(p, "override, with --scenario")
     p.add_argument("--perception-timeout", type=float, default=0.25,
                    help="s without perception before safe stop (zero force)")
     p.add_argument("--on-plant-loss", choices=["exit", "wait"], default="wait",
@@ -734,8 +738,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compose", help="write a docker-compose file for a scenario: plant, recorder and one "
                                        "agent container per robot (see docker/compose.yml)")
     p.add_argument("scenario", type=Path, help="scenario TOML file; its directory is mounted into the containers")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, as for sim "
-                   "(passed on to the plant)")
+    _set_arg(p, "override, as for sim (passed on to the plant)")
     p.add_argument("-o", "--output", type=Path, help="compose file to write (default: standard output)")
     p.set_defaults(func=cmd_compose)
 
@@ -792,8 +795,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("verify", help="re-drive today's agent code with a recording's perceptions and compare "
                                       "the wheel commands (exit 1 if any differs)")
     p.add_argument("run", type=Path, help="run directory or .mcap file (formation run or formation sim)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override the recorded scenario, as for sim (e.g. --set gains.k_p=3): do the commands change?")
+    _set_arg(p, "override the recorded scenario, as for sim (e.g. --set gains.k_p=3): do the commands change?")
     p.add_argument("--robots", help="only these robots, e.g. 1,3 or 2-4 (default all)")
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of a table")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
