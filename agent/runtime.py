@@ -1,7 +1,7 @@
 """The agent as an embedded program: one robot's controller between Zenoh perception and CAN.
 
 States: booting (session, scenario) -> waiting (for the plant's first perception) ->
-running <-> safe_stop (no perception for ``perception_timeout``, or the plant's liveliness
+running <-> safe_stop (no perception for ``perception_timeout`` before the last step, or the plant's liveliness
 token gone: zero force, Enable=0, said on the status key) -> stopped (SIGTERM/Ctrl-C, the
 plant finished, or with ``on_plant_loss="exit"`` the plant gone for ``plant_loss_timeout``).
 """
@@ -171,8 +171,9 @@ class Agent:
                 except queue.Empty:
                     now = time.monotonic()
                     lost = self._plant_lost
-                    if self.state in ("running", "safe_stop") and (lost is not None
-                                                                   or now - last_seen > o.perception_timeout):
+                    # After the last step no perception is due: only the plant's loss means trouble.
+                    starved = now - last_seen > o.perception_timeout and self.step < sc.steps
+                    if self.state in ("running", "safe_stop") and (lost is not None or starved):
                         why = "plant lost" if lost is not None else f"no perception for {now - last_seen:.2f} s"
                         self._set_state("safe_stop", f"{why}: zero force")
                         self._send(bus, 0.0, 0.0, self.step, enable=False)

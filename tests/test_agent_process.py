@@ -113,6 +113,11 @@ def test_agent_follows_safe_stops_and_resumes() -> None:
         plant.publish()
         resumed = plant.commands(0.2)
         assert any(c.enable for c in resumed) and "running" in plant.states()[len(states):]
+        plant.step = plant.sc.steps  # the last step: no perception is due after it, so no safe stop
+        plant.publish()
+        last = plant.commands(1.0)
+        assert [(c.step, c.enable) for c in last] == [(plant.sc.steps, True)]
+        assert plant.states()[-1] == "running"
         agent.terminate()
         out, _ = agent.communicate(timeout=10)
         assert agent.returncode == 0, out
