@@ -49,6 +49,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .signals import stop_on_signals
+
 ITEMS = ("lockstep", "realtime", "recording", "scale", "can")
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "lattice.toml"
 DT = 0.005
@@ -242,7 +244,7 @@ def echo(connect: str, run: str, rid: int) -> int:
     from ..bus.can_frames import status_filter
 
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop_on_signals(stop, [signal.SIGTERM])
     keys = Keys(run)
     session = open_session(client_options(connect, timeout=60.0))
     bus = ZenohCanBus(CHANNEL, run=run, session=session, can_filters=[status_filter(rid)])

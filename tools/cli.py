@@ -6,7 +6,6 @@ import argparse
 import json
 import signal
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -18,6 +17,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from ..bus.recording import RecordingError, project_version
 from ..bus.scenario import ScenarioError, read_scenario
 from ..bus.schemas import SCHEMAS, json_schema
+from .signals import stop_on_signals
 
 err_console = Console(stderr=True, soft_wrap=True)
 
@@ -192,15 +192,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 1 if result["errors"] else 0
 
 
-def install_signal_handlers(stop: threading.Event) -> None:
-    """SIGTERM and SIGINT end the program cleanly through ``stop``."""
-    def handler(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
-
-
 def _setup_logging(verbose: bool = False) -> None:
     import logging
 
@@ -226,7 +217,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
                         can=args.can, bitrate=args.bitrate, watchdog=args.watchdog,
                         lockstep_timeout=args.lockstep_timeout, boot_timeout=args.boot_timeout,
                         wait_for_recorder=args.wait_for_recorder)
-    install_signal_handlers(opts.stop)
+    stop_on_signals(opts.stop)
     from ..bus.security import AclAudit, acl_enabled
 
     # Under access control the router's denials go to this log (zenoh says them only at TRACE).
@@ -247,7 +238,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     opts = AgentOptions(robot_id=args.id, run=args.run, zenoh=_zenoh_options(args, "agent"), can=args.can,
                         perception_timeout=args.perception_timeout, scenario=sc, boot_timeout=args.boot_timeout,
                         on_plant_loss=args.on_plant_loss, plant_loss_timeout=args.plant_loss_timeout)
-    install_signal_handlers(opts.stop)
+    stop_on_signals(opts.stop)
     return Agent(opts).run()
 
 
@@ -260,7 +251,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise FileExistsError(f"{args.output} exists: choose another -o or pass --force")
     opts = RecorderOptions(run=args.run, out=args.output, zenoh=_zenoh_options(args, "recorder"), can=args.can,
                            boot_timeout=args.boot_timeout)
-    install_signal_handlers(opts.stop)
+    stop_on_signals(opts.stop)
     return RecorderNode(opts).run()
 
 
@@ -451,10 +442,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
                          publish_zenoh=not args.no_zenoh, can=None if args.no_can else args.can,
                          selection=selection, rate=args.rate, loops=None if args.loop else args.loops,
                          delay=args.delay)
-    previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    previous: dict = {}
     try:
         with Replayer(opts, say=lambda line: console.print(escape(line), highlight=False)) as replayer:
-            install_signal_handlers(opts.stop)  # from here on Ctrl-C/SIGTERM end the play, not the process
+            previous = stop_on_signals(opts.stop)  # from here on Ctrl-C/SIGTERM end the play, not the process
             with _progress(console, args.quiet, "messages") as bar:
                 task = bar.add_task("replay", total=None)
                 stats = replayer.play(progress=lambda done, total: bar.update(task, completed=done, total=total))

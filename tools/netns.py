@@ -40,6 +40,8 @@ from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any
 
+from .signals import stop_on_signals
+
 PREFIX = "fmh"
 NETNS_DIR = Path("/run/netns")
 HOST_IFACE = "eth0"
@@ -289,8 +291,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {why}")
         return 2
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     with Hosts(args.names, args.subnet) as hosts:
         for h in hosts.hosts.values():
             print(f"{h.name}\t{h.address}\t{h.netns}", flush=True)

@@ -1,0 +1,65 @@
+"""A burst of SIGTERMs stops a process once and never deadlocks it.
+
+The kernel sends PR_SET_PDEATHSIG once for every thread of a dying launcher, so a plant or an
+agent gets several SIGTERMs within microseconds; a handler that calls ``Event.set`` each time
+can be re-entered while it holds the Event's lock and hang the process for good.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+
+CHILD = """
+import sys, threading
+from formation.tools.signals import stop_on_signals
+stop = threading.Event()
+stop_on_signals(stop)
+print("ready", flush=True)
+while not stop.wait(0.01):
+    pass
+print("stopped", flush=True)
+"""
+
+
+NESTED = """
+import signal, threading
+from formation.tools.signals import stop_on_signals
+stop = threading.Event()
+stop_on_signals(stop)
+handler = signal.getsignal(signal.SIGTERM)
+handler(signal.SIGTERM, None)
+with stop._cond:  # the lock the first handler holds inside Event.set when a second SIGTERM is handled
+    handler(signal.SIGTERM, None)
+print(stop.is_set(), flush=True)
+"""
+
+
+def test_a_signal_handled_inside_the_first_ones_event_set_returns_at_once() -> None:
+    out = subprocess.run([sys.executable, "-c", NESTED], capture_output=True, text=True, timeout=10)
+    assert out.stdout == "True\n", out.stderr
+
+
+def test_a_burst_of_sigterms_stops_the_process_every_time() -> None:
+    hung = 0
+    for _ in range(20):  # a handler that always sets the Event hung about 1 child in 20 here
+        child = subprocess.Popen([sys.executable, "-c", CHILD], stdout=subprocess.PIPE, text=True)
+        try:
+            assert child.stdout is not None and child.stdout.readline() == "ready\n"
+            for _ in range(300):
+                try:
+                    os.kill(child.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    break
+            out, _ = child.communicate(timeout=5)
+            # It stopped through the Event; a SIGTERM still in flight may end the interpreter's exit.
+            assert out == "stopped\n" and child.returncode in (0, -signal.SIGTERM), (child.returncode, out)
+        except subprocess.TimeoutExpired:
+            hung += 1
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait()
+    assert hung == 0, f"{hung} of 20 hung"
