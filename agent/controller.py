@@ -13,13 +13,13 @@ of robots (one in an agent, N in ``formation sim``) with identical arithmetic pe
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..bus.scenario import LatticeLinks, Scenario
 from .perception import OMEGA, THETA, V, X, Y, PerceptionBatch
-from .potential import FloatArray, IntArray, accumulate, edge_forces
+from .potential import FloatArray, IntArray, accumulated_forces, edge_forces
 from . import wheels
 
 
@@ -54,12 +54,30 @@ class ControllerConfig:
     saturation: str           # "translation_first" or "clip" (agent.wheels.command)
     dt: float
     lattice: LatticeLinks | None = None  # a lattice formation: d_ij, K_ij looked up per perceived pair
+    lattice_rows: LatticeLinks | None = None  # the lattice slots of this batch's robots, row by row
+    # The last neighbour list and its d_ij, K_ij (see neighbour_terms), kept while it is the same arrays.
+    _last: list = field(default_factory=lambda: [None], repr=False, compare=False)
 
     def pair_terms(self, rows: IntArray, robots: IntArray) -> tuple[FloatArray, FloatArray]:
         """d_ij and K_ij of edges from batch rows to 0-based robots, O(edges) for a lattice."""
         if self.lattice is None:
             return self.d[rows, robots], self.K[rows, robots]
-        return self.lattice.pair_terms(self.robots[rows], robots)
+        if self.lattice_rows is None:
+            return self.lattice.pair_terms(self.robots[rows], robots)
+        return self.lattice.pair_terms(rows, robots, self.lattice_rows)
+
+    def neighbour_terms(self, owner: IntArray, robot: IntArray) -> tuple[FloatArray, FloatArray]:
+        """:meth:`pair_terms` of a perception's neighbour edges, computed once per neighbour list.
+
+        The plant's sensing hands out the same arrays while the pairs in range stay the
+        same; for them the answer of the last call is returned.
+        """
+        last = self._last[0]
+        if last is not None and last[0] is owner and last[1] is robot:
+            return last[2]
+        terms = self.pair_terms(owner, robot)
+        self._last[0] = (owner, robot, terms)
+        return terms
 
     @classmethod
     def from_scenario(cls, sc: Scenario, robots: IntArray | None = None) -> "ControllerConfig":
@@ -101,6 +119,7 @@ class ControllerConfig:
             saturation=c.saturation,
             dt=sc.dt,
             lattice=lattice,
+            lattice_rows=None if lattice is None else lattice.subset(idx),
         )
 
 
@@ -139,16 +158,15 @@ class ControlOutput:
 def synthesized_force(cfg: ControllerConfig, p: PerceptionBatch) -> FloatArray:
     """F_i = -grad U_i over perceived neighbours, the leader's target and obstacle projections."""
     b = p.size
-    r = p.state[:, [X, Y]]
+    r = p.state[:, X : Y + 1]
     own = np.take(r, p.nb_owner, axis=0)  # = r[p.nb_owner], three times faster for (B, 2)
-    F = accumulate(p.nb_owner, edge_forces(p.nb_pos - own, *cfg.pair_terms(p.nb_owner, p.nb_robot)), b)
-    F_target = edge_forces(cfg.target - r, np.zeros(b), cfg.K_target)
-    F_obstacle = accumulate(
-        p.ob_owner,
-        edge_forces(p.ob_pos - r[p.ob_owner], cfg.d_safe[p.ob_owner], cfg.K_obstacle[p.ob_owner], one_sided=True),
-        b,
-    )
-    return F + F_target + F_obstacle
+    diff = np.subtract(p.nb_pos, own, out=own)
+    F = accumulated_forces(p.nb_owner, diff, *cfg.neighbour_terms(p.nb_owner, p.nb_robot), b)
+    F += edge_forces(cfg.target - r, np.zeros(b), cfg.K_target)
+    if len(p.ob_owner):  # without obstacle edges their sum is +0 everywhere, which changes no bit of F
+        ob = p.ob_owner
+        F += accumulated_forces(ob, p.ob_pos - r[ob], cfg.d_safe[ob], cfg.K_obstacle[ob], b, one_sided=True)
+    return F
 
 
 def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatArray,
@@ -168,11 +186,11 @@ def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatAr
     continuing = tracking & mem.tracking
     rate = wrap_angle(phi - fallback) / cfg.dt
     dphi = np.where(continuing, mem.dphi + cfg.dphi_alpha * (rate - mem.dphi), 0.0)
-    dphi = np.clip(dphi, -cfg.dphi_limit, cfg.dphi_limit)
+    dphi = np.minimum(np.maximum(dphi, -cfg.dphi_limit), cfg.dphi_limit)  # = np.clip, without its wrapper
     if cfg.use_ddphi:
         accel = (dphi - mem.dphi) / cfg.dt
         ddphi = np.where(continuing, mem.ddphi + cfg.ddphi_alpha * (accel - mem.ddphi), 0.0)
-        ddphi = np.clip(ddphi, -cfg.ddphi_limit, cfg.ddphi_limit)
+        ddphi = np.minimum(np.maximum(ddphi, -cfg.ddphi_limit), cfg.ddphi_limit)
     else:
         ddphi = np.zeros_like(dphi)
     return phi, held, dphi, ddphi, ControllerState(phi, dphi, ddphi, tracking)

@@ -32,22 +32,27 @@ def log_cosh(q: FloatArray) -> FloatArray:
 def edge_error(diff: FloatArray, d: FloatArray, one_sided: bool = False) -> tuple[FloatArray, FloatArray]:
     """Distance ``|diff|`` and distance error ``q`` (clipped at 0 from above if one-sided)."""
     dist = np.hypot(diff[:, 0], diff[:, 1])
-    q = dist - d
+    q = np.subtract(dist, d)
     if one_sided:
-        q = np.minimum(q, 0.0)
+        np.minimum(q, 0.0, out=q)
     return dist, q
+
+
+def force_scale(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: bool = False) -> FloatArray:
+    """Per edge, the factor ``K tanh(q) / |diff|`` that makes ``diff`` its force; 0 for coincident points."""
+    dist, q = edge_error(diff, d, one_sided)
+    scale = np.tanh(q, out=q)
+    scale *= K
+    nonzero = dist > 0.0
+    if nonzero.all():  # the common case, same bits: no masking passes over every edge
+        scale /= dist
+        return scale
+    return np.where(nonzero, scale / np.where(nonzero, dist, 1.0), 0.0)
 
 
 def edge_forces(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: bool = False) -> FloatArray:
     """Force on each edge's owner, shape (E, 2); zero for coincident points (no direction)."""
-    dist, q = edge_error(diff, d, one_sided)
-    mag = K * np.tanh(q)
-    nonzero = dist > 0.0
-    if nonzero.all():  # the common case, same bits: no masking passes over every edge
-        scale = mag / dist
-    else:
-        scale = np.where(nonzero, mag / np.where(nonzero, dist, 1.0), 0.0)
-    return diff * scale[:, None]
+    return diff * force_scale(diff, d, K, one_sided)[:, None]
 
 
 def edge_potentials(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: bool = False) -> FloatArray:
@@ -56,12 +61,23 @@ def edge_potentials(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: b
     return K * log_cosh(q)
 
 
+def _sum_xy(owner: IntArray, x: FloatArray, y: FloatArray, n_owners: int) -> FloatArray:
+    out = np.empty((n_owners, 2))
+    out[:, 0] = np.bincount(owner, weights=x, minlength=n_owners)
+    out[:, 1] = np.bincount(owner, weights=y, minlength=n_owners)
+    return out
+
+
 def accumulate(owner: IntArray, values: FloatArray, n_owners: int) -> FloatArray:
     """Sum per-edge 2-vectors into per-owner 2-vectors, in edge order."""
-    out = np.empty((n_owners, 2))
-    out[:, 0] = np.bincount(owner, weights=values[:, 0], minlength=n_owners)
-    out[:, 1] = np.bincount(owner, weights=values[:, 1], minlength=n_owners)
-    return out
+    return _sum_xy(owner, values[:, 0], values[:, 1], n_owners)
+
+
+def accumulated_forces(owner: IntArray, diff: FloatArray, d: FloatArray, K: FloatArray, n_owners: int,
+                       one_sided: bool = False) -> FloatArray:
+    """``accumulate(owner, edge_forces(diff, d, K, one_sided), n_owners)``, same bits, no (E, 2) temporary."""
+    scale = force_scale(diff, d, K, one_sided)
+    return _sum_xy(owner, diff[:, 0] * scale, diff[:, 1] * scale, n_owners)
 
 
 def accumulate_scalar(owner: IntArray, values: FloatArray, n_owners: int) -> FloatArray:

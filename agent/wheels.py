@@ -15,7 +15,8 @@ def wheel_forces(u: FloatArray, tau: FloatArray, wheel_base: FloatArray) -> tupl
 
 def clip_wheels(f1: FloatArray, f2: FloatArray, limit: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Clip each wheel force to +-limit independently."""
-    return np.clip(f1, -limit, limit), np.clip(f2, -limit, limit)
+    low = -limit
+    return np.minimum(np.maximum(f1, low), limit), np.minimum(np.maximum(f2, low), limit)  # = np.clip, no wrapper
 
 
 def translation_first(u: FloatArray, tau: FloatArray, wheel_base: FloatArray,
@@ -26,9 +27,10 @@ def translation_first(u: FloatArray, tau: FloatArray, wheel_base: FloatArray,
     |tau| <= L (2 limit - |u|). The translational law, which carries the damping k_v v and
     the Lyapunov decrease of W_trans, then survives saturation; only turning slows down.
     """
-    u_c = np.clip(u, -2.0 * limit, 2.0 * limit)
-    room = wheel_base * (2.0 * limit - np.abs(u_c))
-    return u_c, np.clip(tau, -room, room)
+    twice = 2.0 * limit
+    u_c = np.minimum(np.maximum(u, -twice), twice)  # = np.clip, without its wrapper
+    room = wheel_base * (twice - np.abs(u_c))
+    return u_c, np.minimum(np.maximum(tau, -room), room)
 
 
 def command(u: FloatArray, tau: FloatArray, wheel_base: FloatArray, limit: FloatArray,

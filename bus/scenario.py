@@ -140,11 +140,23 @@ class LatticeLinks:
 
     def _terms(self, dx: np.ndarray, dy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         d2 = dx * dx + dy * dy
-        return np.sqrt(d2), np.where((d2 <= self.reach * self.reach) & (d2 > 0.0), self.gain, 0.0)
+        linked = d2 <= self.reach * self.reach
+        linked &= d2 > 0.0
+        return np.sqrt(d2, out=d2), np.where(linked, self.gain, 0.0)
 
-    def pair_terms(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """d_ij and K_ij of the pairs (i[k], j[k]), 0-based robot indices."""
-        return self._terms(self.x.take(j) - self.x.take(i), self.y.take(j) - self.y.take(i))
+    def subset(self, robots: np.ndarray) -> "LatticeLinks":
+        """The slots of ``robots`` (0-based), in that order: the ``rows`` of :meth:`pair_terms`."""
+        return LatticeLinks(self.x[robots], self.y[robots], self.reach, self.gain)
+
+    def pair_terms(self, i: np.ndarray, j: np.ndarray,
+                   rows: "LatticeLinks | None" = None) -> tuple[np.ndarray, np.ndarray]:
+        """d_ij and K_ij of the pairs (i[k], j[k]), 0-based robot indices (i: indices into ``rows``, if given)."""
+        src = self if rows is None else rows
+        dx = self.x.take(j)
+        dx -= src.x.take(i)
+        dy = self.y.take(j)
+        dy -= src.y.take(i)
+        return self._terms(dx, dy)
 
     def dense(self) -> tuple[np.ndarray, np.ndarray]:
         """The equivalent (N, N) d and K, with the same arithmetic as :meth:`pair_terms` (small N only)."""

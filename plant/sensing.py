@@ -28,11 +28,20 @@ def close_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
         np.fill_diagonal(mask, False)
         i, j = np.nonzero(mask)
         return i.astype(np.intp), j.astype(np.intp)
-    pairs = cKDTree(pos).query_pairs(radius, output_type="ndarray")
-    i = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    j = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    order = np.lexsort((j, i))
-    return i[order].astype(np.intp), j[order].astype(np.intp)
+    return _tree_pairs(pos, radius)
+
+
+def _tree_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
+    """The k-d tree's pairs within ``radius`` in both orders, sorted by (i, j).
+
+    Sorted as one key i * n + j (unique per pair): the order of a lexsort by (i, j), five
+    times faster.
+    """
+    n = len(pos)
+    pairs = cKDTree(pos).query_pairs(radius, output_type="ndarray").astype(np.intp, copy=False)
+    key = np.concatenate([pairs[:, 0] * n + pairs[:, 1], pairs[:, 1] * n + pairs[:, 0]])
+    key.sort()
+    return np.divmod(key, n)
 
 
 class NeighbourSearch:
@@ -42,6 +51,8 @@ class NeighbourSearch:
     once, sorted; each step only their distances are checked (O(pairs)), and the tree is
     rebuilt when some robot has moved more than ``skin / 2`` since, so no pair within
     ``radius`` can be missing. Pairs are those with dx^2 + dy^2 <= r^2, the k-d tree's test.
+    While the pairs within a reach stay the same, :meth:`within` returns the same arrays,
+    so that per-edge constants computed from them can be kept (agent.controller).
     """
 
     def __init__(self, radius: float, skin: float | None = None) -> None:
@@ -50,6 +61,7 @@ class NeighbourSearch:
         self.rebuilds = 0
         self._ref: FloatArray | None = None
         self._ci = self._cj = np.zeros(0, dtype=np.intp)
+        self._kept: dict[float, tuple[np.ndarray, IntArray, IntArray]] = {}  # per reach: last mask and pairs
 
     def update(self, pos: FloatArray) -> bool:
         """Make the candidates valid for ``pos``; True if the tree was (re)built."""
@@ -58,22 +70,29 @@ class NeighbourSearch:
             # 0.49, not 0.5: room for rounding in the tree's own distance test.
             if float(np.max(moved[:, 0] ** 2 + moved[:, 1] ** 2)) <= (0.49 * self.skin) ** 2:
                 return False
-        pairs = cKDTree(pos).query_pairs(self.radius + self.skin, output_type="ndarray")
-        i = np.concatenate([pairs[:, 0], pairs[:, 1]])
-        j = np.concatenate([pairs[:, 1], pairs[:, 0]])
-        order = np.lexsort((j, i))
-        self._ci, self._cj = i[order].astype(np.intp), j[order].astype(np.intp)
+        self._ci, self._cj = _tree_pairs(pos, self.radius + self.skin)
         self._ref = pos.copy()
+        self._kept = {}
         self.rebuilds += 1
         return True
 
     def within(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
         """Ordered pairs (i, j) with |r_i - r_j| <= reach (<= radius), sorted; after :meth:`update`."""
         x, y = pos[:, 0].copy(), pos[:, 1].copy()
-        dx = x.take(self._cj) - x.take(self._ci)
-        dy = y.take(self._cj) - y.take(self._ci)
-        keep = np.flatnonzero(dx * dx + dy * dy <= reach * reach)
-        return self._ci.take(keep), self._cj.take(keep)
+        dx = x.take(self._cj)
+        dx -= x.take(self._ci)
+        dy = y.take(self._cj)
+        dy -= y.take(self._ci)
+        np.multiply(dx, dx, out=dx)
+        dx += np.multiply(dy, dy, out=dy)  # dx * dx + dy * dy, in place
+        inside = dx <= reach * reach
+        last = self._kept.get(reach)
+        if last is not None and np.array_equal(last[0], inside):
+            return last[1], last[2]  # the same pairs as before: the same arrays (callers cache by them)
+        keep = np.flatnonzero(inside)
+        i, j = self._ci.take(keep), self._cj.take(keep)
+        self._kept[reach] = (inside, i, j)
+        return i, j
 
     def pairs(self, pos: FloatArray) -> tuple[IntArray, IntArray]:
         """What :func:`close_pairs` (pos, radius) gives, sorted by (i, j)."""
