@@ -87,6 +87,9 @@ def fault_signal(flag: Fault) -> str:
     return "".join(word.capitalize() for word in (flag.name or "").split("_"))
 
 
+_FAULT_SIGNALS: tuple[tuple[int, str], ...] = tuple((int(f), fault_signal(f)) for f in Fault)
+
+
 @dataclass(frozen=True)
 class _Signal:
     """One DBC signal: Intel byte order, integer raw value."""
@@ -112,6 +115,7 @@ def _force(name: str, start: int, what: str) -> _Signal:
 
 
 _CHECKSUM = _Signal("Checksum", 56, 8, "CRC-8 SAE J1850 over the frame ID (2 bytes, little-endian) and data bytes 0-6")
+CHECKSUM_BYTE = _CHECKSUM.start // 8  # a whole byte (bits 56-63), so the CRC is written into the frame directly
 _COMMAND = (
     _force("F1", 0, "wheel 1 force commanded"),
     _force("F2", 16, "wheel 2 force commanded"),
@@ -231,13 +235,24 @@ def quantize_force(f: ArrayLike) -> FloatArray:
     return np.asarray(np.rint((x - conv.offset) / conv.scale) * conv.scale + conv.offset)
 
 
+def _crc8_table(poly: int) -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC8_J1850 = _crc8_table(0x1D)
+
+
 def crc8_j1850(data: bytes) -> int:
     """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF, not reflected): the frames' checksum."""
     crc = 0xFF
     for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        crc = _CRC8_J1850[crc ^ byte]
     return crc ^ 0xFF
 
 
@@ -302,8 +317,9 @@ def _encode(kind: FrameKind, node: int, values: dict[str, float | int]) -> can.M
         raise ValueError(f"node: {node} is not in 1..{NODES}")
     fid = _BASES[kind] + node
     msg = _message(fid)
-    data = msg.encode({**values, "Checksum": 0}, padding=False)
-    data = msg.encode({**values, "Checksum": _checksum(fid, data)}, padding=False)
+    # Callers have clipped and wrapped every value into its signal's range, so cantools need not check them.
+    data = bytearray(msg.encode({**values, "Checksum": 0}, padding=False, strict=False))
+    data[CHECKSUM_BYTE] = _checksum(fid, data)
     return can.Message(arbitration_id=fid, data=data, is_extended_id=False, dlc=DLC)
 
 
@@ -324,7 +340,8 @@ def encode_command(cmd: WheelCommand) -> can.Message:
 def encode_status(st: DriverStatus) -> can.Message:
     """The DriverStatus frame (forces clipped to +-FORCE_MAX, step mod 4096, alive mod 16); ValueError on NaN."""
     f1, f2 = _forces(st.f1, st.f2)
-    flags = {fault_signal(f): int(f in Fault(st.faults)) for f in Fault}
+    bits = int(st.faults)
+    flags = {name: int(bits & bit != 0) for bit, name in _FAULT_SIGNALS}
     values = {"F1Applied": f1, "F2Applied": f2, "Step": st.step % 4096, "Alive": st.alive % 16, **flags}
     return _encode("status", st.node, values)
 
@@ -348,7 +365,7 @@ def decode_frame(msg: can.Message) -> WheelCommand | DriverStatus:
         raise FrameError("checksum", f"0x{msg.arbitration_id:X}: checksum 0x{int(v['Checksum']):02X} does not match")
     if kind == "command":
         return WheelCommand(node, v["F1"], v["F2"], int(v["Step"]), int(v["Alive"]), bool(v["Enable"]))
-    faults = Fault(sum(f for f in Fault if v[fault_signal(f)]))
+    faults = Fault(sum(bit for bit, name in _FAULT_SIGNALS if v[name]))
     return DriverStatus(node, v["F1Applied"], v["F2Applied"], int(v["Step"]), int(v["Alive"]), faults)
 
 
