@@ -9,6 +9,11 @@ resynchronizes counter and Step. A Step older than the applied one (mod 65536, h
 is rejected (stale). Rejections and skips are counted by kind in `counts` (every frame) and
 `robot_counts[node - 1]` (frames with that robot's WheelCommand ID); the error flags they
 raise stay in the robot's faults until the next `status_frames`.
+
+Lockstep holds a robot's command once it answers the step the plant waits for (`held`): later
+valid frames of that same step (the safe-stop frames of an agent that hears nothing while the
+plant waits for the others) only advance the alive counter, so the step gets the command its
+agent computed for it, as in `formation sim`.
 """
 
 from __future__ import annotations
@@ -57,6 +62,7 @@ class DriverBank:
         self.events = np.zeros(n, dtype=np.int64)  # error flags seen since the last status
         self.counts: Counter[str] = Counter()
         self.robot_counts: list[Counter[str]] = [Counter() for _ in range(n)]
+        self.held: set[int] = set()  # robot indices whose command of their current step is final (lockstep)
 
     def _robot_of(self, frame: can.Message) -> int | None:
         """Index of the robot whose WheelCommand ID the frame has, for blame."""
@@ -101,6 +107,9 @@ class DriverBank:
                 return None
             if delta > 1:
                 self._count("alive_skip", i)
+            if i in self.held and cmd.step == self.step[i]:
+                self.alive[i] = cmd.alive
+                return None
         self.alive[i], self.step[i], self.received[i] = cmd.alive, cmd.step, now
         self.f1[i], self.f2[i], self.enable[i] = cmd.f1, cmd.f2, cmd.enable
         return cmd

@@ -161,6 +161,8 @@ class Plant:
                     robot = cmd.node - 1
                     self.timing.received(robot, self._full_step(cmd.step), time.monotonic(), self.sc.dt)
                     if cmd.step == self._expected_step % 65536:
+                        if self.opts.mode == "lockstep":
+                            self.drivers.held.add(robot)
                         self._waiting_for.discard(cmd.node)
                         if not self._waiting_for:
                             self._cond.notify_all()
@@ -304,6 +306,7 @@ class Plant:
             with self._cond:
                 self._expected_step = k
                 self._waiting_for = set(self.live)
+                self.drivers.held.clear()
             t = self._publish_perceptions(k, perception)
             deadline = time.monotonic() + self.opts.lockstep_timeout
             with self._cond:

@@ -77,6 +77,21 @@ def test_alive_counter_checks() -> None:
     assert b.applied(0.06)[2][0] == Fault.ALIVE_ERROR | Fault.ALIVE_SKIP
 
 
+def test_a_held_robot_keeps_its_answer_to_the_step_and_only_counts_alive() -> None:
+    """Lockstep: the safe-stop frames an agent sends for the step it answered while the plant waits change nothing."""
+    b = bank()
+    assert b.accept(frame(2, 3.0, -2.0, step=40, alive=5), now=0.0) is not None
+    b.held.add(1)
+    for alive in (6, 7, 8, 9, 10):  # more than a jump's worth: the counter must follow them
+        assert b.accept(frame(2, 0.0, 0.0, step=40, alive=alive, enable=False), now=0.001) is None
+    f1, f2, faults = b.applied(0.001)
+    assert (f1[1], f2[1], faults[1]) == (3.0, -2.0, 0) and not b.counts
+    b.held.clear()
+    assert b.accept(frame(2, 1.0, 1.0, step=41, alive=11), now=0.002) is not None and not b.counts
+    assert b.accept(frame(2, 0.0, 0.0, step=41, alive=12, enable=False), now=0.003) is not None  # not held
+    assert b.applied(0.003)[2][1] == Fault.DISABLED
+
+
 def test_stale_step_is_rejected_mod_65536() -> None:
     b = bank()
     b.accept(frame(2, step=65535, alive=0), 0.0)
