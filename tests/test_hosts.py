@@ -220,7 +220,10 @@ def test_link_cut_realtime_safe_stop_watchdog_and_resume(tmp_path: Path) -> None
     commands = _frames(rec, f"WheelCommand_{CUT}")
     enabled = [r for r in commands if r.message.signals["Enable"] == 1]
     assert not [r for r in enabled if down + 0.1 < _t(r) < up], "no command reached the plant while cut"
-    last_step = [r for r in enabled if _t(r) < down + 0.1][-1].message.signals["Step"]
+    # The step it last acted on: a command sent just as the link went down arrives after it, so
+    # this is the command received right before its first Enable=0 frame (one TCP stream, in order).
+    first_safe = next(i for i, r in enumerate(commands) if r.message.signals["Enable"] == 0)
+    last_step = commands[first_safe - 1].message.signals["Step"]
     safe = [r for r in commands if r.message.signals["Enable"] == 0 and r.message.signals["Step"] == last_step]
     assert len(safe) >= 20 and all(_t(r) >= up for r in safe), "safe-stop frames (every 0.02 s) came after"
     assert any(_t(r) > up for r in enabled), "commands resumed"
