@@ -19,7 +19,7 @@ import zenoh
 
 from ..bus import schemas
 from ..bus.can_bus import open_can_bus
-from ..bus.can_frames import database, status_filter
+from ..bus.can_frames import database
 from ..bus.faults import CanFaults, FaultyPublisher, Injector
 from ..bus.keys import Keys
 from ..bus.meta import InfoServer, describe
@@ -145,8 +145,8 @@ class Agent:
                 self._status_pub = injector.wrap(self._status_pub, "status", self.id)
                 self._can_faults = injector.can
             database()  # load the DBC now, not inside the first step's deadline
-            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
-                                          can_filters=[status_filter(self.id)])
+            # Send-only: nothing here reads the driver's status, so none of it is delivered.
+            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session, receive=False)
             log.info("robot %d: CAN transport %s", self.id, transport)
             info.update(can=transport)
             sub = session.declare_subscriber(self.keys.perception(self.id), self._on_perception)

@@ -106,6 +106,7 @@ def open_can_bus(
     session: zenoh.Session | None = None,
     receive_own_messages: bool = False,
     can_filters: CanFilters | None = None,
+    receive: bool = True,
 ) -> tuple[can.BusABC, str]:
     """Open the bus ``spec`` names for run ``run``; returns it and a line saying what was used.
 
@@ -114,8 +115,11 @@ def open_can_bus(
     it opens its own session from ``zenoh_options`` (see :class:`ZenohCanBus`). The caller
     shuts the bus down (``with bus:`` or ``finally``), before closing a shared session.
     ``can_filters`` (python-can's form) select what the bus receives: in the kernel for
-    SocketCAN, in the subscription for the Zenoh transport. Raises ValueError for a bad spec, can.CanInitializationError if SocketCAN was asked
-    for and cannot be used here.
+    SocketCAN, in the subscription for the Zenoh transport. ``receive=False`` opens a
+    send-only bus (SocketCAN: an empty kernel filter; Zenoh: no subscription), for a node
+    that never reads, so nothing is delivered to it only to pile up (the virtual bus, for
+    tests in one process, still receives). Raises ValueError for a bad spec,
+    can.CanInitializationError if SocketCAN was asked for and cannot be used here.
     """
     kind, name = parse_can_spec(spec)
     keys = Keys(run)
@@ -133,11 +137,13 @@ def open_can_bus(
             raise can.CanInitializationError(f"CAN bus socketcan:{name}: {reason}")
         bus: can.BusABC = SocketcanBus(channel=name, receive_own_messages=receive_own_messages,
                                        can_filters=can_filters)
+        if not receive:  # no filter at all: the kernel passes this socket nothing
+            bus.socket.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, b"")
         return bus, f"SocketCAN {name} (kernel CAN, shared by every process on this host)"
     if kind == "zenoh":
         bus = ZenohCanBus(
             name, run=run, session=session, zenoh_options=None if session is not None else zenoh_options,
-            receive_own_messages=receive_own_messages, can_filters=can_filters,
+            receive_own_messages=receive_own_messages, can_filters=can_filters, receive=receive,
         )
         return bus, f"Zenoh transport on {keys.can(name)} via {_zenoh_where(session, zenoh_options)}{note}"
     channel_id = keys.can(name)

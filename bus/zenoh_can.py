@@ -151,7 +151,8 @@ class ZenohCanBus(can.BusABC):
     ``rx_queue_size`` frames; when it is full new frames are dropped and counted in
     :attr:`dropped`, so a slow reader never blocks Zenoh's threads. ``can_filters``
     that each match one identifier become the subscription itself (see :func:`frame_key`);
-    any other filters are applied in software by :class:`can.BusABC`.
+    any other filters are applied in software by :class:`can.BusABC`. ``receive=False``
+    makes a send-only node: no subscription at all, :meth:`recv` only times out.
 
     Frames published before another bus's subscription has reached the network are not
     delivered to it (as on a wire a node that is not up yet misses frames): wait for a
@@ -169,6 +170,7 @@ class ZenohCanBus(can.BusABC):
         bitrate: int = 500_000,
         rx_queue_size: int = DEFAULT_RX_QUEUE,
         can_filters: CanFilters | None = None,
+        receive: bool = True,
         **kwargs: Any,
     ) -> None:
         if session is not None and zenoh_options is not None:
@@ -205,8 +207,10 @@ class ZenohCanBus(can.BusABC):
             # run for the process to exit). Measured here it beats running on Zenoh's network
             # thread (indirect=False, unstable API): half the latency, twice the rate, and a
             # busy GIL does not stall the session's other traffic.
-            keys = subscription_keys(self.key, can_filters)
+            keys = subscription_keys(self.key, can_filters) if receive else []
             self._pending_release = len(keys)
+            if not keys:
+                self._released.set()
             for key in keys:
                 self._subscribers.append(self._session.declare_subscriber(
                     key, zenoh.handlers.Callback(self._on_sample, self._on_released)))

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 INSIDE_UML = os.environ.get("FORMATION_INSIDE_UML") == "1"
 REQUIRE_VCAN = os.environ.get("FORMATION_REQUIRE_VCAN") == "1"
 CHANNEL = "vcan0"
-VCAN_TESTS = 5  # the tests marked vcan below; all must pass inside UML
+VCAN_TESTS = 6  # the tests marked vcan below; all must pass inside UML
 UML_DURATION = 20.0  # s of V-A run in lockstep inside UML (the whole scenario)
 FRAMES = 200
 
@@ -126,6 +126,23 @@ def test_two_buses_send_and_receive() -> None:
         assert back is not None and back.is_extended_id and back.arbitration_id == 0x1ABCDE
         assert bytes(back.data) == b"ok"
         assert a.recv(timeout=0.05) is None and b.recv(timeout=0.05) is None
+
+
+@pytest.mark.vcan
+@inside
+def test_a_send_only_bus_is_passed_nothing_by_the_kernel() -> None:
+    """open_can_bus(receive=False), as the agent opens it: its frames go out, none come in."""
+    import can
+
+    from formation.bus.can_bus import open_can_bus
+
+    quiet, _ = open_can_bus(f"socketcan:{CHANNEL}", run="vcan-test", receive=False)
+    with quiet, _bus() as b:
+        quiet.send(can.Message(arbitration_id=0x201, data=b"cmd", is_extended_id=False))
+        got = b.recv(timeout=2)
+        assert got is not None and bytes(got.data) == b"cmd"
+        b.send(can.Message(arbitration_id=0x181, data=b"status", is_extended_id=False))
+        assert quiet.recv(timeout=0.2) is None
 
 
 @pytest.mark.vcan

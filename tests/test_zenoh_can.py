@@ -181,6 +181,19 @@ def test_2000_frames_in_order_without_loss(make_bus: Callable[..., ZenohCanBus])
     assert b.dropped == 0 and b.malformed == 0
 
 
+def test_a_send_only_bus_sends_and_is_delivered_nothing(make_bus: Callable[..., ZenohCanBus]) -> None:
+    quiet, b = make_bus(receive=False, receive_own_messages=True), make_bus()
+    sync(quiet, b)
+    quiet.send(frame(0x201, b"cmd"))
+    got = b.recv(5.0)
+    assert got is not None and bytes(got.data) == b"cmd"
+    b.send(frame(0x181, b"status"))
+    assert quiet.recv(0.5) is None and quiet.dropped == 0  # neither others' frames nor its own
+    t0 = time.monotonic()
+    quiet.shutdown()
+    assert time.monotonic() - t0 < 1.0, "no subscriber thread to wait for"
+
+
 def test_own_frames_only_with_receive_own_messages(make_bus: Callable[..., ZenohCanBus]) -> None:
     a, b = make_bus(), make_bus()
     sync(a, b)

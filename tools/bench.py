@@ -241,13 +241,12 @@ def echo(connect: str, run: str, rid: int) -> int:
     from ..bus.publisher import NumberedPublisher
     from ..bus.session import client_options, open_session
     from ..bus.zenoh_can import ZenohCanBus
-    from ..bus.can_frames import status_filter
 
     stop = threading.Event()
     stop_on_signals(stop, [signal.SIGTERM])
     keys = Keys(run)
     session = open_session(client_options(connect, timeout=60.0))
-    bus = ZenohCanBus(CHANNEL, run=run, session=session, can_filters=[status_filter(rid)])
+    bus = ZenohCanBus(CHANNEL, run=run, session=session, receive=False)  # as the agent's
     inbox: queue.Queue[bytes] = queue.Queue()
     sub = session.declare_subscriber(_ping_key(run), lambda s: inbox.put(s.payload.to_bytes()))
     pong = NumberedPublisher(session, f"{keys.root}/bench/pong/{rid}")
