@@ -51,6 +51,15 @@ class Keys:
         """Every key of the run (for the recorder)."""
         return f"{self.root}/**"
 
+    @property
+    def recorded(self) -> tuple[str, ...]:
+        """The data keys the recorder subscribes to: everything but the CAN transport, tokens and queryables.
+
+        The CAN frames reach the recorder through its own CAN bus; a subscription on ``**`` would
+        bring each of them a second time, only to be dropped.
+        """
+        return f"{self.root}/robot/**", f"{self.root}/plant/**", f"{self.root}/faults/**"
+
     def perception(self, robot_id: int) -> str:
         return f"{self.root}/robot/{robot_id}/perception"
 

@@ -142,7 +142,7 @@ class RecorderNode:
             me = describe("recorder", "recorder", options=o, zenoh_options=o.zenoh, output=str(o.out))
             info = InfoServer(session, self.keys, "recorder", "recorder", me)
             sc = fetch_scenario(session, self.keys, o.boot_timeout, o.stop)
-            sub = session.declare_subscriber(self.keys.everything, self._on_sample)
+            subs = [session.declare_subscriber(key, self._on_sample) for key in self.keys.recorded]
             self.processes[("recorder", "recorder")] = me
             alive = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True)
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
@@ -181,7 +181,8 @@ class RecorderNode:
                 while not self._q.empty():
                     self._write(rec, self._q.get_nowait())
                 self._summarise(rec)
-            sub.undeclare()
+            for sub in subs:
+                sub.undeclare()
             alive.undeclare()
             info.undeclare()
             token.undeclare()

@@ -184,7 +184,7 @@ def acl_rules(keys: Keys, name: str, robot: int | None = None) -> list[dict]:
             _rule(r + "info", "ingress", ["declare_queryable", "reply"], [info]),
             _rule(r + "ask", "ingress", ["query"], [keys.scenario]),
             _rule(r + "hear", "egress", ["put"], hears),
-            # The recorder's subscription to everything reaches the agent as one on ``**``.
+            # The recorder's subscriptions (robot/**, plant/**, faults/**) reach the agent too.
             _rule(r + "matching", "egress", ["declare_subscriber"], [keys.everything]),
             _rule(r + "asked", "egress", ["query"], [info]),
             _rule(r + "answers", "egress", ["reply", "declare_queryable"], [keys.scenario]),
