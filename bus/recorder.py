@@ -23,7 +23,7 @@ import zenoh
 
 from . import schemas
 from .can_bus import open_can_bus
-from .can_frames import describe_frame
+from .can_frames import database, describe_frame
 from .foxglove import FoxgloveViz
 from .keys import Keys
 from .meta import METADATA_PREFIX, InfoServer, ask, config_json, describe
@@ -158,6 +158,7 @@ class RecorderNode:
             readers.append(threading.Thread(target=self._can_reader, args=(bus, channel, reader_stop), daemon=True))
             for t in readers:
                 t.start()
+            database()  # parse the DBC before the plant starts on this token, not at the first frame
             token = session.liveliness().declare_token(self.keys.alive("recorder", "recorder"))
             meta = {"mode": "distributed", "run": o.run, "can": transport, **o.metadata}
             log.info("recorder: run %s -> %s (CAN %s)", o.run, o.out, transport)
