@@ -4,6 +4,8 @@ States: booting (session, scenario) -> waiting (for the plant's first perception
 running <-> safe_stop (no perception for ``perception_timeout`` before the last step, or the plant's liveliness
 token gone: zero force, Enable=0, said on the status key) -> stopped (SIGTERM/Ctrl-C, the
 plant finished, or with ``on_plant_loss="exit"`` the plant gone for ``plant_loss_timeout``).
+A plant whose token comes back either resumes (its steps go on) or is a new one started
+over (its steps begin again below the last one acted on): then the controller starts afresh.
 """
 
 from __future__ import annotations
@@ -73,6 +75,7 @@ class Agent:
         self._can_faults: CanFaults | None = None
         self.plant_done: str | None = None
         self._plant_lost: float | None = None  # monotonic time the plant's liveliness token went
+        self._plant_back = threading.Event()  # its token came back after that: resumed, or a new plant
         self.safe_frames = 0  # zero-force frames (Enable=0) sent in safe stop and at the end
 
     # -- helpers -------------------------------------------------------------------------
@@ -120,6 +123,8 @@ class Agent:
             log.warning("robot %d: the plant's liveliness token is gone", self.id)
             self._plant_lost = time.monotonic()
         else:
+            if self._plant_lost is not None:
+                self._plant_back.set()
             self._plant_lost = None
 
     # -- main loop -----------------------------------------------------------------------
@@ -161,6 +166,7 @@ class Agent:
             self._set_state("waiting", "waiting for the plant's first perception")
             last_seen = time.monotonic()
             next_status = last_seen + o.status_period
+            back_from: int | None = None
             while not o.stop.is_set():
                 now = time.monotonic()
                 if now >= next_status:
@@ -185,9 +191,18 @@ class Agent:
                 payloads = [payload]
                 while not self._inbox.empty():
                     payloads.append(self._inbox.get_nowait()[0])
+                if self._plant_back.is_set():  # a plant that comes back may go on from any step
+                    self._plant_back.clear()
+                    back_from, self.step = self.step, -1
                 msg = self._newest_valid(payloads, sc)
                 if msg is None:
                     continue
+                if back_from is not None:
+                    if msg.step < back_from:  # not the plant that went: a new one, started over
+                        log.warning("robot %d: the plant is back at step %d (was at %d): a new run of it, "
+                                    "the controller starts afresh", self.id, msg.step, back_from)
+                        program = RobotProgram(sc, self.id)
+                    back_from = None
                 cmd = program.step(msg)
                 self.step, self.t = msg.step, msg.t
                 self.perceptions += 1

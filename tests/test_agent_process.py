@@ -59,13 +59,22 @@ class FakePlant:
             self.keys.agent_status(3), lambda s: self.status.append(schemas.decode(s.payload.to_bytes(),
                                                                                    schemas.AgentStatus)))
         self.bus, _ = open_can_bus("zenoh:can0", run=run, session=self.session)
+        self.token = self.session.liveliness().declare_token(self.keys.alive("plant", "plant"))
         self.world = World(self.sc)
         self.step = 0
 
-    def publish(self) -> None:
+    def publish(self) -> schemas.Perception:
         msg = perception_messages(self.step, self.world.time, self.world.sense())[2]  # robot 3
         self.session.put(self.keys.perception(3), schemas.encode(msg))
         self.step += 1
+        return msg
+
+    def wait_for_agent(self, timeout: float = 30.0) -> None:
+        """Until the agent's liveliness token is there, as the plant waits before its first step."""
+        deadline = time.monotonic() + timeout
+        while not list(self.session.liveliness().get(self.keys.alive("agent", 3), timeout=1.0)):
+            assert time.monotonic() < deadline, "the agent never came (back)"
+            time.sleep(0.1)
 
     def commands(self, seconds: float) -> list[WheelCommand]:
         out, end = [], time.monotonic() + seconds
@@ -82,7 +91,7 @@ class FakePlant:
 
     def close(self) -> None:
         self.bus.shutdown()
-        for h in (self.queryable, self.status_sub):
+        for h in (self.token, self.queryable, self.status_sub):
             h.undeclare()
         self.session.close()
 
@@ -122,6 +131,49 @@ def test_agent_follows_safe_stops_and_resumes() -> None:
         out, _ = agent.communicate(timeout=10)
         assert agent.returncode == 0, out
         assert "safe_stop -> running" in out and "-> stopped" in out
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.wait()
+        plant.close()
+
+
+def test_a_waiting_agent_starts_afresh_with_a_restarted_plant() -> None:
+    """The plant dies and a new one comes up on the same endpoint from step 0: the agent, left
+    waiting in safe stop, answers the new step 0 with a fresh controller (not "old step")."""
+    from formation.agent.program import RobotProgram
+    from formation.bus.can_frames import quantize_force
+
+    run, endpoint = "agent-restart", f"tcp/127.0.0.1:{_port()}"
+    plant = FakePlant(run, endpoint)
+    agent = subprocess.Popen([sys.executable, "-m", "formation.tools.cli", "agent", "--id", "3", "--run", run,
+                              "--connect", endpoint, "--can", "zenoh:can0", "--perception-timeout", "0.3",
+                              "--on-plant-loss", "wait"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        plant.wait_for_agent(60.0)
+        answered = []
+        for _ in range(30):
+            plant.publish()
+            answered += [c for c in plant.commands(0.05) if c.enable]
+        assert answered and answered[-1].step >= 20
+        plant.close()
+        time.sleep(1.0)  # the agent is in safe stop, waiting for a plant
+        plant = FakePlant(run, endpoint)
+        plant.wait_for_agent()
+        first = plant.publish()
+        got: list[WheelCommand] = []
+        deadline = time.monotonic() + 10
+        while not got and time.monotonic() < deadline:  # the agent's declarations reach a new router in any order
+            plant.session.put(plant.keys.perception(3), schemas.encode(first))
+            got = [c for c in plant.commands(0.2) if c.enable]
+        assert [c.step for c in got] == [0], "the new plant's step 0 is answered (once)"
+        fresh = RobotProgram(plant.sc, 3).step(first)
+        assert (got[0].f1, got[0].f2) == (quantize_force(fresh.f1), quantize_force(fresh.f2)), \
+            "with a fresh controller memory"
+        agent.terminate()
+        out, _ = agent.communicate(timeout=10)
+        assert agent.returncode == 0, out
+        assert "plant's liveliness token is gone" in out and "a new run of it" in out, out
     finally:
         if agent.poll() is None:
             agent.kill()
