@@ -22,6 +22,13 @@ def test_bad_scenario_exits_2_with_one_clear_line(tmp_path: Path, capsys) -> Non
     assert not (tmp_path / "run").exists()
 
 
+def test_a_lockstep_timeout_that_is_not_a_time_exits_2(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    assert main(["run", str(SCENARIOS / "formation.toml"), "-o", str(out), "-q", "--lockstep-timeout", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --lockstep-timeout 0.0: give a time in s above 0"
+    assert not out.exists()
+
+
 def test_existing_run_is_not_overwritten(tmp_path: Path, capsys) -> None:
     run = tmp_path / "run"
     run.mkdir()

@@ -69,9 +69,13 @@ def test_lockstep_equals_sim(name: str, sims: dict[str, Path], tmp_path: Path) -
 
 
 def test_two_lockstep_runs_are_identical(tmp_path: Path) -> None:
-    _run("formation", tmp_path / "a", "--mode", "lockstep", "--set", "duration=5")
+    _run("formation", tmp_path / "a", "--mode", "lockstep", "--set", "duration=5", "--lockstep-timeout", "5")
     _run("formation", tmp_path / "b", "--mode", "lockstep", "--set", "duration=5")
     assert np.array_equal(_truth(tmp_path / "a"), _truth(tmp_path / "b"))
+    # A longer lockstep timeout reaches the plant, and the agents wait longer than it for a perception.
+    meta = Recording(tmp_path / "a").metadata
+    assert json.loads(meta["process/plant/plant"]["options"])["lockstep_timeout"] == 5.0
+    assert json.loads(meta["process/agent/1"]["options"])["perception_timeout"] == 6.0
 
 
 def test_can_frames_decode_through_the_dbc(tmp_path: Path) -> None:

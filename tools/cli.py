@@ -262,12 +262,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .report import analyse
 
     console = Console()
+    if args.lockstep_timeout is not None and not args.lockstep_timeout > 0:
+        raise UsageError(f"--lockstep-timeout {args.lockstep_timeout}: give a time in s above 0")
     sc, _ = read_scenario(args.scenario, args.set)
     overrides = [*args.set, *with_cli_faults(sc.faults.process, args.fault)]
     if args.fault:
         sc, _ = read_scenario(args.scenario, overrides)
     run_dir = _run_dir(args.out, sc.name, args.force)
-    launcher = Launcher(args.scenario, sc, overrides, run_dir, mode=args.mode, can=args.can, secure=args.secure)
+    launcher = Launcher(args.scenario, sc, overrides, run_dir, mode=args.mode, can=args.can, secure=args.secure,
+                        lockstep_timeout=args.lockstep_timeout)
     if args.spawn == "container":
         launcher.use_containers(args.image)
         if not args.quiet:
@@ -647,6 +650,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", type=Path, help="scenario TOML file")
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep: deterministic, equals formation sim; realtime: 5 ms wall-clock steps")
+    p.add_argument("--lockstep-timeout", type=float, metavar="S",
+                   help="lockstep: s the plant waits for a step's commands before it goes on without them "
+                        "(default 1; raise it on a loaded machine to keep the run equal to formation sim)")
     p.add_argument("--can", default="auto", help="CAN bus for the wheel-force frames (see formation agent --help)")
     p.add_argument("--spawn", choices=["process", "container"], default="process",
                    help="process: each child a local process; container: each a 'docker run' of --image "

@@ -201,14 +201,17 @@ class Launcher:
     """Starts and supervises the processes of one distributed run."""
 
     def __init__(self, scenario_path: Path, sc: Scenario, overrides: list[str], run_dir: Path, *,
-                 mode: str, can: str, extra_plant: list[str] | None = None, secure: bool = False) -> None:
+                 mode: str, can: str, extra_plant: list[str] | None = None, secure: bool = False,
+                 lockstep_timeout: float | None = None) -> None:
         self.scenario_path = scenario_path
         self.sc = sc
         self.overrides = overrides
         self.run_dir = run_dir
         self.mode = mode
         self.can = can
-        self.extra_plant = extra_plant or []
+        self.lockstep_timeout = lockstep_timeout  # None: the plant's default (1 s)
+        self.extra_plant = [*(extra_plant or []), *(["--lockstep-timeout", str(lockstep_timeout)]
+                                                    if lockstep_timeout is not None else [])]
         self.run_id = f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
         port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{port}"
@@ -273,7 +276,8 @@ class Launcher:
         self.recorder = self._spawn("recorder", ["record", *common, "--connect", self.endpoint,
                                                  "-o", str(self.run_dir / "run.mcap"), *self._config("recorder")])
         # In lockstep the plant may pause a step for its timeout (1 s); that is not a lost plant.
-        timeout = ["--perception-timeout", "2.0"] if self.mode == "lockstep" else []
+        timeout = ["--perception-timeout", str(max(2.0, (self.lockstep_timeout or 1.0) + 1.0))] \
+            if self.mode == "lockstep" else []
         # An agent without its plant safe-stops, then leaves: nothing of the run can resume it.
         loss = ["--on-plant-loss", "exit", "--plant-loss-timeout", str(PLANT_LOSS_TIMEOUT)]
         for i in range(1, self.sc.n + 1):
