@@ -76,15 +76,37 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
     return zenoh.open(build_config(opts))
 
 
-def router_options(listen: str = DEFAULT_ENDPOINT, config_file: Path | None = None) -> ZenohOptions:
-    """Options of the plant: a router listening on ``listen``, connecting nowhere."""
-    return ZenohOptions(connect=(), listen=(listen,), mode="router", config_file=config_file)
+def file_endpoints(config_file: Path | None, which: str, mode: str) -> tuple[str, ...]:
+    """The ``listen`` or ``connect`` endpoints a Zenoh config file names for ``mode`` (a list, or one per mode).
+
+    Zenoh's own defaults (a router listens on ``tcp/[::]:7447``, every interface) do not count.
+    """
+    if config_file is None:
+        return ()
+    key = f"{which}/endpoints"
+    raw = zenoh.Config.from_file(str(config_file)).get_json(key)
+    if raw == zenoh.Config().get_json(key):
+        return ()
+    value = json.loads(raw or "null")
+    if isinstance(value, dict):
+        value = value.get(mode)
+    return tuple(str(e) for e in value) if isinstance(value, list) else ()
 
 
-def client_options(connect: str = DEFAULT_ENDPOINT, config_file: Path | None = None,
+def router_options(listen: str | None = None, config_file: Path | None = None) -> ZenohOptions:
+    """Options of the plant: a router listening on ``listen`` (else the config file's endpoints, else the default)."""
+    endpoints = (listen,) if listen else file_endpoints(config_file, "listen", "router") or (DEFAULT_ENDPOINT,)
+    return ZenohOptions(connect=(), listen=endpoints, mode="router", config_file=config_file)
+
+
+def client_options(connect: str | None = None, config_file: Path | None = None,
                    timeout: float = 60.0) -> ZenohOptions:
-    """Options of an agent, recorder or launcher: a client of the plant's router (waits ``timeout`` s for it)."""
-    return ZenohOptions(connect=(connect,), listen=(), mode="client", config_file=config_file,
+    """Options of an agent, recorder or launcher: a client of the plant's router (waits ``timeout`` s for it).
+
+    Without ``connect`` it connects where the config file says, else to the default endpoint.
+    """
+    endpoints = (connect,) if connect else file_endpoints(config_file, "connect", "client") or (DEFAULT_ENDPOINT,)
+    return ZenohOptions(connect=endpoints, listen=(), mode="client", config_file=config_file,
                         connect_timeout_ms=int(timeout * 1000))
 
 

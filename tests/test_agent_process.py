@@ -45,6 +45,20 @@ def test_every_session_has_scouting_and_gossip_off_and_explicit_endpoints(tmp_pa
         assert all("127.0.0.1" in e for e in [*opts.listen, *opts.connect])
 
 
+def test_without_an_endpoint_option_the_config_files_endpoints_are_used(tmp_path) -> None:
+    from formation.bus.session import DEFAULT_ENDPOINT
+
+    conf = tmp_path / "agent.json5"
+    conf.write_text('{connect: {endpoints: ["tls/10.0.0.1:7447"]}, listen: {endpoints: {router: ["tls/0.0.0.0:7447"]}}}')
+    assert client_options(None, conf).connect == ("tls/10.0.0.1:7447",)
+    assert router_options(None, conf).listen == ("tls/0.0.0.0:7447",)
+    assert client_options("tcp/127.0.0.1:9", conf).connect == ("tcp/127.0.0.1:9",), "an explicit endpoint wins"
+    bare = tmp_path / "bare.json5"
+    bare.write_text("{}")
+    assert client_options(None, bare).connect == (DEFAULT_ENDPOINT,) == client_options().connect
+    assert router_options(None, bare).listen == (DEFAULT_ENDPOINT,)
+
+
 class FakePlant:
     """Just enough of a plant for one agent: scenario, perceptions, and its CAN frames."""
 

@@ -113,6 +113,11 @@ def test_certs_command_writes_private_files_and_the_acl(tmp_path: Path) -> None:
     agent = load_config(out / "agent-2.json5")
     assert agent["connect"]["endpoints"] == ["tls/127.0.0.1:7447"]
     assert agent["transport"]["auth"]["usrpwd"]["user"] == "agent-2"
+    # Without --connect/--listen a process goes where its config says (README's commands).
+    from formation.bus.session import client_options, router_options
+
+    assert client_options(None, out / "agent-2.json5").connect == ("tls/127.0.0.1:7447",)
+    assert router_options(None, out / "plant.json5").listen == ("tls/127.0.0.1:7447",)
     acl = load_config(out / "plant.json5")["access_control"]
     assert acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}

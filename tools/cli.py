@@ -429,7 +429,7 @@ def cmd_export_can(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """Play a recording back onto Zenoh (under another run's keys) and its CAN frames onto a CAN bus."""
-    from ..bus.session import DEFAULT_ENDPOINT, client_options, router_options
+    from ..bus.session import client_options, router_options
     from .replay import ReplayOptions, Replayer, Selection, parse_robots, summary_lines, summary_table
 
     console = Console(stderr=True, soft_wrap=True)
@@ -440,7 +440,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from None
     zopts = (router_options(args.listen, args.zenoh_config) if args.listen else
-             client_options(args.connect or DEFAULT_ENDPOINT, args.zenoh_config, timeout=args.connect_timeout))
+             client_options(args.connect, args.zenoh_config, timeout=args.connect_timeout))
     opts = ReplayOptions(args.run, run=args.target_run, prefix=args.prefix, zenoh=zopts,
                          publish_zenoh=not args.no_zenoh, can=None if args.no_can else args.can,
                          selection=selection, rate=args.rate, loops=None if args.loop else args.loops,
@@ -639,9 +639,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--can", default="auto", help="CAN bus: auto (vcan0 if SocketCAN works, else the Zenoh "
                                                      "transport), socketcan:IFACE, zenoh:CHANNEL, virtual:CHANNEL")
         if role == "plant":
-            p.add_argument("--listen", default=DEFAULT_ENDPOINT, help=f"Zenoh endpoint to listen on ({DEFAULT_ENDPOINT})")
+            p.add_argument("--listen", help=f"Zenoh endpoint to listen on (default: the --zenoh-config file's, "
+                                            f"else {DEFAULT_ENDPOINT})")
         else:
-            p.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"the plant's Zenoh endpoint ({DEFAULT_ENDPOINT})")
+            p.add_argument("--connect", help=f"the plant's Zenoh endpoint (default: the --zenoh-config file's, "
+                                             f"else {DEFAULT_ENDPOINT})")
         p.add_argument("--zenoh-config", type=Path, help="JSON5 Zenoh config to start from (TLS, access control); "
                                                          "multicast scouting and gossip stay off")
         p.add_argument("--boot-timeout", type=float, default=60.0, help="seconds to wait for the other processes")
@@ -760,7 +762,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="publish under formation/NAME/ (default 'replay'; the recorded run's id only if given)")
     target.add_argument("--prefix", metavar="KEYEXPR", help="publish under this key prefix instead, e.g. bench/replay1")
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--connect", metavar="ENDPOINT", help="client of this Zenoh router (default tcp/127.0.0.1:7447)")
+    where.add_argument("--connect", metavar="ENDPOINT", help="client of this Zenoh router (default: the "
+                                                             "--zenoh-config file's, else tcp/127.0.0.1:7447)")
     where.add_argument("--listen", metavar="ENDPOINT", help="be the Zenoh router others connect to, on this endpoint")
     p.add_argument("--zenoh-config", type=Path, metavar="FILE",
                    help="JSON5 Zenoh config to start from; scouting and gossip stay off")
