@@ -152,6 +152,14 @@ class ChannelLoad(msgspec.Struct, forbid_unknown_fields=True):
     load_min: Real
     load_max: Real
 
+    def overload(self) -> str | None:
+        """What to say when these frames cannot fit on one classic CAN bus at its bitrate (else None)."""
+        if self.load_max <= 1.0:
+            return None
+        return (f"CAN {self.channel} carried {self.frames_per_s:.0f} frames/s = {self.load_min:.0%}-"
+                f"{self.load_max:.0%} of a {self.bitrate // 1000} kbit/s bus: this configuration cannot fit on "
+                "one classic CAN channel (use one channel per robot or a faster bus)")
+
 
 class PlantStats(Message):
     """End-of-run statistics of the plant: timing per robot, driver rejections, bus load."""

@@ -377,7 +377,5 @@ class Plant:
 
     def _log_stats(self, stats: schemas.PlantStats) -> None:
         for ch in stats.can:
-            if ch.load_max > 1.0:
-                log.warning("plant: CAN %s would need %.0f-%.0f %% of a %d bit/s bus: this configuration "
-                            "cannot fit on one classic CAN channel", ch.channel, ch.load_min * 100,
-                            ch.load_max * 100, ch.bitrate)
+            if (note := ch.overload()) is not None:
+                log.warning("plant: %s", note)

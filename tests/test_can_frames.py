@@ -252,3 +252,15 @@ def test_describe_frame_names_and_decodes_for_recordings() -> None:
     assert cf.describe_frame(can.Message(arbitration_id=0x185, data=bad, is_extended_id=False))[0] == "DriverStatus_5"
     assert cf.describe_frame(can.Message(arbitration_id=0x7FF, data=msg.data, is_extended_id=False)) == ("", {})
     assert cf.describe_frame(can.Message(arbitration_id=0x185, data=msg.data[:4], is_extended_id=False)) == ("", {})
+
+
+def test_an_overloaded_channel_says_so_once_for_plant_and_report() -> None:
+    from formation.bus.schemas import ChannelLoad
+
+    ok = ChannelLoad(channel="can0", transport="zenoh", bitrate=500_000, frames=1, frames_per_s=3479.0,
+                     load_min=0.77, load_max=0.94)
+    assert ok.overload() is None
+    full = ChannelLoad(channel="can0", transport="zenoh", bitrate=500_000, frames=1, frames_per_s=7000.0,
+                       load_min=1.55, load_max=1.89)
+    assert full.overload() == ("CAN can0 carried 7000 frames/s = 155%-189% of a 500 kbit/s bus: this configuration "
+                               "cannot fit on one classic CAN channel (use one channel per robot or a faster bus)")

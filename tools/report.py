@@ -104,8 +104,6 @@ def notes(report: Report) -> list[str]:
         out.append("rejected input: " + "; ".join(
             f"{who} " + ", ".join(f"{k} {n}" for k, n in sorted(kinds.items())) for who, kinds in rejected.items()))
     for ch in report.runtime.can if report.runtime is not None else []:
-        if ch.load_max > 1.0:
-            out.append(f"CAN {ch.channel} carried {ch.frames_per_s:.0f} frames/s = {ch.load_min:.0%}-{ch.load_max:.0%} "
-                       f"of a {ch.bitrate // 1000} kbit/s bus: this configuration cannot fit on one classic CAN "
-                       "channel (use one channel per robot or a faster bus)")
+        if (note := ch.overload()) is not None:
+            out.append(note)
     return out
