@@ -1,9 +1,10 @@
 """The agent as an embedded program: one robot's controller between Zenoh perception and CAN.
 
 States: booting (session, scenario) -> waiting (for the plant's first perception) ->
-running <-> safe_stop (no perception for ``perception_timeout`` before the last step, or the plant's liveliness
-token gone: zero force, Enable=0, said on the status key) -> stopped (SIGTERM/Ctrl-C, the
-plant finished, or with ``on_plant_loss="exit"`` the plant gone for ``plant_loss_timeout``).
+running <-> safe_stop (no perception for ``perception_timeout`` before the last step, or
+the plant's liveliness token gone: zero force, Enable=0, said on the status key) ->
+stopped (SIGTERM/Ctrl-C, the plant finished, or with ``on_plant_loss="exit"`` the plant
+gone for ``plant_loss_timeout``).
 A plant whose token comes back either resumes (its steps go on) or is a new one started
 over (its steps begin again below the last one acted on): then the controller starts afresh.
 """
