@@ -34,6 +34,7 @@ from ..bus.rejections import Rejections
 from ..bus.scenario import Scenario, ScenarioError
 from ..bus.session import ZenohOptions, open_session
 from ..bus.wire import perception_messages, truth_message
+from . import LOCKSTEP_TIMEOUT
 from .motor import DriverBank
 from .world import World
 
@@ -53,7 +54,7 @@ class PlantOptions:
     can: str = "auto"
     bitrate: int = 500_000
     watchdog: float = 0.05
-    lockstep_timeout: float = 1.0
+    lockstep_timeout: float = LOCKSTEP_TIMEOUT
     boot_timeout: float = 60.0
     wait_for_recorder: bool = False
     status_period: float = 0.25

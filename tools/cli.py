@@ -262,7 +262,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .report import analyse
 
     console = Console()
-    if args.lockstep_timeout is not None and not args.lockstep_timeout > 0:
+    if not args.lockstep_timeout > 0:
         raise UsageError(f"--lockstep-timeout {args.lockstep_timeout}: give a time in s above 0")
     sc, _ = read_scenario(args.scenario, args.set)
     overrides = [*args.set, *with_cli_faults(sc.faults.process, args.fault)]
@@ -574,6 +574,8 @@ def _set_arg(p: argparse.ArgumentParser, help: str = "override, as for sim") -> 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
+    from ..plant import LOCKSTEP_TIMEOUT
+
     parser = argparse.ArgumentParser(prog="formation", description=__doc__.strip() + " "
                                      "Decentralized formation control of unicycle robots (Liang & Lee).")
     parser.add_argument("--version", action="version", version=f"formation {project_version()}")
@@ -652,9 +654,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", type=Path, help="scenario TOML file")
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep: deterministic, equals formation sim; realtime: 5 ms wall-clock steps")
-    p.add_argument("--lockstep-timeout", type=float, metavar="S",
+    p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, metavar="S",
                    help="lockstep: s the plant waits for a step's commands before it goes on without them "
-                        "(default 1; raise it on a loaded machine to keep the run equal to formation sim)")
+                        f"(default {LOCKSTEP_TIMEOUT:g}; raise it on a loaded machine to keep the run equal to "
+                        "formation sim)")
     p.add_argument("--can", default="auto", help="CAN bus for the wheel-force frames (see formation agent --help)")
     p.add_argument("--spawn", choices=["process", "container"], default="process",
                    help="process: each child a local process; container: each a 'docker run' of --image "
@@ -708,7 +711,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument("--bitrate", type=int, default=500_000, help="CAN bitrate for the bus-load figures (bit/s)")
     p.add_argument("--watchdog", type=float, default=0.05, help="motor-driver watchdog, s without a valid command")
-    p.add_argument("--lockstep-timeout", type=float, default=1.0, help="lockstep: s to wait for a step's commands")
+    p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT,
+                   help=f"lockstep: s to wait for a step's commands (default {LOCKSTEP_TIMEOUT:g})")
     p.add_argument("--wait-for-recorder", action="store_true",
                    help="start stepping only once a recorder is alive too (so the recording is complete)")
     runtime_args(p, "plant")

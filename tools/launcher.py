@@ -36,6 +36,7 @@ from ..bus.keys import Keys
 from ..bus.scenario import Scenario
 from ..bus.security import RunSecurity, load_config, write_run_security
 from ..bus.session import client_options, open_session
+from ..plant import LOCKSTEP_TIMEOUT
 from .process_faults import PLANT_LOSS_TIMEOUT, ProcessFaults, lease_settings, write_zenoh_config
 
 PR_SET_PDEATHSIG = 1
@@ -201,17 +202,14 @@ class Launcher:
     """Starts and supervises the processes of one distributed run."""
 
     def __init__(self, scenario_path: Path, sc: Scenario, overrides: list[str], run_dir: Path, *,
-                 mode: str, can: str, extra_plant: list[str] | None = None, secure: bool = False,
-                 lockstep_timeout: float | None = None) -> None:
+                 mode: str, can: str, secure: bool = False, lockstep_timeout: float = LOCKSTEP_TIMEOUT) -> None:
         self.scenario_path = scenario_path
         self.sc = sc
         self.overrides = overrides
         self.run_dir = run_dir
         self.mode = mode
         self.can = can
-        self.lockstep_timeout = lockstep_timeout  # None: the plant's default (1 s)
-        self.extra_plant = [*(extra_plant or []), *(["--lockstep-timeout", str(lockstep_timeout)]
-                                                    if lockstep_timeout is not None else [])]
+        self.lockstep_timeout = lockstep_timeout
         self.run_id = f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
         port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{port}"
@@ -272,11 +270,12 @@ class Launcher:
         common = ["--run", self.run_id, "--can", self.can]
         self.plant = self._spawn("plant", ["plant", str(self.scenario_path), *sets, *common, "--listen",
                                            self.endpoint, "--mode", self.mode, "--wait-for-recorder",
-                                           *self._config("plant"), *self.extra_plant])
+                                           "--lockstep-timeout", str(self.lockstep_timeout),
+                                           *self._config("plant")])
         self.recorder = self._spawn("recorder", ["record", *common, "--connect", self.endpoint,
                                                  "-o", str(self.run_dir / "run.mcap"), *self._config("recorder")])
-        # In lockstep the plant may pause a step for its timeout (1 s); that is not a lost plant.
-        timeout = ["--perception-timeout", str(max(2.0, (self.lockstep_timeout or 1.0) + 1.0))] \
+        # In lockstep the plant may pause a step for its lockstep timeout; that is not a lost plant.
+        timeout = ["--perception-timeout", str(max(2.0, self.lockstep_timeout + 1.0))] \
             if self.mode == "lockstep" else []
         # An agent without its plant safe-stops, then leaves: nothing of the run can resume it.
         loss = ["--on-plant-loss", "exit", "--plant-loss-timeout", str(PLANT_LOSS_TIMEOUT)]
