@@ -48,7 +48,7 @@ class Keys:
 
     @property
     def everything(self) -> str:
-        """Every key of the run (for the recorder)."""
+        """Every key of the run (what access-control rules allow; the recorder takes :attr:`recorded`)."""
         return f"{self.root}/**"
 
     @property

@@ -255,6 +255,15 @@ def cmd_record(args: argparse.Namespace) -> int:
     return RecorderNode(opts).run()
 
 
+def _run_ended(err: BaseException, run_dir: Path) -> int:
+    """Say why a distributed run ended early (a child failed: 1; Ctrl-C or SIGTERM: 130), its exit status."""
+    if isinstance(err, KeyboardInterrupt):
+        err_console.print(f"[red]interrupted[/]: processes stopped; partial run in {run_dir}")
+        return 130
+    err_console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
+    return 1
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """Run a scenario distributed: plant, recorder and one agent process per robot."""
     from .launcher import ChildFailed, Launcher, terminate_as_interrupt
@@ -291,12 +300,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                     launcher.supervise(lambda st: bar.update(task, completed=st.step + (st.state == "finished")))
             finally:
                 launcher.stop_all()
-    except ChildFailed as err:
-        err_console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
-        return 1
-    except KeyboardInterrupt:
-        err_console.print(f"[red]interrupted[/]: processes stopped; partial run in {run_dir}")
-        return 130
+    except (ChildFailed, KeyboardInterrupt) as err:
+        return _run_ended(err, run_dir)
     if launcher.faults is not None:
         for line in [] if args.quiet else launcher.faults.summary():
             console.print(f"fault: {escape(line)}", highlight=False)
@@ -329,12 +334,8 @@ def cmd_soak(args: argparse.Namespace) -> int:
             task = bar.add_task(f"soak {sc.name}", total=sc.steps + 1)
             result = soak(args.scenario, sc, overrides, run_dir, mode=args.mode, can=args.can, interval=args.interval,
                           on_status=lambda st: bar.update(task, completed=st.step + (st.state == "finished")))
-    except ChildFailed as err:
-        err_console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
-        return 1
-    except KeyboardInterrupt:
-        err_console.print(f"[red]interrupted[/]: processes stopped; partial run in {run_dir}")
-        return 130
+    except (ChildFailed, KeyboardInterrupt) as err:
+        return _run_ended(err, run_dir)
     table = Table(title=f"soak: {sc.name}, {args.mode}, {args.minutes:g} min (RSS in MiB, first and last third)")
     for col in ["process", "RSS first", "RSS last", "growth", "MiB/min", "FDs first", "FDs last", "flat"]:
         table.add_column(col, justify="right")
