@@ -50,9 +50,15 @@ def lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _distributed(tmp_path_factory.mktemp("verify-lockstep"), "--set", "duration=1")
 
 
+REORDER = 'faults.zenoh=[{action="reorder", robots=[2], delay=0.02, start=1.5, end=1.505}]'
+
+
 @pytest.fixture(scope="module")
 def realtime_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _distributed(tmp_path_factory.mktemp("verify-realtime"), "--mode", "realtime", "--set", "duration=3")
+    # One of robot 2's perceptions held back mid-run, so at least one is never acted on (it
+    # arrives after a newer one) however fast the machine is; on a busy one more are superseded.
+    return _distributed(tmp_path_factory.mktemp("verify-realtime"), "--mode", "realtime", "--set", "duration=3",
+                        "--set", REORDER)
 
 
 def test_a_sim_recording_verifies(sim_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -174,7 +180,9 @@ def test_a_realtime_run_verifies(realtime_run: Path, capsys: pytest.CaptureFixtu
         assert r["compared"] == len(enabled[r["robot"]]) > 0.5 * rec.scenario.steps
         superseded = status[r["robot"]].rejected.get("superseded", 0)
         assert r["not_acted"] >= superseded, "every superseded perception was left out"
-    # Re-driving every perception instead gives different commands as soon as one was superseded.
+    held = next(r for r in result["robots"] if r["robot"] == 2)
+    assert held["not_acted"] >= 1, "the perception held back arrived after a newer one and was not acted on"
+    # Re-driving every perception instead gives different commands once one left out mid-run is fed in.
     naive = 0
     for n, steps in enabled.items():
         prog, want = RobotProgram(rec.scenario, n), set(steps)
@@ -184,5 +192,4 @@ def test_a_realtime_run_verifies(realtime_run: Path, capsys: pytest.CaptureFixtu
             cmd = prog.step(m)
             if m.step in want and list(cmd.frame(int(frames[m.step].signals["Alive"])).data) != frames[m.step].data:
                 naive += 1
-    if sum(r["not_acted"] for r in result["robots"]) > 0:
-        assert naive > 0
+    assert naive > 0
