@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..bus.scenario import LatticeLinks, Scenario
-from .perception import OMEGA, THETA, V, X, Y, PerceptionBatch
-from .potential import FloatArray, IntArray, accumulated_forces, edge_forces
+from .perception import OMEGA, THETA, V, X, Y, EdgeSubset, PerceptionBatch
+from .potential import FloatArray, IntArray, accumulated_forces, edge_forces, norm
 from . import wheels
 
 
@@ -55,8 +55,9 @@ class ControllerConfig:
     dt: float
     lattice: LatticeLinks | None = None  # a lattice formation: d_ij, K_ij looked up per perceived pair
     lattice_rows: LatticeLinks | None = None  # the lattice slots of this batch's robots, row by row
-    # The last neighbour list and its d_ij, K_ij (see neighbour_terms), kept while it is the same arrays.
-    _last: list = field(default_factory=lambda: [None], repr=False, compare=False)
+    # The last neighbour list and its d_ij, K_ij (see neighbour_terms), kept while it is the same arrays,
+    # and the same for the last candidate list of an EdgeSubset.
+    _last: list = field(default_factory=lambda: [None, None], repr=False, compare=False)
 
     def pair_terms(self, rows: IntArray, robots: IntArray) -> tuple[FloatArray, FloatArray]:
         """d_ij and K_ij of edges from batch rows to 0-based robots, O(edges) for a lattice."""
@@ -66,16 +67,26 @@ class ControllerConfig:
             return self.lattice.pair_terms(self.robots[rows], robots)
         return self.lattice.pair_terms(rows, robots, self.lattice_rows)
 
-    def neighbour_terms(self, owner: IntArray, robot: IntArray) -> tuple[FloatArray, FloatArray]:
+    def neighbour_terms(self, owner: IntArray, robot: IntArray,
+                        subset: EdgeSubset | None = None) -> tuple[FloatArray, FloatArray]:
         """:meth:`pair_terms` of a perception's neighbour edges, computed once per neighbour list.
 
         The plant's sensing hands out the same arrays while the pairs in range stay the
-        same; for them the answer of the last call is returned.
+        same; for them the answer of the last call is returned. Edges that are a ``subset``
+        of a candidate list take theirs from the terms of the candidates, computed once per
+        list (the same elementwise arithmetic: the same bits).
         """
         last = self._last[0]
         if last is not None and last[0] is owner and last[1] is robot:
             return last[2]
-        terms = self.pair_terms(owner, robot)
+        if subset is None:
+            terms = self.pair_terms(owner, robot)
+        else:
+            cand = self._last[1]
+            if cand is None or cand[0] is not subset.cand_owner or cand[1] is not subset.cand_robot:
+                cand = (subset.cand_owner, subset.cand_robot, self.pair_terms(subset.cand_owner, subset.cand_robot))
+                self._last[1] = cand
+            terms = (cand[2][0].take(subset.keep), cand[2][1].take(subset.keep))
         self._last[0] = (owner, robot, terms)
         return terms
 
@@ -161,8 +172,10 @@ def synthesized_force(cfg: ControllerConfig, p: PerceptionBatch) -> FloatArray:
     r = p.state[:, X : Y + 1]
     own = np.take(r, p.nb_owner, axis=0)  # = r[p.nb_owner], three times faster for (B, 2)
     diff = np.subtract(p.nb_pos, own, out=own)
-    F = accumulated_forces(p.nb_owner, diff, *cfg.neighbour_terms(p.nb_owner, p.nb_robot), b)
-    F += edge_forces(cfg.target - r, np.zeros(b), cfg.K_target)
+    F = accumulated_forces(p.nb_owner, diff, *cfg.neighbour_terms(p.nb_owner, p.nb_robot, p.nb_subset), b)
+    lead = np.flatnonzero(cfg.K_target)  # the others' target force is +-0, which changes no bit of F
+    if len(lead):
+        F[lead] += edge_forces(cfg.target[lead] - r[lead], np.zeros(len(lead)), cfg.K_target[lead])
     if len(p.ob_owner):  # without obstacle edges their sum is +0 everywhere, which changes no bit of F
         ob = p.ob_owner
         F += accumulated_forces(ob, p.ob_pos - r[ob], cfg.d_safe[ob], cfg.K_obstacle[ob], b, one_sided=True)
@@ -178,7 +191,7 @@ def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatAr
     difference; ddphi a low-passed, clipped difference of dphi (or zero), both restarted
     whenever tracking restarts, so that jumps of phi do not become torque spikes.
     """
-    held = np.hypot(force[:, 0], force[:, 1]) < cfg.phi_hold_force
+    held = norm(force) < cfg.phi_hold_force
     raw = np.arctan2(force[:, 1], force[:, 0])
     fallback = np.where(np.isnan(mem.phi), theta, mem.phi)
     phi = np.where(held, fallback, raw)

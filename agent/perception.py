@@ -18,6 +18,19 @@ X, Y, THETA, V, OMEGA = range(5)
 
 
 @dataclass(frozen=True, slots=True)
+class EdgeSubset:
+    """Neighbour edges given as part of a longer candidate list: ``owner, robot = cand_owner[keep], cand_robot[keep]``.
+
+    In-process only (``formation sim``, plant.sensing's Verlet list): per-edge constants can
+    then be computed once per candidate list and gathered with ``keep`` at every step.
+    """
+
+    cand_owner: IntArray
+    cand_robot: IntArray
+    keep: IntArray
+
+
+@dataclass(frozen=True, slots=True)
 class PerceptionBatch:
     """Own states of B robots plus the neighbour and obstacle points each one perceives.
 
@@ -25,7 +38,8 @@ class PerceptionBatch:
     ``nb_owner``/``nb_robot``/``nb_pos``: per neighbour edge, the batch row of the observer,
     the 0-based index of the robot seen, and its position. ``ob_owner``/``ob_obstacle``/
     ``ob_pos``: per obstacle edge, the observer, the obstacle index and the projection of
-    the observer onto that obstacle's surface (Sec. IV-B).
+    the observer onto that obstacle's surface (Sec. IV-B). ``nb_subset``: where the
+    neighbour edges came from, if they are a subset of a candidate list (never on the wire).
     """
 
     robots: IntArray
@@ -36,6 +50,7 @@ class PerceptionBatch:
     ob_owner: IntArray
     ob_obstacle: IntArray
     ob_pos: FloatArray
+    nb_subset: EdgeSubset | None = None
 
     @property
     def size(self) -> int:

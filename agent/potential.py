@@ -29,9 +29,21 @@ def log_cosh(q: FloatArray) -> FloatArray:
     return a + np.log1p(np.exp(-2.0 * a)) - _LOG2
 
 
+def norm(v: FloatArray) -> FloatArray:
+    """Length of each row of ``v`` (K, 2): ``sqrt(x*x + y*y)``.
+
+    Not ``np.hypot``, which is six times slower here (over 100,000 edges: 1.6 ms against
+    0.25 ms); lengths in metres and newtons are far from where x*x overflows.
+    """
+    x, y = v[:, 0], v[:, 1]
+    out = x * x
+    out += y * y
+    return np.sqrt(out, out=out)
+
+
 def edge_error(diff: FloatArray, d: FloatArray, one_sided: bool = False) -> tuple[FloatArray, FloatArray]:
     """Distance ``|diff|`` and distance error ``q`` (clipped at 0 from above if one-sided)."""
-    dist = np.hypot(diff[:, 0], diff[:, 1])
+    dist = norm(diff)
     q = np.subtract(dist, d)
     if one_sided:
         np.minimum(q, 0.0, out=q)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..agent.perception import PerceptionBatch
+from ..agent.perception import EdgeSubset, PerceptionBatch
 from ..agent.potential import FloatArray, IntArray
 
 DENSE_LIMIT = 64  # below this many robots all pairs are cheaper than a k-d tree
@@ -44,15 +44,29 @@ def _tree_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     return np.divmod(key, n)
 
 
+def _squared_distances(pos: FloatArray, i: IntArray, j: IntArray) -> FloatArray:
+    """dx * dx + dy * dy of the pairs (i, j), with 1-D gathers (the fast ones)."""
+    x, y = pos[:, 0].copy(), pos[:, 1].copy()
+    dx = x.take(j)
+    dx -= x.take(i)
+    dy = y.take(j)
+    dy -= y.take(i)
+    np.multiply(dx, dx, out=dx)
+    dx += np.multiply(dy, dy, out=dy)
+    return dx
+
+
 class NeighbourSearch:
     """:func:`close_pairs` for a fleet that moves a little each step: a Verlet list.
 
     Above DENSE_LIMIT robots a k-d tree lists the candidate pairs within ``radius + skin``
-    once, sorted; each step only their distances are checked (O(pairs)), and the tree is
-    rebuilt when some robot has moved more than ``skin / 2`` since, so no pair within
-    ``radius`` can be missing. Pairs are those with dx^2 + dy^2 <= r^2, the k-d tree's test.
-    While the pairs within a reach stay the same, :meth:`within` returns the same arrays,
-    so that per-edge constants computed from them can be kept (agent.controller).
+    once, sorted, and the tree is rebuilt when some robot has moved more than ``skin / 2``
+    since, so no pair within ``radius`` can be missing. Between rebuilds a pair can have
+    changed its distance by less than ``skin``: those that were within ``reach - skin`` at
+    the rebuild are still within ``reach``, and each step only the others' distances are
+    checked. Pairs are those with dx^2 + dy^2 <= r^2, the k-d tree's test. While the pairs
+    within a reach stay the same, :meth:`within` returns the same arrays, so that per-edge
+    constants computed from them can be kept (agent.controller).
     """
 
     def __init__(self, radius: float, skin: float | None = None) -> None:
@@ -61,7 +75,9 @@ class NeighbourSearch:
         self.rebuilds = 0
         self._ref: FloatArray | None = None
         self._ci = self._cj = np.zeros(0, dtype=np.intp)
-        self._kept: dict[float, tuple[np.ndarray, IntArray, IntArray]] = {}  # per reach: last mask and pairs
+        self._ref_d2 = np.zeros(0)
+        self._split: dict[float, tuple[np.ndarray, IntArray, IntArray, IntArray]] = {}  # per reach, since the rebuild
+        self._kept: dict[float, tuple[np.ndarray, IntArray, IntArray, EdgeSubset]] = {}  # per reach: the last answer
 
     def update(self, pos: FloatArray) -> bool:
         """Make the candidates valid for ``pos``; True if the tree was (re)built."""
@@ -72,27 +88,40 @@ class NeighbourSearch:
                 return False
         self._ci, self._cj = _tree_pairs(pos, self.radius + self.skin)
         self._ref = pos.copy()
+        self._ref_d2 = _squared_distances(pos, self._ci, self._cj)
+        self._split = {}
         self._kept = {}
         self.rebuilds += 1
         return True
 
+    def _sure_and_unsure(self, reach: float) -> tuple[np.ndarray, IntArray, IntArray, IntArray]:
+        """Candidates certainly within ``reach`` until the next rebuild (mask), and the others (index, i, j)."""
+        split = self._split.get(reach)
+        if split is None:
+            inner = reach - self.skin
+            sure = self._ref_d2 <= inner * inner if inner > 0.0 else np.zeros(len(self._ci), dtype=bool)
+            unsure = np.flatnonzero(~sure)
+            split = (sure, unsure, self._ci.take(unsure), self._cj.take(unsure))
+            self._split[reach] = split
+        return split
+
     def within(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
         """Ordered pairs (i, j) with |r_i - r_j| <= reach (<= radius), sorted; after :meth:`update`."""
-        x, y = pos[:, 0].copy(), pos[:, 1].copy()
-        dx = x.take(self._cj)
-        dx -= x.take(self._ci)
-        dy = y.take(self._cj)
-        dy -= y.take(self._ci)
-        np.multiply(dx, dx, out=dx)
-        dx += np.multiply(dy, dy, out=dy)  # dx * dx + dy * dy, in place
-        inside = dx <= reach * reach
+        sure, unsure, ui, uj = self._sure_and_unsure(reach)
+        inside = sure.copy()
+        inside[unsure] = _squared_distances(pos, ui, uj) <= reach * reach
         last = self._kept.get(reach)
         if last is not None and np.array_equal(last[0], inside):
             return last[1], last[2]  # the same pairs as before: the same arrays (callers cache by them)
         keep = np.flatnonzero(inside)
         i, j = self._ci.take(keep), self._cj.take(keep)
-        self._kept[reach] = (inside, i, j)
+        self._kept[reach] = (inside, i, j, EdgeSubset(self._ci, self._cj, keep))
         return i, j
+
+    def subset(self, reach: float) -> EdgeSubset | None:
+        """Which candidates the last :meth:`within` for ``reach`` kept (None before one)."""
+        last = self._kept.get(reach)
+        return None if last is None else last[3]
 
     def pairs(self, pos: FloatArray) -> tuple[IntArray, IntArray]:
         """What :func:`close_pairs` (pos, radius) gives, sorted by (i, j)."""
@@ -128,6 +157,7 @@ def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArr
     pos = state[:, :2]
     n = len(state)
     owner, nb = close_pairs(pos, radius) if search is None else search.pairs(pos)
+    subset = search.subset(radius) if search is not None and search.covers(n, radius) else None
     if len(centers):
         proj, gap = obstacle_projections(pos, centers, radii)
         ob_owner, ob_id = np.nonzero(gap <= radius)
@@ -144,4 +174,5 @@ def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArr
         ob_owner=ob_owner.astype(np.intp),
         ob_obstacle=ob_id.astype(np.intp),
         ob_pos=ob_pos,
+        nb_subset=subset,
     )

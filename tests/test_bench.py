@@ -126,11 +126,38 @@ def test_neighbour_search_equals_close_pairs_as_robots_move() -> None:
         i, j = search.pairs(pos)
         ei, ej = sensing.close_pairs(pos, 2.0)
         assert np.array_equal(i, ei) and np.array_equal(j, ej)
+        sub = search.subset(2.0)  # the kept candidates, as the controller gathers its terms from them
+        assert np.array_equal(sub.cand_owner[sub.keep], i) and np.array_equal(sub.cand_robot[sub.keep], j)
+        for reach in (0.3, 1.85):  # contacts ask a shorter reach; 1.85 is inside radius - skin
+            got, want = search.within(pos, reach), sensing.close_pairs(pos, reach)
+            assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), reach
     assert 1 <= search.rebuilds < 60  # the candidate list is reused between rebuilds
     small = sensing.NeighbourSearch(2.0)
     few = pos[:30]
     assert all(np.array_equal(a, b) for a, b in zip(small.pairs(few), sensing.close_pairs(few, 2.0)))
     assert small.rebuilds == 0  # below DENSE_LIMIT all pairs, as before
+
+
+def test_terms_gathered_from_the_candidates_give_the_same_bits() -> None:
+    """The sim's controller takes d_ij, K_ij of its edges from the Verlet candidates' (nb_subset); an agent
+    computes them from its own edges: the outputs must be the same bits, step after step."""
+    import dataclasses
+
+    sc, _ = read_scenario(LATTICE, ["formation.lattice.count=300", "duration=0.5"])
+    world = World(sc)
+    cfgs = [ControllerConfig.from_scenario(sc), ControllerConfig.from_scenario(sc)]
+    mems = [ControllerState.initial(sc.n), ControllerState.initial(sc.n)]
+    changes, last = 0, None
+    for _ in range(sc.steps):
+        p = world.sense()
+        assert p.nb_subset is not None
+        changes, last = changes + (p.nb_owner is not last), p.nb_owner
+        with_subset, mems[0] = control_step(cfgs[0], mems[0], p)
+        without, mems[1] = control_step(cfgs[1], mems[1], dataclasses.replace(p, nb_subset=None))
+        for name in ("force", "phi", "u", "tau", "f1", "f2"):
+            assert np.array_equal(getattr(with_subset, name), getattr(without, name)), name
+        world.advance(with_subset.f1, with_subset.f2)
+    assert changes > 10 and world.search.rebuilds >= 2  # the neighbour list changed (55 times), the candidates too
 
 
 def test_sim_of_1000_robots_records_truth_and_builds_no_n_by_n_array(tmp_path: Path) -> None:

@@ -548,11 +548,11 @@ def bare_pass(pos: np.ndarray, i: np.ndarray, j: np.ndarray, steps: int, dt: flo
     for _ in range(steps):
         x, y = state[:, 0].copy(), state[:, 1].copy()
         dx, dy = x.take(j) - x.take(i), y.take(j) - y.take(i)
-        dist = np.hypot(dx, dy)
+        dist = np.sqrt(dx * dx + dy * dy)
         f = np.tanh(dist - d0) / dist
         fx = np.bincount(i, weights=f * dx, minlength=n)
         fy = np.bincount(i, weights=f * dy, minlength=n)
-        state[:, 3] += dt * np.hypot(fx, fy)
+        state[:, 3] += dt * np.sqrt(fx * fx + fy * fy)
         state[:, :2] += (dt * 1e-3) * np.stack([fx, fy], axis=1)
     return steps / (time.perf_counter() - t0)
 
