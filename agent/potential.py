@@ -55,10 +55,10 @@ def force_scale(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: bool 
     dist, q = edge_error(diff, d, one_sided)
     scale = np.tanh(q, out=q)
     scale *= K
-    nonzero = dist > 0.0
-    if nonzero.all():  # the common case, same bits: no masking passes over every edge
+    if len(dist) == 0 or dist.min() > 0.0:  # the common case, same bits: no masking passes over every edge
         scale /= dist
         return scale
+    nonzero = dist > 0.0
     return np.where(nonzero, scale / np.where(nonzero, dist, 1.0), 0.0)
 
 

@@ -39,14 +39,39 @@ class RunSeries:
 
 
 def load_series(rec: Recording) -> RunSeries:
-    """Collect the truth channel (and the saturation flags of the control channels)."""
+    """Collect the truth channel, the saturation flags of the control channels, the plant's stats,
+    the agents' last status and the injected faults, in one pass over the file (each pass decodes
+    every chunk: a 90 s run holds 300,000 records)."""
+    n = rec.scenario.n
+    control_topics = {t for t in rec.topics if t.startswith("robot/") and t.endswith("/control")}
+    status_topics = {t for t in rec.topics if t.startswith("robot/") and t.endswith("/status")}
+    fault_topics = {t for t in rec.topics if t.startswith("faults/")}
+    wanted = [TRUTH_TOPIC, *sorted(control_topics | status_topics | fault_topics)]
+    if STATS_TOPIC in rec.topics:
+        wanted.append(STATS_TOPIC)
     rows: list[schemas.WorldState] = []
-    for r in rec.messages([TRUTH_TOPIC]):
-        assert isinstance(r.message, schemas.WorldState)
-        rows.append(r.message)
+    controls: list[schemas.Control] = []
+    statuses: list[schemas.AgentStatus] = []
+    faults: list[schemas.FaultEvent] = []
+    stats = None
+    for r in rec.messages(wanted):
+        m = r.message
+        if r.topic == TRUTH_TOPIC:
+            assert isinstance(m, schemas.WorldState)
+            rows.append(m)
+        elif r.topic in control_topics:
+            assert isinstance(m, schemas.Control)
+            controls.append(m)
+        elif r.topic in status_topics:
+            assert isinstance(m, schemas.AgentStatus)
+            statuses.append(m)
+        elif r.topic in fault_topics:
+            assert isinstance(m, schemas.FaultEvent)
+            faults.append(m)
+        elif r.topic == STATS_TOPIC:
+            stats = m
     if not rows:
         raise RecordingError(f"{rec.path}: no {TRUTH_TOPIC} messages")
-    n = rec.scenario.n
     bad = [m.step for m in rows if len(m.x) != n]
     if bad:
         raise RecordingError(f"{rec.path}: {TRUTH_TOPIC} at step {bad[0]} has {len(rows[0].x)} robots, scenario has {n}")
@@ -58,50 +83,40 @@ def load_series(rec: Recording) -> RunSeries:
         return np.array([getattr(m, name) for m in rows], dtype=float)
 
     saturated = None
-    control_topics = [t for t in rec.topics if t.startswith("robot/") and t.endswith("/control")]
     if control_topics:
         saturated = np.zeros((len(rows), n), dtype=bool)
-        for r in rec.messages(control_topics):
-            m = r.message
-            assert isinstance(m, schemas.Control)
+        for m in controls:
             i = index.get(m.step)
             if i is not None and 1 <= m.id <= n:
                 saturated[i, m.id - 1] = m.saturated
-    stats = None
-    if STATS_TOPIC in rec.topics:
-        for r in rec.messages([STATS_TOPIC]):
-            stats = r.message
-    rejections = _rejections(rec, stats)
-    faults = _faults_injected(rec, stats)
     return RunSeries(
         scenario=rec.scenario, step=step, t=col("t"), x=col("x"), y=col("y"), theta=col("theta"),
         v=col("v"), omega=col("omega"), f1=col("f1"), f2=col("f2"),
-        contacts=[m.contacts for m in rows], saturated=saturated, plant_stats=stats, rejections=rejections,
-        faults_injected=faults,
+        contacts=[m.contacts for m in rows], saturated=saturated, plant_stats=stats,
+        rejections=_rejections(rec, stats, status_topics, statuses),
+        faults_injected=_faults_injected(stats, fault_topics, faults),
     )
 
 
-def _faults_injected(rec: Recording, stats: schemas.PlantStats | None) -> dict[str, int] | None:
+def _faults_injected(stats: schemas.PlantStats | None, topics: set[str],
+                     events: list[schemas.FaultEvent]) -> dict[str, int] | None:
     """Messages or frames hit per kind of injected fault (scenario [faults]), from the recorded FaultEvents."""
-    topics = [t for t in rec.topics if t.startswith("faults/")]
     if stats is None and not topics:
         return None
     counts: dict[str, int] = {}
-    for r in rec.messages(topics) if topics else ():
-        assert isinstance(r.message, schemas.FaultEvent)
-        counts[r.message.kind] = counts.get(r.message.kind, 0) + r.message.count
+    for e in events:
+        counts[e.kind] = counts.get(e.kind, 0) + e.count
     return dict(sorted(counts.items()))
 
 
-def _rejections(rec: Recording, stats: schemas.PlantStats | None) -> dict[str, dict[str, int]] | None:
+def _rejections(rec: Recording, stats: schemas.PlantStats | None, status_topics: set[str],
+                statuses: list[schemas.AgentStatus]) -> dict[str, dict[str, int]] | None:
     """Rejected input per process and kind: each agent's last status, the motor drivers, the recorder."""
-    status_topics = [t for t in rec.topics if t.startswith("robot/") and t.endswith("/status")]
     if stats is None and not status_topics:
         return None
     out: dict[str, dict[str, int]] = {}
-    for r in rec.messages(status_topics) if status_topics else ():  # an empty list would mean every topic
-        assert isinstance(r.message, schemas.AgentStatus)
-        out[f"agent/{r.message.id}"] = dict(r.message.rejected)
+    for m in statuses:  # in log-time order: the last one of each agent counts
+        out[f"agent/{m.id}"] = dict(m.rejected)
     if stats is not None:
         out["plant/drivers"] = dict(stats.rejected)
     recorder = rec.metadata.get("recorder", {}).get("invalid")
