@@ -38,6 +38,24 @@ def star() -> Scenario:
     return make_scenario("formation")
 
 
+PAPER_SCENARIOS = ("formation", "flocking", "obstacle")
+
+
+@pytest.fixture(scope="session")
+def paper_sims(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """``formation sim`` of the paper's three scenarios as shipped (report and plots), once per session.
+
+    Read only: the experiments check them, the distributed tests compare their runs to them.
+    """
+    from formation.tools.cli import main
+
+    out = {}
+    for name in PAPER_SCENARIOS:
+        out[name] = tmp_path_factory.mktemp(f"sim-{name}")
+        assert main(["sim", str(SCENARIOS / f"{name}.toml"), "-o", str(out[name]), "-q"]) == 0
+    return out
+
+
 @pytest.fixture(scope="module")
 def endpoint() -> Iterator[str]:
     """A Zenoh router (the plant's role in a run) on a free loopback port, for a test module's clients."""

@@ -28,11 +28,6 @@ def _run(name: str, out: Path, *extra: str) -> dict:
     return json.loads((out / "report.json").read_text())
 
 
-def _sim(name: str, out: Path) -> dict:
-    assert main(["sim", str(SCENARIOS / f"{name}.toml"), "-o", str(out), "-q", "--no-plots"]) == 0
-    return json.loads((out / "report.json").read_text())
-
-
 def _truth(run_dir: Path) -> np.ndarray:
     s = load_series(Recording(run_dir))
     return np.stack([s.x, s.y, s.theta, s.v, s.omega, s.f1, s.f2], axis=-1)
@@ -43,24 +38,15 @@ def _no_children_left() -> None:
     assert not list(Path("/dev/shm").glob("*zenoh*")), "no shared-memory file is left behind"
 
 
-@pytest.fixture(scope="module")
-def sims(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    out = {}
-    for name in ["formation", "flocking", "obstacle"]:
-        out[name] = tmp_path_factory.mktemp(f"sim-{name}")
-        _sim(name, out[name])
-    return out
-
-
 @pytest.mark.parametrize("name", ["formation", "flocking", "obstacle"])
-def test_lockstep_equals_sim(name: str, sims: dict[str, Path], tmp_path: Path) -> None:
+def test_lockstep_equals_sim(name: str, paper_sims: dict[str, Path], tmp_path: Path) -> None:
     report = _run(name, tmp_path, "--mode", "lockstep")
     _no_children_left()
-    a, b = _truth(tmp_path), _truth(sims[name])
+    a, b = _truth(tmp_path), _truth(paper_sims[name])
     assert a.shape == b.shape, "every step recorded"
     assert np.abs(a[..., :2] - b[..., :2]).max() <= 1e-9
     assert np.array_equal(a, b), f"not bit-identical: max diff {np.abs(a - b).max():g}"
-    assert report["outcome"] == json.loads((sims[name] / "report.json").read_text())["outcome"]
+    assert report["outcome"] == json.loads((paper_sims[name] / "report.json").read_text())["outcome"]
     rec = Recording(tmp_path)
     assert any(t.startswith("can/") for t in rec.topics), "CAN frames are recorded"
     stats = [r.message for r in rec.messages(["plant/stats"])]
@@ -96,10 +82,10 @@ def test_can_frames_decode_through_the_dbc(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("name", ["formation", "flocking", "obstacle"])
-def test_realtime_reaches_the_sim_outcome(name: str, sims: dict[str, Path], tmp_path: Path) -> None:
+def test_realtime_reaches_the_sim_outcome(name: str, paper_sims: dict[str, Path], tmp_path: Path) -> None:
     report = _run(name, tmp_path, "--mode", "realtime")
     _no_children_left()
-    expected = json.loads((sims[name] / "report.json").read_text())
+    expected = json.loads((paper_sims[name] / "report.json").read_text())
     assert report["outcome"] == expected["outcome"]
     assert report["contacts"] == 0
     stats = [r.message for r in Recording(tmp_path).messages(["plant/stats"])][0]

@@ -23,11 +23,13 @@ def _sim(name: str, out: Path, *extra: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, dict]]:
+def runs(paper_sims: dict[str, Path]) -> dict[str, tuple[Path, dict]]:
     out = {}
-    for name in ["formation", "flocking", "obstacle"]:
-        d = tmp_path_factory.mktemp(name)
-        out[name] = (d, _sim(name, d))
+    for name, d in paper_sims.items():
+        for png in PLOTS:
+            data = (d / "plots" / png).read_bytes()
+            assert data.startswith(b"\x89PNG") and len(data) > 10_000, png
+        out[name] = (d, json.loads((d / "report.json").read_text()))
     return out
 
 

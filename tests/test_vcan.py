@@ -27,7 +27,7 @@ INSIDE_UML = os.environ.get("FORMATION_INSIDE_UML") == "1"
 REQUIRE_VCAN = os.environ.get("FORMATION_REQUIRE_VCAN") == "1"
 CHANNEL = "vcan0"
 VCAN_TESTS = 6  # the tests marked vcan below; all must pass inside UML
-UML_DURATION = 20.0  # s of V-A run in lockstep inside UML (the whole scenario)
+UML_DURATION = 10.0  # s of V-A in lockstep inside UML: 2,001 steps, about 50 s (the whole 20 s took 100 s)
 FRAMES = 200
 
 inside = pytest.mark.skipif(not INSIDE_UML, reason="runs inside UML (FORMATION_INSIDE_UML=1), "
