@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -10,6 +12,7 @@ from ..agent.potential import FloatArray, IntArray
 
 DENSE_LIMIT = 64  # below this many robots all pairs are cheaper than a k-d tree
 SKIN = 0.1  # share of the radius added to the cached candidate pairs of NeighbourSearch
+BANDS = 8  # bands of distance from the reach the candidates are kept in (NeighbourSearch)
 
 
 def close_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
@@ -56,17 +59,50 @@ def _squared_distances(pos: FloatArray, i: IntArray, j: IntArray) -> FloatArray:
     return dx
 
 
+@dataclass(frozen=True, slots=True)
+class _Bands:
+    """The candidates of one reach at the rebuild: which were inside, and the others that could cross it.
+
+    Those within ``skin`` of the reach, in BANDS bands of their distance from it, nearest
+    first: the first ``reaching(g)`` of them are all candidates within ``g`` of the reach.
+    """
+
+    inside: np.ndarray      # (C,) bool: within the reach at the rebuild
+    index: IntArray         # candidates within skin of the reach, band by band
+    i: IntArray
+    j: IntArray
+    ends: IntArray          # (BANDS,) end of each band in ``index``
+    width: float            # of a band
+
+    @classmethod
+    def of(cls, d2: FloatArray, reach: float, skin: float, ci: IntArray, cj: IntArray) -> "_Bands":
+        gap = np.abs(np.sqrt(d2) - reach)
+        width = skin / BANDS
+        band = np.minimum(gap // width, BANDS).astype(np.int8)  # BANDS: farther than skin, never crosses
+        order = np.argsort(band, kind="stable")
+        ends = np.searchsorted(band[order], np.arange(1, BANDS + 1))
+        index = order[: ends[-1]]
+        return cls(d2 <= reach * reach, index, ci.take(index), cj.take(index), ends, width)
+
+    def reaching(self, gap: float) -> int:
+        """How many of ``index`` to check so that every candidate within ``gap`` of the reach is."""
+        b = int(gap // self.width)
+        return int(self.ends[min(b, BANDS - 1)])
+
+
 class NeighbourSearch:
     """:func:`close_pairs` for a fleet that moves a little each step: a Verlet list.
 
     Above DENSE_LIMIT robots a k-d tree lists the candidate pairs within ``radius + skin``
     once, sorted, and the tree is rebuilt when some robot has moved more than ``skin / 2``
-    since, so no pair within ``radius`` can be missing. Between rebuilds a pair can have
-    changed its distance by less than ``skin``: those that were within ``reach - skin`` at
-    the rebuild are still within ``reach``, and each step only the others' distances are
-    checked. Pairs are those with dx^2 + dy^2 <= r^2, the k-d tree's test. While the pairs
-    within a reach stay the same, :meth:`within` returns the same arrays, so that per-edge
-    constants computed from them can be kept (agent.controller).
+    since, so no pair within ``radius`` can be missing. While no robot has moved more than
+    ``m`` since the rebuild, no pair's distance has changed by more than ``2 m``: only the
+    pairs whose distance at the rebuild was within ``2 m`` of the reach can have crossed it,
+    and only theirs are checked (they are kept in bands of that distance, so the check
+    starts with a few pairs after each rebuild and grows as the robots move). Pairs are
+    those with dx^2 + dy^2 <= r^2, the k-d tree's test. While the pairs within a reach stay
+    the same, :meth:`within` returns the same arrays, so that per-edge constants computed
+    from them can be kept (agent.controller).
     """
 
     def __init__(self, radius: float, skin: float | None = None) -> None:
@@ -74,42 +110,43 @@ class NeighbourSearch:
         self.skin = SKIN * self.radius if skin is None else float(skin)
         self.rebuilds = 0
         self._ref: FloatArray | None = None
+        self._moved = 0.0  # largest distance a robot has moved since the rebuild (at the last update)
         self._ci = self._cj = np.zeros(0, dtype=np.intp)
         self._ref_d2 = np.zeros(0)
-        self._split: dict[float, tuple[np.ndarray, IntArray, IntArray, IntArray]] = {}  # per reach, since the rebuild
+        self._bands: dict[float, _Bands] = {}  # per reach, since the rebuild
         self._kept: dict[float, tuple[np.ndarray, IntArray, IntArray, EdgeSubset]] = {}  # per reach: the last answer
 
     def update(self, pos: FloatArray) -> bool:
         """Make the candidates valid for ``pos``; True if the tree was (re)built."""
         if self._ref is not None and self._ref.shape == pos.shape:
             moved = pos - self._ref
+            moved2 = float(np.max(moved[:, 0] ** 2 + moved[:, 1] ** 2))
             # 0.49, not 0.5: room for rounding in the tree's own distance test.
-            if float(np.max(moved[:, 0] ** 2 + moved[:, 1] ** 2)) <= (0.49 * self.skin) ** 2:
+            if moved2 <= (0.49 * self.skin) ** 2:
+                self._moved = moved2 ** 0.5
                 return False
         self._ci, self._cj = _tree_pairs(pos, self.radius + self.skin)
         self._ref = pos.copy()
+        self._moved = 0.0
         self._ref_d2 = _squared_distances(pos, self._ci, self._cj)
-        self._split = {}
+        self._bands = {}
         self._kept = {}
         self.rebuilds += 1
         return True
 
-    def _sure_and_unsure(self, reach: float) -> tuple[np.ndarray, IntArray, IntArray, IntArray]:
-        """Candidates certainly within ``reach`` until the next rebuild (mask), and the others (index, i, j)."""
-        split = self._split.get(reach)
-        if split is None:
-            inner = reach - self.skin
-            sure = self._ref_d2 <= inner * inner if inner > 0.0 else np.zeros(len(self._ci), dtype=bool)
-            unsure = np.flatnonzero(~sure)
-            split = (sure, unsure, self._ci.take(unsure), self._cj.take(unsure))
-            self._split[reach] = split
-        return split
+    def _bands_of(self, reach: float) -> "_Bands":
+        bands = self._bands.get(reach)
+        if bands is None:
+            bands = self._bands[reach] = _Bands.of(self._ref_d2, reach, self.skin, self._ci, self._cj)
+        return bands
 
     def within(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
         """Ordered pairs (i, j) with |r_i - r_j| <= reach (<= radius), sorted; after :meth:`update`."""
-        sure, unsure, ui, uj = self._sure_and_unsure(reach)
-        inside = sure.copy()
-        inside[unsure] = _squared_distances(pos, ui, uj) <= reach * reach
+        bands = self._bands_of(reach)
+        # Rounding room: distances here are computed to ~1e-16 relative, the margin is 1e-9.
+        k = bands.reaching(2.0 * self._moved + 1e-9 * (self.radius + self.skin))
+        inside = bands.inside.copy()
+        inside[bands.index[:k]] = _squared_distances(pos, bands.i[:k], bands.j[:k]) <= reach * reach
         last = self._kept.get(reach)
         if last is not None and np.array_equal(last[0], inside):
             return last[1], last[2]  # the same pairs as before: the same arrays (callers cache by them)
