@@ -58,6 +58,7 @@ class PlantOptions:
     boot_timeout: float = 60.0
     wait_for_recorder: bool = False
     status_period: float = 0.25
+    settle: float = 2.0   # s, at most, for the agents' Enable=0 frames after the run (see Plant._settle)
     stop: threading.Event = field(default_factory=threading.Event)
 
 
@@ -158,6 +159,8 @@ class Plant:
             now = clock()
             with self._cond:
                 cmd = self.drivers.accept(frame, now)
+                if isinstance(cmd, WheelCommand) and not cmd.enable:
+                    self._cond.notify_all()  # a driver disabled: what the plant waits for after the run
                 if isinstance(cmd, WheelCommand) and cmd.enable:
                     robot = cmd.node - 1
                     self.timing.received(robot, self._full_step(cmd.step), time.monotonic(), self.sc.dt)
@@ -231,6 +234,8 @@ class Plant:
                 stats_pub.put(schemas.encode(stats))
                 self._log_stats(stats)
             self._publish_status(status)
+            if self.state == "finished":
+                self._settle()
             log.info("plant: %s after %.1f s", self.state, time.monotonic() - start)
             return 0 if self.state == "finished" else 1
         finally:
@@ -255,6 +260,26 @@ class Plant:
         msg = schemas.PlantStatus(state=self.state, mode=self.opts.mode, step=self.world.step_index,
                                   steps=self.sc.steps, t=self.world.time, live_agents=live)
         status.put(schemas.encode(msg))
+
+    def _settle(self) -> None:
+        """Stay up until every live agent's driver is disabled, or ``settle`` seconds pass.
+
+        The agents answer the plant's ``finished`` with Enable=0 frames. The recorder and
+        the agents reach each other through this process's Zenoh router, so closing it at
+        once lost those last frames (seen in CI: a recording without a robot's stop frame).
+        """
+        deadline = time.monotonic() + self.opts.settle
+        with self._cond:
+            self.drivers.held.clear()  # the last step is over: its Enable=0 frames apply
+            while True:
+                pending = sorted(rid for rid in self.live if self.drivers.enable[rid - 1])
+                left = deadline - time.monotonic()
+                if not pending or left <= 0 or self.opts.stop.is_set():
+                    break
+                self._cond.wait(timeout=left)
+        if pending:
+            log.warning("plant: agents %s sent no Enable=0 frame within %.1f s of the end",
+                        ", ".join(map(str, pending)), self.opts.settle)
 
     def _wait_for_agents(self, status) -> None:
         """Wait until every robot's agent (and the recorder, if asked) is alive, or the boot timeout passes."""
