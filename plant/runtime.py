@@ -159,17 +159,19 @@ class Plant:
             now = clock()
             with self._cond:
                 cmd = self.drivers.accept(frame, now)
-                if isinstance(cmd, WheelCommand) and not cmd.enable:
+                if not isinstance(cmd, WheelCommand):
+                    continue
+                if not cmd.enable:
                     self._cond.notify_all()  # a driver disabled: what the plant waits for after the run
-                if isinstance(cmd, WheelCommand) and cmd.enable:
-                    robot = cmd.node - 1
-                    self.timing.received(robot, self._full_step(cmd.step), time.monotonic(), self.sc.dt)
-                    if cmd.step == self._expected_step % 65536:
-                        if self.opts.mode == "lockstep":
-                            self.drivers.held.add(robot)
-                        self._waiting_for.discard(cmd.node)
-                        if not self._waiting_for:
-                            self._cond.notify_all()
+                    continue
+                robot = cmd.node - 1
+                self.timing.received(robot, self._full_step(cmd.step), time.monotonic(), self.sc.dt)
+                if cmd.step == self._expected_step % 65536:
+                    if self.opts.mode == "lockstep":
+                        self.drivers.held.add(robot)
+                    self._waiting_for.discard(cmd.node)
+                    if not self._waiting_for:
+                        self._cond.notify_all()
 
     def _full_step(self, step16: int) -> int:
         """The step a 16-bit step field refers to: the latest one at or before the expected step."""
