@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import sqlite3
 from dataclasses import dataclass
 from enum import IntFlag
 from pathlib import Path
@@ -196,10 +198,28 @@ def write_dbc(path: Path = DBC_PATH) -> Path:
     return path
 
 
+def dbc_cache_dir() -> Path:
+    """Where cantools keeps the parsed DBC: ``$FORMATION_CACHE_DIR``, else the user's cache directory."""
+    env = os.environ.get("FORMATION_CACHE_DIR")
+    if env:
+        return Path(env) / "cantools"
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "formation" / "cantools"
+
+
 @functools.cache
 def database() -> cantools.database.can.Database:
-    """The checked-in DBC, loaded once."""
-    db = cantools.database.load_file(DBC_PATH, database_format="dbc")
+    """The checked-in DBC, loaded once per process.
+
+    Parsing it takes 0.3 s, in every agent, plant and recorder of a run; cantools' disk cache
+    (keyed by path and modification time) makes that a 30 ms unpickle after the first process.
+    Without a writable cache directory it is parsed as before.
+    """
+    try:
+        cache = dbc_cache_dir()
+        cache.mkdir(parents=True, exist_ok=True)
+        db = cantools.database.load_file(DBC_PATH, database_format="dbc", cache_dir=str(cache))
+    except (OSError, sqlite3.Error):  # read-only home, full disk, a damaged cache: parse it
+        db = cantools.database.load_file(DBC_PATH, database_format="dbc")
     assert isinstance(db, cantools.database.can.Database)
     return db
 

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import json
+import os
 import struct
+import subprocess
+import sys
+from pathlib import Path
 
 import can
 import cantools
@@ -34,6 +39,33 @@ def test_checked_in_dbc_is_generated_from_the_declaration() -> None:
 def test_write_dbc_writes_the_generated_text(tmp_path) -> None:
     path = cf.write_dbc(tmp_path / "x.dbc")
     assert path.read_text(encoding="ascii") == cf.generate_dbc()
+
+
+def _load_in_a_fresh_process(cache: Path, *, parse: bool = True) -> dict:
+    """cf.database() in a new interpreter with FORMATION_CACHE_DIR=cache; parse=False: cantools' parser raises."""
+    code = ("import json, cantools.database as cdb; from formation.bus import can_frames as cf\n"
+            + ("" if parse else "def boom(*a, **k): raise AssertionError('parsed the DBC')\ncdb.load = boom\n")
+            + "db = cf.database(); print(json.dumps({'messages': len(db.messages), "
+              "'f1': db.get_message_by_name('WheelCommand_3').get_signal_by_name('F1').scale}))")
+    r = subprocess.run([sys.executable, "-W", "error", "-c", code], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "FORMATION_CACHE_DIR": str(cache)})
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def test_the_parsed_dbc_is_cached_for_the_next_process(tmp_path: Path) -> None:
+    with pytest.raises(AssertionError, match="parsed the DBC"):
+        _load_in_a_fresh_process(tmp_path / "cache", parse=False)  # nothing cached yet
+    first = _load_in_a_fresh_process(tmp_path / "cache")
+    assert (tmp_path / "cache" / "cantools" / "cache.db").is_file()
+    again = _load_in_a_fresh_process(tmp_path / "cache", parse=False)
+    assert again == first and first["messages"] == 128 and first["f1"] == 0.001
+
+
+def test_an_unwritable_cache_directory_only_means_parsing(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    assert _load_in_a_fresh_process(blocker)["messages"] == 128
 
 
 def test_dbc_loads_with_ids_nodes_and_bus() -> None:
