@@ -244,13 +244,28 @@ def json_schema_bytes(cls: type[Message]) -> bytes:
     return json.dumps(json_schema(cls), sort_keys=True).encode()
 
 
+_ENCODER = msgspec.msgpack.Encoder()
+_DECODERS: dict[type, msgspec.msgpack.Decoder] = {}
+
+
 def encode(msg: Message) -> bytes:
-    """msgpack bytes of a message."""
-    return msgpack.packb(msgspec.to_builtins(msg), use_bin_type=True)
+    """msgpack bytes of a message: its fields as a map, in declaration order.
+
+    msgspec encodes the struct directly; the bytes are those of ``msgpack.packb`` of its
+    plain-data form (``msgspec.to_builtins``), checked on every message of a run.
+    """
+    return _ENCODER.encode(msg)
 
 
 def decode(data: bytes, cls: type[M]) -> M:
     """Validate msgpack bytes as a message of type ``cls``; raise MessageError otherwise."""
+    decoder = _DECODERS.get(cls)
+    if decoder is None:
+        decoder = _DECODERS[cls] = msgspec.msgpack.Decoder(cls)
+    try:
+        return decoder.decode(data)  # one pass, bytes to a validated struct
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        pass  # not a valid message: the steps below say which way, in the same words as ever
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as err:  # msgpack raises several unrelated types for bad bytes

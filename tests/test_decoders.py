@@ -15,6 +15,7 @@ from pathlib import Path
 
 import can
 import msgpack
+import msgspec
 import pytest
 from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
@@ -72,13 +73,24 @@ def _finite(value: object) -> bool:
     return True
 
 
+def _two_step(data: bytes, cls: type[schemas.Message]) -> schemas.Message | None:
+    """What decode did before it decoded in one pass: msgpack to plain data, then msgspec.convert; None if rejected."""
+    try:
+        return msgspec.convert(msgpack.unpackb(data, raw=False, strict_map_key=True), cls)
+    except Exception:
+        return None
+
+
 def _decode_or_reject(data: bytes, cls: type[schemas.Message]) -> None:
     try:
         msg = schemas.decode(data, cls)
     except schemas.MessageError as err:
         assert err.kind in ("undecodable", "version", "invalid")
+        assert _two_step(data, cls) is None, "the one-pass decode rejects only what the two-step one did"
         return
     assert isinstance(msg, cls)
+    assert _two_step(data, cls) == msg, "the one-pass decode accepts what the two-step one did, as the same value"
+    assert schemas.encode(msg) == msgpack.packb(msgspec.to_builtins(msg), use_bin_type=True)
     plain = msgpack.unpackb(schemas.encode(msg))
     assert _finite(plain), f"accepted a non-finite or huge number: {plain}"
     assert schemas.decode(schemas.encode(msg), cls) == msg
