@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..agent.perception import EdgeSubset, PerceptionBatch
 from ..agent.potential import FloatArray, IntArray
@@ -40,6 +39,8 @@ def _tree_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     Sorted as one key i * n + j (unique per pair): the order of a lexsort by (i, j), five
     times faster.
     """
+    from scipy.spatial import cKDTree  # here, not at the top: agents and small fleets never need it (0.2 s to import)
+
     n = len(pos)
     pairs = cKDTree(pos).query_pairs(radius, output_type="ndarray").astype(np.intp, copy=False)
     key = np.concatenate([pairs[:, 0] * n + pairs[:, 1], pairs[:, 1] * n + pairs[:, 0]])

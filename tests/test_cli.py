@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 from formation.tools.cli import main
@@ -67,3 +68,14 @@ def test_console_script_runs(tmp_path: Path) -> None:
                           "--set", "duration=0.2"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "report: formation" in out.stdout and (tmp_path / "report.json").exists()
+
+
+def test_the_processes_of_a_run_do_not_import_scipy() -> None:
+    """Every agent, plant and recorder imports its modules at start, all at once; scipy's k-d tree
+    (0.3 s to import, 40 % of an agent's) is needed only for fleets beyond plant.sensing.DENSE_LIMIT."""
+    code = ("import sys, formation.tools.cli, formation.agent.runtime, formation.plant.runtime, "
+            "formation.bus.recorder, formation.tools.launcher; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
