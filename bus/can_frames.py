@@ -211,7 +211,7 @@ def database() -> cantools.database.can.Database:
     """The checked-in DBC, loaded once per process.
 
     Parsing it takes 0.3 s, in every agent, plant and recorder of a run; cantools' disk cache
-    (keyed by path and modification time) makes that a 30 ms unpickle after the first process.
+    (keyed by path and modification time) makes that a 60 ms unpickle after the first process.
     Without a writable cache directory it is parsed as before.
     """
     try:

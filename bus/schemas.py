@@ -252,7 +252,7 @@ def encode(msg: Message) -> bytes:
     """msgpack bytes of a message: its fields as a map, in declaration order.
 
     msgspec encodes the struct directly; the bytes are those of ``msgpack.packb`` of its
-    plain-data form (``msgspec.to_builtins``), checked on every message of a run.
+    plain-data form (``msgspec.to_builtins``): checked on a whole run and by the decoder property tests.
     """
     return _ENCODER.encode(msg)
 

@@ -39,7 +39,7 @@ def _tree_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     Sorted as one key i * n + j (unique per pair): the order of a lexsort by (i, j), five
     times faster.
     """
-    from scipy.spatial import cKDTree  # here, not at the top: agents and small fleets never need it (0.2 s to import)
+    from scipy.spatial import cKDTree  # here, not at the top: agents and small fleets never need it (0.3 s to import)
 
     n = len(pos)
     pairs = cKDTree(pos).query_pairs(radius, output_type="ndarray").astype(np.intp, copy=False)
