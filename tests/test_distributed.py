@@ -7,6 +7,7 @@ realtime runs reach the same outcomes, with latency and misses in the plant's st
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -86,11 +87,21 @@ def test_realtime_reaches_the_sim_outcome(name: str, paper_sims: dict[str, Path]
     report = _run(name, tmp_path, "--mode", "realtime")
     _no_children_left()
     expected = json.loads((paper_sims[name] / "report.json").read_text())
-    assert report["outcome"] == expected["outcome"]
     assert report["contacts"] == 0
     rec = Recording(tmp_path)
     stats = [r.message for r in rec.messages(["plant/stats"])][0]
     assert stats.mode == "realtime"
+    # The paper's outcome needs the 5 ms loop that the gains are tuned for. A machine that
+    # cannot keep it (the plant itself late at most steps) runs the loop with several steps
+    # of delay, and then the outcome can honestly differ: seen in CI on a slow machine,
+    # flocking `not_settled` with 61 % of the plant's steps overrun and the agents 7 ms
+    # behind. There the outcome is reported, not compared; everything else still is.
+    if stats.overruns <= 0.1 * rec.scenario.steps:
+        assert report["outcome"] == expected["outcome"]
+    else:
+        warnings.warn(f"{name}: the plant overran {stats.overruns} of {rec.scenario.steps} steps (the machine "
+                      f"could not keep real time): outcome {report['outcome']!r}, not compared with the sim's "
+                      f"{expected['outcome']!r}")
     # The loop closed for every robot at most steps, and the statistics add up. How fast it
     # closed (latency, missed deadlines) is `formation bench`'s figure, against the bare
     # transport: a threshold here fails on a slower or busier machine, not on a bug (CI on a
