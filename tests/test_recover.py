@@ -62,7 +62,10 @@ def test_a_file_cut_in_its_summary_loses_no_message(finished: Path, tmp_path: Pa
 
 def test_a_damaged_chunk_stops_the_copy_there(finished: Path, tmp_path: Path) -> None:
     data = bytearray(finished.read_bytes())
-    pos = len(data) // 2
+    with open(finished, "rb") as f:  # the middle of the middle chunk, wherever the flushes put the chunks
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    mid = chunks[len(chunks) // 2]
+    pos = mid.chunk_start_offset + mid.chunk_length // 2
     data[pos: pos + 16] = bytes(16)  # inside a chunk: its CRC or its framing no longer holds
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data[: int(len(data) * 0.8)]))
