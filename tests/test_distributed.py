@@ -91,22 +91,22 @@ def test_realtime_reaches_the_sim_outcome(name: str, paper_sims: dict[str, Path]
     rec = Recording(tmp_path)
     stats = [r.message for r in rec.messages(["plant/stats"])][0]
     assert stats.mode == "realtime"
+    steps = rec.scenario.steps
     # The paper's outcome needs the 5 ms loop that the gains are tuned for. A machine that
     # cannot keep it (the plant itself late at most steps) runs the loop with several steps
     # of delay, and then the outcome can honestly differ: seen in CI on a slow machine,
     # flocking `not_settled` with 61 % of the plant's steps overrun and the agents 7 ms
     # behind. There the outcome is reported, not compared; everything else still is.
-    if stats.overruns <= 0.1 * rec.scenario.steps:
+    if stats.overruns <= 0.1 * steps:
         assert report["outcome"] == expected["outcome"]
     else:
-        warnings.warn(f"{name}: the plant overran {stats.overruns} of {rec.scenario.steps} steps (the machine "
+        warnings.warn(f"{name}: the plant overran {stats.overruns} of {steps} steps (the machine "
                       f"could not keep real time): outcome {report['outcome']!r}, not compared with the sim's "
                       f"{expected['outcome']!r}")
-    # The loop closed for every robot at most steps, and the statistics add up. How fast it
+    # For every robot the loop closed at most steps, and the statistics add up. How fast it
     # closed (latency, missed deadlines) is `formation bench`'s figure, against the bare
     # transport: a threshold here fails on a slower or busier machine, not on a bug (CI on a
     # machine 2.3x slower than usual: p50 5.1-6.5 ms and 50-70 % missed, outcomes all right).
-    steps = rec.scenario.steps
     for robot in stats.robots:
         assert robot.commands > 0.5 * steps, f"robot {robot.id}: {robot.commands} commands in {steps} steps"
         assert robot.latency_p50_ms is not None and robot.latency_max_ms is not None

@@ -217,12 +217,12 @@ def test_link_cut_realtime_safe_stop_watchdog_and_resume(tmp_path: Path) -> None
     # (Not the driver's Disabled flag, which a clean-clone CI run on a slow machine never saw after the
     # link came back; most likely those frames and the next enabled command landed in one plant step,
     # with no status frame between: not checked.)
-    stops = [r for r in _frames(rec, f"WheelCommand_{CUT}") if r.message.signals["Enable"] == 0]
+    commands = _frames(rec, f"WheelCommand_{CUT}")
+    stops = [r for r in commands if r.message.signals["Enable"] == 0]
     assert any(_t(r) > up for r in stops), "the Enable=0 frames crossed once the link was back"
     flags = ("Watchdog", "Disabled")
     assert any(not any(r.message.signals[f] for f in flags) for r in status if _t(r) > resume_received + 0.5), \
         "the driver applies its commands again"
-    commands = _frames(rec, f"WheelCommand_{CUT}")
     enabled = [r for r in commands if r.message.signals["Enable"] == 1]
     assert not [r for r in enabled if down + 0.1 < _t(r) < up], "no command reached the plant while cut"
     # The step it last acted on: a command sent just as the link went down arrives after it, so
