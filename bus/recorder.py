@@ -2,10 +2,14 @@
 
 Zenoh messages keep their msgpack payload; their topic is the key without
 ``formation/<run>/`` (the topics ``formation sim`` records), log time is the receive time
-and publish time the sender's Zenoh timestamp. CAN frames are recorded per channel as
-``can/<channel>`` (formation.CanFrame: raw and decoded through the DBC). From every plant
-truth it also writes the Foxglove views (``viz/``, bus.foxglove). The recording
-ends when the plant reports the run finished (after a short drain) or on SIGTERM/Ctrl-C.
+(when the writer takes the message from its subscription) and publish time the sender's
+Zenoh timestamp. One thread does all the work: it takes in turn what waits in the
+subscriptions' queues (held by Zenoh: no Python callback thread per subscription), on the
+CAN bus and from the metadata queries, and sleeps 1 ms when nothing does. CAN frames are
+recorded per channel as ``can/<channel>`` (formation.CanFrame: raw and decoded through the
+DBC). From every plant truth it also writes the Foxglove views (``viz/``, bus.foxglove).
+The recording ends when the plant reports the run finished (after a short drain) or on
+SIGTERM/Ctrl-C.
 """
 
 from __future__ import annotations
@@ -35,6 +39,10 @@ from .session import ZenohOptions, fetch_scenario, open_session
 log = logging.getLogger("formation.recorder")
 RCVBUF = 8 << 20
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux; Python does not export it
+# Samples a subscription holds for the writer; when full, Zenoh waits (back-pressure, nothing dropped).
+SUBSCRIPTION_CAPACITY = 1 << 16
+BATCH = 256  # most items taken from one source in one pass
+IDLE_SLEEP = 0.001  # s the writer sleeps when nothing waits
 
 # Which schema each recorded topic carries, by the last element of its key.
 _BY_SUFFIX: dict[str, type[schemas.Message]] = {
@@ -96,16 +104,11 @@ class RecorderNode:
         self.described: dict[str, dict[str, str]] = {}
         self._session: zenoh.Session | None = None
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _item(self, sample: zenoh.Sample) -> tuple:
+        """A Zenoh sample as the writer's item; its log time is now, when the writer takes it."""
         recv = time.time_ns()
-        key = str(sample.key_expr)
-        self._q.put(("zenoh", key, sample.payload.to_bytes(), recv, (_ns(sample.timestamp, recv), sequence_of(sample))))
-        if key == self.keys.plant_status:
-            try:
-                if schemas.decode(sample.payload.to_bytes(), schemas.PlantStatus).state in ("finished", "stopped"):
-                    self.finished.set()
-            except schemas.MessageError:
-                pass
+        return ("zenoh", str(sample.key_expr), sample.payload.to_bytes(), recv,
+                (_ns(sample.timestamp, recv), sequence_of(sample)))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         """A process came alive: ask who it is (off the Zenoh callback thread, which must not block)."""
@@ -124,25 +127,45 @@ class RecorderNode:
 
         threading.Thread(target=ask_it, name=f"ask-{role}-{name}", daemon=True).start()
 
-    def _can_reader(self, bus, channel: str, stop: threading.Event) -> None:
-        while not stop.is_set():
-            frame = bus.recv(timeout=0.05)
-            if frame is not None:
-                self._q.put(("can", channel, frame, time.time_ns(), None))
+    def _drain(self, rec: Recorder, subs: list[zenoh.Subscriber], bus, channel: str) -> int:
+        """Write what waits on the subscriptions, the CAN bus and the metadata queue; return how many.
+
+        At most BATCH from each source per pass, so a flood on one cannot hold back the others.
+        """
+        n = 0
+        for sub in subs:
+            for _ in range(BATCH):
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                self._write(rec, self._item(sample))
+                n += 1
+        for _ in range(BATCH):
+            frame = bus.recv(timeout=0.0)
+            if frame is None:
+                break
+            self._write(rec, ("can", channel, frame, time.time_ns(), None))
+            n += 1
+        while True:
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                return n
+            self._write(rec, item)
+            n += 1
 
     def run(self) -> int:
         """Record until the run ends; return a process exit code."""
         o = self.opts
         session = bus = None
-        reader_stop = threading.Event()
-        readers: list[threading.Thread] = []
         try:
             log.info("recorder: starting in run %s, connecting to %s", o.run, ", ".join(o.zenoh.connect))
             self._session = session = open_session(o.zenoh)
             me = describe("recorder", "recorder", options=o, zenoh_options=o.zenoh, output=str(o.out))
             info = InfoServer(session, self.keys, "recorder", "recorder", me)
             sc = fetch_scenario(session, self.keys, o.boot_timeout, o.stop)
-            subs = [session.declare_subscriber(key, self._on_sample) for key in self.keys.recorded]
+            subs = [session.declare_subscriber(key, zenoh.handlers.FifoChannel(SUBSCRIPTION_CAPACITY))
+                    for key in self.keys.recorded]
             self.processes[("recorder", "recorder")] = me
             alive = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True)
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
@@ -155,9 +178,6 @@ class RecorderNode:
                     sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, RCVBUF)
                 except OSError:
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
-            readers.append(threading.Thread(target=self._can_reader, args=(bus, channel, reader_stop), daemon=True))
-            for t in readers:
-                t.start()
             database()  # parse the DBC before the plant starts on this token, not at the first frame
             token = session.liveliness().declare_token(self.keys.alive("recorder", "recorder"))
             meta = {"mode": "distributed", "run": o.run, "can": transport, **o.metadata}
@@ -166,21 +186,20 @@ class RecorderNode:
                 self._viz = FoxgloveViz(sc, rec)
                 quiet_since = None
                 while True:
-                    try:
-                        item = self._q.get(timeout=0.05)
-                    except queue.Empty:
-                        rec.maybe_flush()
-                        if o.stop.is_set():
-                            break
-                        if self.finished.is_set():
-                            quiet_since = quiet_since or time.monotonic()
-                            if time.monotonic() - quiet_since > o.drain:
-                                break
+                    if self._drain(rec, subs, bus, channel):
+                        quiet_since = None
                         continue
-                    quiet_since = None
-                    self._write(rec, item)
-                while not self._q.empty():
-                    self._write(rec, self._q.get_nowait())
+                    rec.maybe_flush()
+                    if o.stop.is_set():
+                        break
+                    if self.finished.is_set():
+                        quiet_since = quiet_since or time.monotonic()
+                        if time.monotonic() - quiet_since > o.drain:
+                            break
+                    time.sleep(IDLE_SLEEP)
+                last = time.monotonic() + o.drain  # stopped: what already waits, not a stream without end
+                while self._drain(rec, subs, bus, channel) and time.monotonic() < last:
+                    pass
                 self._summarise(rec)
             for sub in subs:
                 sub.undeclare()
@@ -193,9 +212,6 @@ class RecorderNode:
                      or "no sequence gaps")
             return 0
         finally:
-            reader_stop.set()
-            for t in readers:
-                t.join(timeout=1.0)
             if bus is not None:
                 bus.shutdown()
             if session is not None:
@@ -254,6 +270,8 @@ class RecorderNode:
             if seq is not None:
                 self._count(topic, seq)
             rec.write_encoded(topic, cls, data, recv_ns, pub_ns, seq)
+            if cls is schemas.PlantStatus and msg.state in ("finished", "stopped"):
+                self.finished.set()
             if where == self.keys.truth and self._viz is not None:
                 self._viz.on_truth(msg, recv_ns)
         self.counts[topic] = self.counts.get(topic, 0) + 1

@@ -263,8 +263,7 @@ def test_recorder_process_writes_the_same_views(obstacle_run: Path, tmp_path: Pa
             payload = schemas.encode(ws)
             sample = SimpleNamespace(key_expr=node.keys.truth, payload=SimpleNamespace(to_bytes=lambda p=payload: p),
                                      timestamp=None, attachment=None)
-            node._on_sample(sample)
-            node._write(rec, node._q.get_nowait())
+            node._write(rec, node._item(sample))
     rec_msgs, _, rec_truth = _read(tmp_path / "rec.mcap")
     assert len(rec_truth) == len(truth)
     assert {t: len(v) for t, v in rec_msgs.items()} == {t: len(v) for t, v in sim_msgs.items()}

@@ -1009,7 +1009,7 @@ PROFILE_TARGETS = {
              "formation.plant.runtime:Plant._can_reader",
     "agent-1": "formation.agent.runtime:Agent._newest_valid,formation.agent.program:RobotProgram.step,"
                "formation.agent.runtime:Agent._send,formation.bus.publisher:NumberedPublisher.put",
-    "recorder": "formation.bus.recorder:RecorderNode._write,formation.bus.recorder:RecorderNode._on_sample",
+    "recorder": "formation.bus.recorder:RecorderNode._drain",
 }
 
 
