@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import can
 import zenoh
 
 from . import schemas
@@ -103,6 +104,7 @@ class RecorderNode:
         self.processes: dict[tuple[str, str], dict[str, str]] = {}
         self.described: dict[str, dict[str, str]] = {}
         self._session: zenoh.Session | None = None
+        self.can_errors = 0
 
     def _item(self, sample: zenoh.Sample) -> tuple:
         """A Zenoh sample as the writer's item; its log time is now, when the writer takes it."""
@@ -141,7 +143,13 @@ class RecorderNode:
                 self._write(rec, self._item(sample))
                 n += 1
         for _ in range(BATCH):
-            frame = bus.recv(timeout=0.0)
+            try:
+                frame = bus.recv(timeout=0.0)
+            except can.CanError as err:  # a bus error must not end the recording of everything else
+                self.can_errors += 1
+                if self.can_errors == 1:
+                    log.error("recorder: CAN receive failed: %s (further failures are counted)", err)
+                break
             if frame is None:
                 break
             self._write(rec, ("can", channel, frame, time.time_ns(), None))
@@ -210,6 +218,8 @@ class RecorderNode:
                      ", ".join(f"{k} {v}" for k, v in sorted(self.rejections.counts.items())) or "none invalid",
                      ", ".join(f"{t}: {n} missing" for t, n in sorted(self.gaps.items()) if n)
                      or "no sequence gaps")
+            if self.can_errors:
+                log.error("recorder: %d CAN receive failures", self.can_errors)
             return 0
         finally:
             if bus is not None:
@@ -238,6 +248,7 @@ class RecorderNode:
             "first_sequence": json.dumps(self.first_seq, sort_keys=True),
             "reordered": json.dumps(self.reordered, sort_keys=True),
             "invalid": json.dumps(self.rejections.as_dict(), sort_keys=True),
+            "can_errors": str(self.can_errors),
         })
         rec.add_attachment(CONFIG_ATTACHMENT, "application/json", config_json(self.described))
 

@@ -155,3 +155,46 @@ def test_a_recorder_stopped_with_sigterm_finalizes_its_file(tmp_path: Path) -> N
     assert launcher.recorder.proc.returncode == 0
     rec = Recording(tmp_path)  # finished: summary and index present
     assert rec.message_count and rec.message_count > 400
+
+
+def test_a_failing_can_bus_does_not_stop_the_recording(endpoint: str, tmp_path: Path) -> None:
+    """The writer counts a CAN receive error and goes on writing the Zenoh messages and the metadata."""
+    import can
+    import zenoh
+
+    from formation.bus.meta import METADATA_PREFIX
+    from formation.bus.publisher import NumberedPublisher
+    from formation.bus.recorder import RecorderNode, RecorderOptions
+    from formation.bus.recording import Recorder
+    from formation.bus.session import client_options, open_session
+
+    sc, _ = read_scenario(SCENARIOS / "formation.toml", ["duration=0.01"])
+    opts = client_options(endpoint)
+    node = RecorderNode(RecorderOptions(run="canerr", out=tmp_path / "run.mcap", zenoh=opts))
+    session = open_session(opts)
+    broken = can.Bus(interface="virtual", channel="canerr")
+    broken.shutdown()  # every recv now raises CanOperationError, as on a bus whose interface went away
+    try:
+        sub = session.declare_subscriber(node.keys.recorded[0], zenoh.handlers.FifoChannel(16))
+        pub = NumberedPublisher(session, node.keys.agent_status(1))
+        time.sleep(0.5)  # the subscription reaches the router
+        status = schemas.AgentStatus(id=1, state="running", reason="test", step=3, perceptions=3, commands=3,
+                                     rejected={})
+        for _ in range(3):
+            pub.put(schemas.encode(status))
+        node._q.put(("meta", "agent/1", {"role": "agent"}, time.time_ns(), None))
+        with Recorder(tmp_path / "run.mcap", sc) as rec:
+            deadline = time.monotonic() + 10
+            while node.counts.get("robot/1/status", 0) < 3:
+                assert time.monotonic() < deadline, f"written: {node.counts}"
+                node._drain(rec, [sub], broken, "canerr")
+                time.sleep(0.01)
+            node._summarise(rec)
+        sub.undeclare()
+    finally:
+        session.close()
+    assert node.can_errors >= 1
+    rec = Recording(tmp_path / "run.mcap")
+    assert rec.metadata["recorder"]["can_errors"] == str(node.can_errors)
+    assert [r.message.state for r in rec.messages(["robot/1/status"])] == ["running"] * 3
+    assert rec.metadata[METADATA_PREFIX + "agent/1"] == {"role": "agent"}
