@@ -193,13 +193,11 @@ class RecorderNode:
             with Recorder(o.out, sc, metadata=meta) as rec:
                 self._viz = FoxgloveViz(sc, rec)
                 quiet_since = None
-                while True:
+                while not o.stop.is_set():  # checked in busy passes too: SIGTERM ends even a flood
                     if self._drain(rec, subs, bus, channel):
                         quiet_since = None
                         continue
                     rec.maybe_flush()
-                    if o.stop.is_set():
-                        break
                     if self.finished.is_set():
                         quiet_since = quiet_since or time.monotonic()
                         if time.monotonic() - quiet_since > o.drain:

@@ -198,3 +198,36 @@ def test_a_failing_can_bus_does_not_stop_the_recording(endpoint: str, tmp_path: 
     assert rec.metadata["recorder"]["can_errors"] == str(node.can_errors)
     assert [r.message.state for r in rec.messages(["robot/1/status"])] == ["running"] * 3
     assert rec.metadata[METADATA_PREFIX + "agent/1"] == {"role": "agent"}
+
+
+def test_sigterm_ends_a_recorder_that_cannot_keep_up(tmp_path: Path) -> None:
+    """Under a flood it cannot keep up with, SIGTERM still ends the recorder soon, with a finished file."""
+    import subprocess
+    import sys
+
+    from formation.tools.launcher import free_port
+
+    run, endpoint, out = "flood-sigterm", f"tcp/127.0.0.1:{free_port()}", tmp_path / "run.mcap"
+    flood = subprocess.Popen([sys.executable, "-m", "formation.tools.bench", "_flood", endpoint, run, "2000000", "20",
+                              "recorder"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    recorder = subprocess.Popen([sys.executable, "-m", "formation.tools.cli", "record", "--run", run, "--connect",
+                                 endpoint, "--can", "zenoh:can0", "-o", str(out)], stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while not out.exists() or out.stat().st_size < 200_000:  # the flood is being written
+            assert recorder.poll() is None and time.monotonic() < deadline, "the recorder never got the flood"
+            time.sleep(0.05)
+        recorder.send_signal(signal.SIGTERM)
+        sent = time.monotonic()
+        _, err = recorder.communicate(timeout=30)
+        took = time.monotonic() - sent
+        assert flood.poll() is None, "the flood was over before the signal: nothing tested"
+    finally:
+        for p in (recorder, flood):
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+    assert recorder.returncode == 0, err.decode()
+    assert took < 10, f"the recorder took {took:.1f} s after SIGTERM"
+    rec = Recording(out)  # finished: summary and index present
+    assert rec.message_count and rec.message_count > 1000
