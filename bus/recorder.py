@@ -92,8 +92,8 @@ class RecorderNode:
     def __init__(self, opts: RecorderOptions) -> None:
         self.opts = opts
         self.keys = Keys(opts.run)
-        self._q: queue.Queue = queue.Queue()
-        self.finished = threading.Event()
+        self._q: queue.Queue = queue.Queue()  # the processes' descriptions, from the threads that ask for them
+        self.finished = False  # the plant reported the run finished or stopped (only the writer sets and reads it)
         self.counts: dict[str, int] = {}
         self.rejections = Rejections(log, "recorder: messages")
         self._viz: FoxgloveViz | None = None
@@ -129,7 +129,7 @@ class RecorderNode:
 
         threading.Thread(target=ask_it, name=f"ask-{role}-{name}", daemon=True).start()
 
-    def _drain(self, rec: Recorder, subs: list[zenoh.Subscriber], bus, channel: str) -> int:
+    def _drain(self, rec: Recorder, subs: list[zenoh.Subscriber], bus: can.BusABC, channel: str) -> int:
         """Write what waits on the subscriptions, the CAN bus and the metadata queue; return how many.
 
         At most BATCH from each source per pass, so a flood on one cannot hold back the others.
@@ -198,7 +198,7 @@ class RecorderNode:
                         quiet_since = None
                         continue
                     rec.maybe_flush()
-                    if self.finished.is_set():
+                    if self.finished:
                         quiet_since = quiet_since or time.monotonic()
                         if time.monotonic() - quiet_since > o.drain:
                             break
@@ -280,7 +280,7 @@ class RecorderNode:
                 self._count(topic, seq)
             rec.write_encoded(topic, cls, data, recv_ns, pub_ns, seq)
             if cls is schemas.PlantStatus and msg.state in ("finished", "stopped"):
-                self.finished.set()
+                self.finished = True
             if where == self.keys.truth and self._viz is not None:
                 self._viz.on_truth(msg, recv_ns)
         self.counts[topic] = self.counts.get(topic, 0) + 1

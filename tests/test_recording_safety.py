@@ -176,8 +176,7 @@ def test_a_failing_can_bus_does_not_stop_the_recording(endpoint: str, tmp_path: 
     broken.shutdown()  # every recv now raises CanOperationError, as on a bus whose interface went away
     try:
         sub = session.declare_subscriber(node.keys.recorded[0], zenoh.handlers.FifoChannel(16))
-        pub = NumberedPublisher(session, node.keys.agent_status(1))
-        time.sleep(0.5)  # the subscription reaches the router
+        pub = NumberedPublisher(session, node.keys.agent_status(1))  # same session: delivered locally
         status = schemas.AgentStatus(id=1, state="running", reason="test", step=3, perceptions=3, commands=3,
                                      rejected={})
         for _ in range(3):
