@@ -8,7 +8,10 @@ subscriptions' queues (held by Zenoh: no Python callback thread per subscription
 CAN bus and from the metadata queries, and sleeps 1 ms when nothing does. CAN frames are
 recorded per channel as ``can/<channel>`` (formation.CanFrame: raw and decoded through the
 DBC). From every plant truth it also writes the Foxglove views (``viz/``, bus.foxglove).
-The recording ends when the plant reports the run finished (after a short drain) or on
+Every message is checked as every receiver checks it (bus.checks: size, schema, ids,
+lengths, steps, sequence number); one that fails is counted by kind and kept as it came
+on the ``quarantine`` channel (schemas.Quarantined), so nothing sent is lost and nothing
+sent can end the recording. The recording ends when the plant reports the run finished (after a short drain) or on
 SIGTERM/Ctrl-C.
 """
 
@@ -26,13 +29,12 @@ from pathlib import Path
 import can
 import zenoh
 
-from . import schemas
+from . import checks, schemas
 from .can_bus import open_can_bus
 from .can_frames import database, describe_frame
 from .foxglove import FoxgloveViz
 from .keys import Keys
 from .meta import METADATA_PREFIX, InfoServer, ask, config_json, describe
-from .publisher import sequence_of
 from .rejections import Rejections
 from .recording import CONFIG_ATTACHMENT, Recorder
 from .session import ZenohOptions, fetch_scenario, open_session
@@ -44,6 +46,7 @@ SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux; Python does not
 SUBSCRIPTION_CAPACITY = 1 << 16
 BATCH = 256  # most items taken from one source in one pass
 IDLE_SLEEP = 0.001  # s the writer sleeps when nothing waits
+QUARANTINE_TOPIC = "quarantine"  # refused messages, as they came (schemas.Quarantined)
 
 # Which schema each recorded topic carries, by the last element of its key.
 _BY_SUFFIX: dict[str, type[schemas.Message]] = {
@@ -105,12 +108,16 @@ class RecorderNode:
         self.described: dict[str, dict[str, str]] = {}
         self._session: zenoh.Session | None = None
         self.can_errors = 0
+        self.limits: checks.Limits | None = None  # the run's, once its scenario is known
+        self.max_processes = 16
+        self.quarantined = 0
 
     def _item(self, sample: zenoh.Sample) -> tuple:
         """A Zenoh sample as the writer's item; its log time is now, when the writer takes it."""
         recv = time.time_ns()
+        att = sample.attachment
         return ("zenoh", str(sample.key_expr), sample.payload.to_bytes(), recv,
-                (_ns(sample.timestamp, recv), sequence_of(sample)))
+                (_ns(sample.timestamp, recv), None if att is None else att.to_bytes()))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         """A process came alive: ask who it is (off the Zenoh callback thread, which must not block)."""
@@ -118,6 +125,9 @@ class RecorderNode:
             return
         role, name = str(sample.key_expr).rsplit("/", 2)[-2:]
         if (role, name) in self.processes:
+            return
+        if len(self.processes) >= self.max_processes:  # a flood of tokens must not start a thread each
+            self.rejections.reject("too_many_processes", f"token {role}/{name}: {len(self.processes)} known already")
             return
         self.processes[(role, name)] = {}
         session = self._session
@@ -140,7 +150,7 @@ class RecorderNode:
                 sample = sub.try_recv()
                 if sample is None:
                     break
-                self._write(rec, self._item(sample))
+                self._take(rec, self._item(sample))
                 n += 1
         for _ in range(BATCH):
             try:
@@ -152,14 +162,14 @@ class RecorderNode:
                 break
             if frame is None:
                 break
-            self._write(rec, ("can", channel, frame, time.time_ns(), None))
+            self._take(rec, ("can", channel, frame, time.time_ns(), None))
             n += 1
         while True:
             try:
                 item = self._q.get_nowait()
             except queue.Empty:
                 return n
-            self._write(rec, item)
+            self._take(rec, item)
             n += 1
 
     def run(self) -> int:
@@ -172,6 +182,8 @@ class RecorderNode:
             me = describe("recorder", "recorder", options=o, zenoh_options=o.zenoh, output=str(o.out))
             info = InfoServer(session, self.keys, "recorder", "recorder", me)
             sc = fetch_scenario(session, self.keys, o.boot_timeout, o.stop)
+            self.limits = checks.Limits.of(sc)
+            self.max_processes = sc.n + 16  # plant, recorder, agents and a few tools
             subs = [session.declare_subscriber(key, zenoh.handlers.FifoChannel(SUBSCRIPTION_CAPACITY))
                     for key in self.keys.recorded]
             self.processes[("recorder", "recorder")] = me
@@ -247,8 +259,29 @@ class RecorderNode:
             "reordered": json.dumps(self.reordered, sort_keys=True),
             "invalid": json.dumps(self.rejections.as_dict(), sort_keys=True),
             "can_errors": str(self.can_errors),
+            "quarantined": str(self.quarantined),
         })
         rec.add_attachment(CONFIG_ATTACHMENT, "application/json", config_json(self.described))
+
+    def _take(self, rec: Recorder, item: tuple) -> None:
+        """Write one item; whatever goes wrong with it is counted and the recording goes on."""
+        try:
+            self._write(rec, item)
+        except Exception as err:  # noqa: BLE001 - one message must never end the recording of the run
+            self.rejections.reject("internal", f"{item[0]} {item[1]}: {type(err).__name__}: {err}")
+            if item[0] == "zenoh":
+                kind, where, data, recv_ns, (pub_ns, att) = item
+                self._quarantine(rec, where, schemas.MessageError("internal", f"{type(err).__name__}: {err}"),
+                                 data, att, recv_ns, pub_ns)
+
+    def _quarantine(self, rec: Recorder, key: str, err: schemas.MessageError, data: bytes, att: bytes | None,
+                    recv_ns: int, pub_ns: int) -> None:
+        """Keep a refused message on the ``quarantine`` channel, as it came (its first QUARANTINE_KEEP bytes)."""
+        self.rejections.reject(err.kind, f"{key}: {err.detail}")
+        q = schemas.Quarantined(key=key, kind=err.kind, detail=err.detail[:1000], size=len(data),
+                                attachment=(att or b"")[:64], payload=data[:schemas.QUARANTINE_KEEP])
+        rec.write_encoded(QUARANTINE_TOPIC, schemas.Quarantined, schemas.encode(q), recv_ns, pub_ns)
+        self.quarantined += 1
 
     def _write(self, rec: Recorder, item: tuple) -> None:
         kind, where, data, recv_ns, extra = item
@@ -266,21 +299,27 @@ class RecorderNode:
             topic = f"can/{where}"
             rec.write(topic, msg, recv_ns)
         else:
+            pub_ns, att = extra
             topic = self.keys.topic(where)
-            cls = schema_of(topic)
-            if cls is None:
-                return
             try:
-                msg = schemas.decode(data, cls)
+                cls = schema_of(topic)
+                if cls is None:
+                    raise schemas.MessageError("unknown_key", f"no message of this project is published on {topic}")
+                seq = checks.sequence(att)
+                lim = self.limits
+                assert lim is not None  # subscribed only once the scenario is known
+                msg = checks.receive(data, cls, lim, topic=topic)
             except schemas.MessageError as err:
-                self.rejections.reject(err.kind, f"{topic}: {err.detail}")
+                self._quarantine(rec, where, err, data, att, recv_ns, pub_ns)
                 return
-            pub_ns, seq = extra
             if seq is not None:
                 self._count(topic, seq)
             rec.write_encoded(topic, cls, data, recv_ns, pub_ns, seq)
             if cls is schemas.PlantStatus and msg.state in ("finished", "stopped"):
                 self.finished = True
             if where == self.keys.truth and self._viz is not None:
-                self._viz.on_truth(msg, recv_ns)
+                try:
+                    self._viz.on_truth(msg, recv_ns)
+                except Exception as err:  # noqa: BLE001 - the truth is recorded; only its view is missing
+                    self.rejections.reject("viz", f"{topic}: {type(err).__name__}: {err}")
         self.counts[topic] = self.counts.get(topic, 0) + 1

@@ -139,6 +139,7 @@ class RobotTiming(msgspec.Struct, forbid_unknown_fields=True):
     late: int
     missed: int
     timeouts: int
+    resent: int = 0   # lockstep: perceptions the plant sent again while it waited for this robot
 
 
 class ChannelLoad(msgspec.Struct, forbid_unknown_fields=True):
@@ -198,6 +199,24 @@ class FaultEvent(Message):
     target: str             # what it hit: a key, a CAN id, a process
     detail: str = ""
     count: Annotated[int, msgspec.Meta(ge=1)] = 1   # messages or frames it stands for (one event per step and kind)
+
+
+class Quarantined(Message):
+    """A message the recorder refused, kept as it came: its key, why, its attachment and its bytes.
+
+    Not a message of the run: it has its own channel (``quarantine``) and is not in SCHEMAS,
+    so readers, replay and verify never take it for one.
+    """
+
+    key: str
+    kind: str               # the MessageError kind, e.g. too_large, bad_length, bad_sequence
+    detail: str
+    size: int               # bytes of the payload as sent
+    attachment: bytes
+    payload: bytes          # the payload, up to QUARANTINE_KEEP bytes of it
+
+
+QUARANTINE_KEEP = 1 << 20  # bytes of a refused payload kept (what is larger than any message is garbage)
 
 
 SCHEMAS: dict[str, type[Message]] = {

@@ -1,0 +1,215 @@
+"""What a schema cannot say, checked in one place that every receiver shares.
+
+A schema says types and ranges of single fields. Whether a payload is small enough to
+decode at all, whether a message's arrays agree with each other and with the scenario's
+robot count, whether its ids name robots and obstacles of this run and whether its step is
+one the run has: that depends on the scenario, and is checked here. Every process that
+takes messages from the network (agents, recorder, launcher) goes through :func:`receive`;
+the plant checks the ids in liveliness tokens with :func:`agent_of_token`.
+
+Sizes are checked before any decoding, so a payload's cost is bounded by its limit
+(:meth:`Limits.max_size`): a 10 MB msgpack array costs nothing but its length check.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from typing import TypeVar
+
+from . import schemas
+from .schemas import MessageError
+
+M = TypeVar("M", bound=schemas.Message)
+
+MAX_PAYLOAD = 16 << 20  # bytes: no message of any run is larger (a WorldState of 64 robots is ~10 KB)
+POINT_BYTES = 40        # msgpack of a Point {"id", "x", "y"} with float64 coordinates is 32 bytes
+CONTACT_BYTES = 64      # and of a Contact {"a", "b", "kind", "depth"} about 45
+SEQUENCE_MAX = (1 << 32) - 1  # MCAP's Message.sequence is a uint32
+_SEQ = struct.Struct("<Q")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The bounds of one run that messages must keep: robots 1..robots, obstacles 1..obstacles, steps 0..steps."""
+
+    robots: int
+    obstacles: int
+    steps: int
+
+    @classmethod
+    def of(cls, sc) -> "Limits":
+        """The limits of a scenario (:class:`formation.bus.scenario.Scenario`)."""
+        return cls(robots=sc.n, obstacles=len(sc.obstacles), steps=sc.steps)
+
+    def max_size(self, cls: type[schemas.Message]) -> int:
+        """Most bytes a valid message of ``cls`` can take in this run (generous: field names, float64 everywhere)."""
+        n, m = self.robots, self.obstacles
+        if cls is schemas.Perception:
+            size = 512 + POINT_BYTES * (n + m)
+        elif cls is schemas.WorldState:  # seven per-robot lists, and at most every pair in contact
+            size = 1024 + 7 * 10 * n + CONTACT_BYTES * (n * (n - 1) // 2 + n * m)
+        elif cls is schemas.PlantStatus:
+            size = 512 + 4 * n
+        elif cls is schemas.PlantStats:
+            size = 8192 + 256 * n
+        elif cls in (schemas.Control, schemas.AgentStatus, schemas.FaultEvent, schemas.CanFrame):
+            size = 4096
+        else:
+            size = 4096
+        return min(size, MAX_PAYLOAD)
+
+
+def _robot(rid: int, lim: Limits, what: str) -> None:
+    if not 1 <= rid <= lim.robots:
+        raise MessageError("bad_id", f"{what} {rid} (robots 1..{lim.robots})")
+
+
+def _step(step: int, lim: Limits) -> None:
+    if step > lim.steps:
+        raise MessageError("bad_step", f"step {step} beyond the run's last step {lim.steps}")
+
+
+def _perception(msg: schemas.Perception, lim: Limits) -> None:
+    _robot(msg.id, lim, "robot")
+    for p in msg.neighbours:
+        if not 1 <= p.id <= lim.robots or p.id == msg.id:
+            raise MessageError("bad_neighbour", f"neighbour id {p.id} (robots 1..{lim.robots}, self {msg.id})")
+    if len({p.id for p in msg.neighbours}) != len(msg.neighbours):
+        raise MessageError("bad_neighbour", "a neighbour seen twice")
+    for p in msg.obstacles:
+        if not 1 <= p.id <= lim.obstacles:
+            raise MessageError("bad_obstacle", f"obstacle id {p.id} (obstacles 1..{lim.obstacles})")
+    _step(msg.step, lim)
+
+
+def _truth(msg: schemas.WorldState, lim: Limits) -> None:
+    lengths = {name: len(getattr(msg, name)) for name in ("x", "y", "theta", "v", "omega", "f1", "f2")}
+    wrong = {k: v for k, v in lengths.items() if v != lim.robots}
+    if wrong:
+        raise MessageError("bad_length", f"per-robot lists of {', '.join(f'{k} {v}' for k, v in wrong.items())} "
+                                         f"entries, the run has {lim.robots} robots")
+    for c in msg.contacts:
+        _robot(c.a, lim, "contact robot")
+        top = lim.robots if c.kind == "robot" else lim.obstacles
+        if not 1 <= c.b <= top:
+            raise MessageError("bad_id", f"contact with {c.kind} {c.b} ({c.kind}s 1..{top})")
+    _step(msg.step, lim)
+
+
+def _plant_status(msg: schemas.PlantStatus, lim: Limits) -> None:
+    if msg.steps != lim.steps:
+        raise MessageError("bad_step", f"plant status of a run of {msg.steps} steps, this one has {lim.steps}")
+    _step(msg.step, lim)
+    for rid in msg.live_agents:
+        _robot(rid, lim, "live agent")
+
+
+def _plant_stats(msg: schemas.PlantStats, lim: Limits) -> None:
+    if len(msg.robots) > lim.robots:
+        raise MessageError("bad_length", f"timing of {len(msg.robots)} robots, the run has {lim.robots}")
+    for r in msg.robots:
+        _robot(r.id, lim, "robot")
+    _step(msg.steps, lim)
+
+
+def _control(msg: schemas.Control, lim: Limits) -> None:
+    _robot(msg.id, lim, "robot")
+    _step(msg.step, lim)
+
+
+def _agent_status(msg: schemas.AgentStatus, lim: Limits) -> None:
+    _robot(msg.id, lim, "robot")
+    if not 0 <= msg.step <= lim.steps:
+        raise MessageError("bad_step", f"step {msg.step} outside the run's 0..{lim.steps}")
+
+
+_CHECKS = {
+    schemas.Perception: _perception,
+    schemas.WorldState: _truth,
+    schemas.PlantStatus: _plant_status,
+    schemas.PlantStats: _plant_stats,
+    schemas.Control: _control,
+    schemas.AgentStatus: _agent_status,
+}
+
+
+def check(msg: schemas.Message, lim: Limits) -> None:
+    """Raise MessageError if a decoded message does not fit the run (ids, lengths, steps)."""
+    fn = _CHECKS.get(type(msg))
+    if fn is not None:
+        fn(msg, lim)
+
+
+def check_size(data: bytes | int, cls: type[schemas.Message], lim: Limits) -> None:
+    """Raise MessageError if ``data`` (or a length) is larger than any valid ``cls`` of the run: before decoding."""
+    size = data if isinstance(data, int) else len(data)
+    top = lim.max_size(cls)
+    if size > top:
+        raise MessageError("too_large", f"{size} bytes, a {schemas.schema_name(cls)} of this run is at most {top}")
+
+
+def receive(data: bytes, cls: type[M], lim: Limits, topic: str | None = None) -> M:
+    """Size-check, decode and check a payload from the network as a ``cls`` of the run (on ``topic``); raise MessageError."""
+    check_size(data, cls, lim)
+    if topic is not None:
+        topic_robot(topic, lim)
+    msg = schemas.decode(data, cls)
+    if topic is not None:
+        check_key(topic, msg, lim)
+    check(msg, lim)
+    return msg
+
+
+def topic_robot(topic: str, lim: Limits) -> int | None:
+    """The robot a topic names (``robot/<id>/<what>``), None for other topics; MessageError if it is none of the run's."""
+    parts = topic.split("/")
+    if parts[0] != "robot":
+        return None
+    if len(parts) != 3 or not parts[1].isdigit() or len(parts[1]) > 6:
+        raise MessageError("bad_key", f"topic {topic!r}: expected robot/<id>/<what>")
+    rid = int(parts[1])
+    _robot(rid, lim, f"topic {topic!r}: robot")
+    return rid
+
+
+def check_key(topic: str, msg: schemas.Message, lim: Limits) -> None:
+    """Raise MessageError if a message's topic names another robot than the message, or one not in the run."""
+    rid = topic_robot(topic, lim)
+    if rid is not None and getattr(msg, "id", rid) != rid:
+        raise MessageError("wrong_robot", f"message of robot {msg.id} on {topic}")
+
+
+def sequence(attachment: bytes | None) -> int | None:
+    """A sample's sequence number (8 bytes little-endian, bus.publisher), None without one; MessageError if unusable.
+
+    Any other attachment, or a number MCAP cannot hold (uint32), is refused rather than guessed at.
+    """
+    if attachment is None:
+        return None
+    if len(attachment) != _SEQ.size:
+        raise MessageError("bad_sequence", f"attachment of {len(attachment)} bytes, a sequence number has 8")
+    seq = _SEQ.unpack(attachment)[0]
+    if seq > SEQUENCE_MAX:
+        raise MessageError("bad_sequence", f"sequence number {seq} beyond {SEQUENCE_MAX} (MCAP's uint32)")
+    return seq
+
+
+def agent_of_token(key: str, lim: Limits) -> int | None:
+    """The robot of a liveliness token ``.../alive/agent/<id>``; None for other roles; MessageError for a bad id."""
+    role, name = key.rsplit("/", 2)[-2:]
+    if role != "agent":
+        return None
+    if not name.isdigit() or len(name) > 6 or not 1 <= int(name) <= lim.robots:
+        raise MessageError("bad_id", f"liveliness token {key!r}: agent ids are 1..{lim.robots}")
+    return int(name)
+
+
+def plausible_ahead(elapsed: float, dt: float, *, margin: int = 50, speed: float = 20.0) -> int:
+    """Most steps a run can have advanced in ``elapsed`` s: ``speed`` x real time plus ``margin`` steps.
+
+    Lockstep runs a few times faster than real time at most (docs/bench.md); a perception further
+    ahead than this is not the plant's and is rejected, so it cannot make every later one look old.
+    """
+    return margin + int(math.ceil(speed * max(elapsed, 0.0) / dt))
