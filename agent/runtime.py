@@ -20,7 +20,7 @@ from typing import Literal
 
 import zenoh
 
-from ..bus import schemas
+from ..bus import checks, schemas
 from ..bus.can_bus import open_can_bus
 from ..bus.can_frames import database
 from ..bus.faults import CanFaults, FaultyPublisher, Injector
@@ -34,6 +34,8 @@ from .program import RobotProgram, wheel_frame
 
 log = logging.getLogger("formation.agent")
 PLANT_LOST_EXIT = 3  # the exit code after giving up on a lost plant (on_plant_loss="exit")
+INBOX = 1024  # perceptions waiting at most; beyond, new ones are dropped and counted (a flood, not the plant)
+BATCH = 256  # most perceptions looked at in one pass, so the safe-stop check runs however much arrives
 
 
 @dataclass
@@ -70,7 +72,9 @@ class Agent:
         self.commands = 0
         self.rejections = Rejections(log, f"robot {opts.robot_id} perception")
         self.alive = 0
-        self._inbox: queue.Queue[tuple[bytes, float]] = queue.Queue()
+        self._inbox: queue.Queue[tuple[bytes, float]] = queue.Queue(INBOX)
+        self._limits: checks.Limits | None = None
+        self._last_cmd: tuple[float, float] | None = None  # the forces sent for self.step, to answer it again
         self._session: zenoh.Session | None = None
         self._status_pub: NumberedPublisher | FaultyPublisher | None = None
         self._can_faults: CanFaults | None = None
@@ -107,12 +111,23 @@ class Agent:
         self.commands += 1
 
     def _on_perception(self, sample: zenoh.Sample) -> None:
-        self._inbox.put((sample.payload.to_bytes(), time.monotonic()))
+        lim = self._limits
+        assert lim is not None  # subscribed once the scenario is known
+        try:  # before copying or decoding anything: a payload's cost is bounded by its size limit
+            checks.check_size(len(sample.payload), schemas.Perception, lim)
+            self._inbox.put_nowait((sample.payload.to_bytes(), time.monotonic()))
+        except schemas.MessageError as err:
+            self._reject(err.kind, err.detail)
+        except queue.Full:
+            self._reject("inbox_full", f"{INBOX} perceptions wait already")
 
     def _on_plant_status(self, sample: zenoh.Sample) -> None:
+        lim = self._limits
+        assert lim is not None
         try:
-            status = schemas.decode(sample.payload.to_bytes(), schemas.PlantStatus)
-        except schemas.MessageError:
+            status = checks.receive(sample.payload.to_bytes(), schemas.PlantStatus, lim)
+        except schemas.MessageError as err:
+            self._reject(f"plant_status_{err.kind}", err.detail)
             return
         if status.state in ("finished", "stopped") and self.opts.exit_with_plant:
             self.plant_done = status.state
@@ -146,6 +161,7 @@ class Agent:
                 log.error("robot %d: --id %d is not in the scenario, which has robots 1..%d", self.id, self.id, sc.n)
                 return 2
             program = RobotProgram(sc, self.id)
+            self._limits = checks.Limits.of(sc)
             injector = Injector.for_agent(sc, self.id, session, self.keys)
             if injector is not None:
                 self._status_pub = injector.wrap(self._status_pub, "status", self.id)
@@ -165,38 +181,36 @@ class Agent:
             # Announced only once it can hear its perception: the plant starts on these tokens.
             token = session.liveliness().declare_token(self.keys.alive("agent", self.id))
             self._set_state("waiting", "waiting for the plant's first perception")
-            last_seen = time.monotonic()
+            last_seen = time.monotonic()  # when the last acceptable perception came (or the start)
             next_status = last_seen + o.status_period
+            next_watch = last_seen
             back_from: int | None = None
             while not o.stop.is_set():
                 now = time.monotonic()
                 if now >= next_status:
                     self._publish_status()
                     next_status = now + o.status_period
+                if now >= next_watch:  # every safe_stop_period, however much arrives
+                    next_watch = now + o.safe_stop_period
+                    if self._watch(bus, now, last_seen, sc):
+                        break
                 try:
                     payload, _ = self._inbox.get(timeout=o.safe_stop_period)
                 except queue.Empty:
-                    now = time.monotonic()
-                    lost = self._plant_lost
-                    # After the last step no perception is due: only the plant's loss means trouble.
-                    starved = now - last_seen > o.perception_timeout and self.step < sc.steps
-                    if self.state in ("running", "safe_stop") and (lost is not None or starved):
-                        why = "plant lost" if lost is not None else f"no perception for {now - last_seen:.2f} s"
-                        self._set_state("safe_stop", f"{why}: zero force")
-                        self._send(bus, 0.0, 0.0, self.step, enable=False)
-                        self.safe_frames += 1
-                    if lost is not None and o.on_plant_loss == "exit" and now - lost > o.plant_loss_timeout:
-                        self.plant_done = "lost"
-                        break
                     continue
                 payloads = [payload]
-                while not self._inbox.empty():
+                while len(payloads) < BATCH and not self._inbox.empty():
                     payloads.append(self._inbox.get_nowait()[0])
                 if self._plant_back.is_set():  # a plant that comes back may go on from any step
                     self._plant_back.clear()
                     back_from, self.step = self.step, -1
-                msg = self._newest_valid(payloads, sc)
+                msg = self._newest_valid(payloads, sc, time.monotonic() - last_seen)
                 if msg is None:
+                    continue
+                if msg.step == self.step:  # the plant asks again (lockstep: the answer was lost): same answer
+                    if self._last_cmd is not None:
+                        self._send(bus, *self._last_cmd, msg.step, enable=True)
+                    last_seen = time.monotonic()
                     continue
                 if back_from is not None:
                     if msg.step < back_from:  # not the plant that went: a new one, started over
@@ -208,6 +222,7 @@ class Agent:
                 self.step, self.t = msg.step, msg.t
                 self.perceptions += 1
                 last_seen = time.monotonic()
+                self._last_cmd = (cmd.f1, cmd.f2)
                 self._send(bus, cmd.f1, cmd.f2, msg.step, enable=True)
                 telemetry.put(schemas.encode(cmd.telemetry()))
                 if self.state != "running":
@@ -233,39 +248,59 @@ class Agent:
             if self._session is not None:
                 self._session.close()
 
-    def _newest_valid(self, payloads: list[bytes], sc: Scenario) -> schemas.Perception | None:
+    def _watch(self, bus, now: float, last_seen: float, sc: Scenario) -> bool:
+        """Safe-stop while no acceptable perception came for perception_timeout or the plant is gone; True to leave.
+
+        Runs on a clock, not only when nothing arrives: garbage on the key cannot keep it from running.
+        """
+        o = self.opts
+        lost = self._plant_lost
+        # After the last step no perception is due: only the plant's loss means trouble.
+        starved = now - last_seen > o.perception_timeout and self.step < sc.steps
+        if self.state in ("running", "safe_stop") and (lost is not None or starved):
+            why = "plant lost" if lost is not None else f"no acceptable perception for {now - last_seen:.2f} s"
+            self._set_state("safe_stop", f"{why}: zero force")
+            self._send(bus, 0.0, 0.0, max(self.step, 0), enable=False)
+            self.safe_frames += 1
+        if lost is not None and o.on_plant_loss == "exit" and now - lost > o.plant_loss_timeout:
+            self.plant_done = "lost"
+            return True
+        return False
+
+    def _newest_valid(self, payloads: list[bytes], sc: Scenario, elapsed: float) -> schemas.Perception | None:
         """The newest valid perception among those waiting; every other one is counted as rejected.
 
         Acting on the newest only keeps a slow agent current; choosing among the valid ones
-        means no garbage on the key can displace a real perception.
+        means no garbage on the key can displace a real perception. One that repeats the
+        step acted on last is returned (the plant asks again) unless a newer one waits.
+        A step further ahead than the run can have gone in ``elapsed`` s since the last
+        acceptable one (bus.checks.plausible_ahead) is not the plant's: it would make every
+        later perception look old.
         """
         best: schemas.Perception | None = None
+        topic = self.keys.topic(self.keys.perception(self.id))
+        lim = self._limits
+        assert lim is not None
+        ahead = checks.plausible_ahead(elapsed, sc.dt) if self.step >= 0 else None
         for payload in payloads:
             try:
-                msg = schemas.decode(payload, schemas.Perception)
-                self._check(msg, sc.n, len(sc.obstacles))
+                msg = checks.receive(payload, schemas.Perception, lim, topic=topic)
+                if ahead is not None and msg.step > self.step + ahead:
+                    raise schemas.MessageError("implausible_step", f"step {msg.step} after step {self.step}, "
+                                                                   f"{elapsed:.2f} s later (at most {ahead} ahead)")
             except schemas.MessageError as err:
                 self._reject(err.kind, err.detail)
                 continue
-            if msg.step <= self.step:
+            if msg.step < self.step:
                 self._reject("old_step", f"step {msg.step} after step {self.step}")
             elif best is not None and msg.step == best.step:
                 self._reject("duplicate", f"step {msg.step} twice")
             elif best is None or msg.step > best.step:
-                if best is not None:
+                if best is not None and best.step != self.step:
                     self._reject("superseded", f"step {best.step}: step {msg.step} arrived before it was used")
                 best = msg
             else:
                 self._reject("superseded", f"step {msg.step}: step {best.step} arrived before it was used")
+        if best is not None and best.step == self.step:
+            self._reject("repeat", f"step {best.step} again: the same command sent again")
         return best
-
-    def _check(self, msg: schemas.Perception, n: int, obstacles: int) -> None:
-        """Reject perceptions that are valid messages but not about this robot or this scenario."""
-        if msg.id != self.id:
-            raise schemas.MessageError("wrong_robot", f"perception for robot {msg.id} on robot {self.id}'s key")
-        for p in msg.neighbours:
-            if not 1 <= p.id <= n or p.id == self.id:
-                raise schemas.MessageError("bad_neighbour", f"neighbour id {p.id} (robots 1..{n}, self {self.id})")
-        for p in msg.obstacles:
-            if not 1 <= p.id <= obstacles:
-                raise schemas.MessageError("bad_obstacle", f"obstacle id {p.id} (obstacles 1..{obstacles})")

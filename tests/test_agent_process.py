@@ -136,7 +136,10 @@ def test_agent_follows_safe_stops_and_resumes() -> None:
         plant.publish()
         resumed = plant.commands(0.2)
         assert any(c.enable for c in resumed) and "running" in plant.states()[len(states):]
-        plant.step = plant.sc.steps  # the last step: no perception is due after it, so no safe stop
+        # The last step: no perception is due after it, so no safe stop. A jump that far is plausible
+        # only after a while (bus.checks.plausible_ahead: at most 20x real time): wait for it.
+        plant.commands((plant.sc.steps - plant.step) * plant.sc.dt / 20 + 0.2)  # its safe-stop frames
+        plant.step = plant.sc.steps
         plant.publish()
         last = plant.commands(1.0)
         assert [(c.step, c.enable) for c in last] == [(plant.sc.steps, True)]
