@@ -50,6 +50,22 @@ FLOOD_TICK = 0.005  # s between the flood thread's bursts
 FLUSH_PERIOD = 0.05  # s a FaultLog gathers events before it publishes them
 
 
+def stalls_lockstep(sc: Scenario) -> str | None:
+    """Why the scenario's faults would hold a lockstep step forever without a lockstep timeout, else None.
+
+    Windows are in run time, which stands still while the plant waits: a perception dropped,
+    or a command spoiled, with probability 1 is dropped or spoiled again each time it is sent again.
+    """
+    lossy = [f"faults.zenoh[{i}] {f.action}" for i, f in enumerate(sc.faults.zenoh)
+             if f.action == "drop" and "perception" in f.keys and f.probability >= 1.0]
+    lossy += [f"faults.can[{i}] {f.action}" for i, f in enumerate(sc.faults.can)
+              if f.action != "flood" and f.probability >= 1.0]
+    if not lossy:
+        return None
+    return (f"{', '.join(lossy)} would hold a lockstep step forever (its window is in run time, which waits "
+            "with the step): give --lockstep-timeout S to go on without the lost commands")
+
+
 def _applies(robots: list[int], robot: int | None) -> bool:
     """Whether a rule's robot list covers ``robot`` (None: a message of no one robot, e.g. the truth)."""
     return robot is None or not robots or robot in robots

@@ -1,3 +1,4 @@
 """The world and the motor drivers: the plant process and the dynamics `formation sim` shares with it."""
 
-LOCKSTEP_TIMEOUT = 1.0  # s the plant waits by default for a lockstep step's commands (plant, launcher, CLI)
+LOCKSTEP_PERCEPTION_TIMEOUT = 10.0  # s an agent of a lockstep run hears nothing before it safe-stops (the plant
+# waits for the slowest live agent, as long as that takes: the others hear nothing meanwhile)

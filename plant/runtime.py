@@ -4,9 +4,15 @@ It is the run's Zenoh router. Every step it publishes each robot's perception (o
 that robot senses), reads wheel-force frames from the CAN bus through the motor-driver
 stand-in (checks, clip, watchdog), integrates Eq. 1 and publishes the truth.
 
-lockstep: step k advances only once every live agent's command for step k arrived (or
-``lockstep_timeout`` passed, counted), so the run is deterministic and equals ``formation
-sim``. realtime: steps run on the wall clock every dt, deadline-scheduled; each step
+lockstep: step k advances only once every live agent's command for step k arrived, so the
+run is deterministic and equals ``formation sim`` however slow the machine. An agent is
+live while its liveliness token is: Zenoh withdraws it at once when the process dies and
+after the session's lease (10 s by default) when it hangs; only then does the plant go on
+without it. While it waits, every ``RESEND`` s it sends the step's perception again to the
+agents it waits for (an agent answers a step again with the same command), so a lost
+message costs time, not the run. ``lockstep_timeout`` (opt-in) gives up on a step after
+that many seconds instead, counted per robot: for runs that prefer progress to determinism.
+realtime: steps run on the wall clock every dt, deadline-scheduled; each step
 applies the newest valid command of each robot (computed from an earlier perception).
 """
 
@@ -23,10 +29,10 @@ import can
 import numpy as np
 import zenoh
 
-from ..bus import schemas
+from ..bus import checks, schemas
 from ..bus.can_bus import open_can_bus
 from ..bus.can_frames import FORCE_MAX, WheelCommand, bus_load, command_filter, database
-from ..bus.faults import Injector
+from ..bus.faults import Injector, stalls_lockstep
 from ..bus.keys import Keys
 from ..bus.meta import InfoServer, describe
 from ..bus.publisher import NumberedPublisher
@@ -34,11 +40,11 @@ from ..bus.rejections import Rejections
 from ..bus.scenario import Scenario, ScenarioError
 from ..bus.session import ZenohOptions, open_session
 from ..bus.wire import perception_messages, truth_message
-from . import LOCKSTEP_TIMEOUT
 from .motor import DriverBank
 from .world import World
 
 log = logging.getLogger("formation.plant")
+RESEND = 1.0  # s a lockstep step waits for an agent before its perception is sent again
 
 Mode = Literal["lockstep", "realtime"]
 
@@ -54,7 +60,7 @@ class PlantOptions:
     can: str = "auto"
     bitrate: int = 500_000
     watchdog: float = 0.05
-    lockstep_timeout: float = LOCKSTEP_TIMEOUT
+    lockstep_timeout: float | None = None  # s; None: wait for every live agent (deterministic)
     boot_timeout: float = 60.0
     wait_for_recorder: bool = False
     status_period: float = 0.25
@@ -72,6 +78,7 @@ class Timing:
         self.late = np.zeros(n, dtype=int)
         self.missed = np.zeros(n, dtype=int)
         self.timeouts = np.zeros(n, dtype=int)
+        self.resent = np.zeros(n, dtype=int)  # lockstep perceptions sent again (RESEND)
         self.counted = np.full(n, -1)
 
     def received(self, robot: int, step: int, now: float, dt: float) -> None:
@@ -91,7 +98,7 @@ class Timing:
             p50, p99, top = (float(x) for x in np.percentile(lat, [50, 99, 100])) if len(lat) else (None,) * 3
             out.append(schemas.RobotTiming(id=rid, commands=len(lat), latency_p50_ms=p50, latency_p99_ms=p99,
                                            latency_max_ms=top, late=int(self.late[i]), missed=int(self.missed[i]),
-                                           timeouts=int(self.timeouts[i])))
+                                           timeouts=int(self.timeouts[i]), resent=int(self.resent[i])))
         return out
 
 
@@ -104,6 +111,8 @@ class Plant:
         if limit > FORCE_MAX:
             raise ScenarioError(f"robot.force_limit: {limit} N exceeds what a WheelCommand frame carries "
                                 f"(+-{FORCE_MAX} N); lower it for a distributed run")
+        if opts.mode == "lockstep" and opts.lockstep_timeout is None and (why := stalls_lockstep(sc)):
+            raise ScenarioError(why)
         self.opts = opts
         self.sc = sc
         self.keys = Keys(opts.run)
@@ -120,6 +129,8 @@ class Plant:
         self._flood_frames = 0
         self.overruns = 0
         self.recorder_alive = False
+        self.limits = checks.Limits.of(sc)
+        self.tokens = Rejections(log, "plant: liveliness tokens")
         self.state: Literal["waiting", "running", "finished", "stopped"] = "waiting"
 
     # -- callbacks (Zenoh and CAN threads) -------------------------------------------------
@@ -131,9 +142,13 @@ class Plant:
                 self.recorder_alive = sample.kind == zenoh.SampleKind.PUT
                 self._cond.notify_all()
                 return
-            if not name.isdigit():
+            try:
+                rid = checks.agent_of_token(str(sample.key_expr), self.limits)
+            except schemas.MessageError as err:  # not an agent of this run: ignored, counted
+                self.tokens.reject(err.kind, err.detail)
                 return
-            rid = int(name)
+            if rid is None:
+                return
             if self.state == "running":  # a process fault or a crash: when the plant noticed
                 log.log(logging.INFO if sample.kind == zenoh.SampleKind.PUT else logging.WARNING,
                         "plant: agent %d %s at step %d", rid, "joined" if sample.kind == zenoh.SampleKind.PUT
@@ -243,6 +258,7 @@ class Plant:
         finally:
             if self.drivers.rejections is not None:
                 self.drivers.rejections.flush()
+            self.tokens.flush()
             self._reader_stop.set()
             if reader is not None:
                 reader.join(timeout=1.0)
@@ -284,7 +300,12 @@ class Plant:
                         ", ".join(map(str, pending)), self.opts.settle)
 
     def _wait_for_agents(self, status) -> None:
-        """Wait until every robot's agent (and the recorder, if asked) is alive, or the boot timeout passes."""
+        """Wait until every robot's agent (and the recorder, if asked) is alive, or the boot timeout passes.
+
+        With ``wait_for_recorder`` nothing is published before the recorder is alive (its token
+        comes after its subscriptions): the launcher starts the agents on the first status, so
+        the recording holds every message of the run from each process's first.
+        """
         deadline = time.monotonic() + self.opts.boot_timeout
         want = set(range(1, self.sc.n + 1))
         while not self.opts.stop.is_set():
@@ -294,21 +315,51 @@ class Plant:
                 if not missing and not recorder_missing:
                     return
                 self._cond.wait(timeout=self.opts.status_period)
-            self._publish_status(status)
+                recorder_missing = self.opts.wait_for_recorder and not self.recorder_alive
+            if not recorder_missing:
+                self._publish_status(status)
             if time.monotonic() > deadline:
                 log.warning("plant: %s did not come up within %.0f s; running without",
                             ", ".join([*(f"agent {i}" for i in sorted(missing)),
                                        *(["the recorder"] if recorder_missing else [])]), self.opts.boot_timeout)
                 return
 
-    def _publish_perceptions(self, k: int, perception) -> float:
-        """Sense and publish every robot's perception of step k; return the step's time."""
+    def _publish_perceptions(self, k: int, perception) -> tuple[float, list[bytes]]:
+        """Sense and publish every robot's perception of step k; return the step's time and the payloads."""
         t = self.world.time
         msgs = perception_messages(k, t, self.world.sense())
         self.timing.published[k] = time.monotonic()
-        for msg in msgs:
-            perception[msg.id - 1].put(schemas.encode(msg))
-        return t
+        payloads = [schemas.encode(msg) for msg in msgs]
+        for msg, data in zip(msgs, payloads):
+            perception[msg.id - 1].put(data)
+        return t, payloads
+
+    def _wait_for_step(self, k: int, payloads: list[bytes], perception) -> None:
+        """Wait until every live agent answered step k (see the module docstring), sending it again every RESEND s."""
+        timeout = self.opts.lockstep_timeout
+        start = time.monotonic()
+        resend = start + RESEND
+        with self._cond:
+            while self._waiting_for and not self.opts.stop.is_set():
+                now = time.monotonic()
+                if timeout is not None and now - start >= timeout:
+                    for rid in self._waiting_for:
+                        self.timing.timeouts[rid - 1] += 1
+                    log.warning("plant: step %d: no command from robots %s within %.1f s",
+                                k, sorted(self._waiting_for), timeout)
+                    break
+                if now >= resend:
+                    waiting = sorted(self._waiting_for)
+                    log.info("plant: step %d: sending the perception again to robots %s (no command for %.1f s)",
+                             k, waiting, now - start)
+                    for rid in waiting:
+                        perception[rid - 1].put(payloads[rid - 1])
+                        self.timing.resent[rid - 1] += 1
+                    resend = now + RESEND
+                left = resend - now if timeout is None else min(resend - now, start + timeout - now)
+                self._cond.wait(timeout=max(left, 0.0))
+            for rid in set(range(1, self.sc.n + 1)) - self.live:
+                self.timing.missed[rid - 1] += 1
 
     def _apply_and_advance(self, k: int, t: float, now: float) -> schemas.WorldState:
         """Apply the drivers' forces to step k's state and integrate; return its truth (to publish)."""
@@ -335,20 +386,8 @@ class Plant:
                 self._expected_step = k
                 self._waiting_for = set(self.live)
                 self.drivers.held.clear()
-            t = self._publish_perceptions(k, perception)
-            deadline = time.monotonic() + self.opts.lockstep_timeout
-            with self._cond:
-                while self._waiting_for and not self.opts.stop.is_set():
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        for rid in self._waiting_for:
-                            self.timing.timeouts[rid - 1] += 1
-                        log.warning("plant: step %d: no command from robots %s within %.1f s",
-                                    k, sorted(self._waiting_for), self.opts.lockstep_timeout)
-                        break
-                    self._cond.wait(timeout=left)
-                for rid in set(range(1, self.sc.n + 1)) - self.live:
-                    self.timing.missed[rid - 1] += 1
+            t, msgs = self._publish_perceptions(k, perception)
+            self._wait_for_step(k, msgs, perception)
             self._publish_truth(truth, bus, self._apply_and_advance(k, t, self.world.time), self.world.time)
             if time.monotonic() >= next_status:
                 self._publish_status(status)
@@ -379,7 +418,7 @@ class Plant:
                 done = self._apply_and_advance(k - 1, last_t, now)
             with self._cond:
                 self._expected_step = k
-            last_t = self._publish_perceptions(k, perception)
+            last_t = self._publish_perceptions(k, perception)[0]
             if done is not None:
                 self._publish_truth(truth, bus, done, now)
             if now >= next_status:

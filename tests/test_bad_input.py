@@ -119,8 +119,9 @@ def test_rejections_are_counted_per_kind_recorded_and_reported(run: Path) -> Non
     drivers = report["rejections"]["plant/drivers"]
     assert drivers.get("checksum", 0) >= PER_KIND and drivers.get("dlc", 0) >= PER_KIND, drivers
     assert report["rejections"]["recorder"]["undecodable"] >= PER_KIND  # it validates what it records too
-    assert all(not kinds or set(kinds) <= {"superseded"} for who, kinds in report["rejections"].items()
-               if who.startswith("agent/") and who != "agent/2")
+    # A slow agent may see its step twice (the plant sends it again after RESEND s): not garbage.
+    assert all(not kinds or set(kinds) <= {"superseded", "duplicate", "repeat"}
+               for who, kinds in report["rejections"].items() if who.startswith("agent/") and who != "agent/2")
 
 
 def test_each_kind_is_logged_once_not_per_message(run: Path) -> None:

@@ -39,8 +39,10 @@ W = "start=0.4975, end=0.5125"
 def _run(out: Path, mode: str, duration: float, *faults: str) -> dict:
     """A V-A run with ``faults`` (``--set`` assignments); its report.json."""
     sets = [a for s in (f"duration={duration}", *faults) for a in ("--set", s)]
+    # These runs prefer progress to determinism: a lost step is waited out for 1 s, then the plant goes on.
+    timeout = ["--lockstep-timeout", "1"] if mode == "lockstep" else []
     assert main(["run", str(SCENARIOS / "formation.toml"), "-o", str(out), "-q", "--no-plots", "--mode", mode,
-                 *sets]) == 0
+                 *timeout, *sets]) == 0
     return json.loads((out / "report.json").read_text())
 
 
@@ -242,7 +244,7 @@ def test_zenoh_delays_and_duplicates_in_lockstep_cost_time_only(tmp_path: Path) 
     latency = {r.id: r.latency_max_ms for r in stats.robots}
     assert latency[3] >= 200.0 and all(latency[i] < 200.0 for i in (1, 2, 4, 5)), latency
     rejected = _rejected(rec, 2)
-    assert rejected.get("old_step", 0) + rejected.get("duplicate", 0) == 3, rejected
+    assert rejected.get("old_step", 0) + rejected.get("duplicate", 0) + rejected.get("repeat", 0) == 3, rejected
     assert not _rejected(rec, 3), "a late perception is still the newest"
     counts = json.loads(rec.metadata["recorder"]["received"])
     n = rec.scenario.steps + 1

@@ -211,6 +211,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
     """Run the plant process of a distributed run."""
     from ..plant.runtime import Plant, PlantOptions
 
+    if args.lockstep_timeout is not None and not args.lockstep_timeout > 0:
+        raise UsageError(f"--lockstep-timeout {args.lockstep_timeout}: give a time in s above 0")
     _setup_logging()
     sc, _ = read_scenario(args.scenario, args.set)
     opts = PlantOptions(scenario=sc, run=args.run, zenoh=_zenoh_options(args, "plant"), mode=args.mode,
@@ -266,17 +268,20 @@ def _run_ended(err: BaseException, run_dir: Path) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run a scenario distributed: plant, recorder and one agent process per robot."""
+    from ..bus.faults import stalls_lockstep
     from .launcher import ChildFailed, Launcher, terminate_as_interrupt
     from .process_faults import with_cli_faults
     from .report import analyse
 
     console = Console()
-    if not args.lockstep_timeout > 0:
+    if args.lockstep_timeout is not None and not args.lockstep_timeout > 0:
         raise UsageError(f"--lockstep-timeout {args.lockstep_timeout}: give a time in s above 0")
     sc, _ = read_scenario(args.scenario, args.set)
     overrides = [*args.set, *with_cli_faults(sc.faults.process, args.fault)]
     if args.fault:
         sc, _ = read_scenario(args.scenario, overrides)
+    if args.mode == "lockstep" and args.lockstep_timeout is None and (why := stalls_lockstep(sc)):
+        raise UsageError(why)
     run_dir = _run_dir(args.out, sc.name, args.force)
     launcher = Launcher(args.scenario, sc, overrides, run_dir, mode=args.mode, can=args.can, secure=args.secure,
                         lockstep_timeout=args.lockstep_timeout)
@@ -575,7 +580,7 @@ def _set_arg(p: argparse.ArgumentParser, help: str = "override, as for sim") -> 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
-    from ..plant import LOCKSTEP_TIMEOUT
+    from ..plant.runtime import RESEND
 
     parser = argparse.ArgumentParser(prog="formation", description=__doc__.strip() + " "
                                      "Decentralized formation control of unicycle robots (Liang & Lee).")
@@ -655,10 +660,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", type=Path, help="scenario TOML file")
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep: deterministic, equals formation sim; realtime: 5 ms wall-clock steps")
-    p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT, metavar="S",
-                   help="lockstep: s the plant waits for a step's commands before it goes on without them "
-                        f"(default {LOCKSTEP_TIMEOUT:g}; raise it on a loaded machine to keep the run equal to "
-                        "formation sim)")
+    p.add_argument("--lockstep-timeout", type=float, default=None, metavar="S",
+                   help="lockstep: give up on a step's missing commands after S s and go on (counted per robot); "
+                        "by default the plant waits for every live agent however long, sending the perception "
+                        f"again every {RESEND:g} s, so the run equals formation sim however slow the machine")
     p.add_argument("--can", default="auto", help="CAN bus for the wheel-force frames (see formation agent --help)")
     p.add_argument("--spawn", choices=["process", "container"], default="process",
                    help="process: each child a local process; container: each a 'docker run' of --image "
@@ -712,8 +717,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument("--bitrate", type=int, default=500_000, help="CAN bitrate for the bus-load figures (bit/s)")
     p.add_argument("--watchdog", type=float, default=0.05, help="motor-driver watchdog, s without a valid command")
-    p.add_argument("--lockstep-timeout", type=float, default=LOCKSTEP_TIMEOUT,
-                   help=f"lockstep: s to wait for a step's commands (default {LOCKSTEP_TIMEOUT:g})")
+    p.add_argument("--lockstep-timeout", type=float, default=None, metavar="S",
+                   help="lockstep: give up on a step's missing commands after S s (default: wait for every live agent)")
     p.add_argument("--wait-for-recorder", action="store_true",
                    help="start stepping only once a recorder is alive too (so the recording is complete)")
     runtime_args(p, "plant")

@@ -31,16 +31,17 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..bus import schemas
+from ..bus import checks, schemas
 from ..bus.keys import Keys
 from ..bus.scenario import Scenario
 from ..bus.security import RunSecurity, load_config, write_run_security
 from ..bus.session import client_options, open_session
-from ..plant import LOCKSTEP_TIMEOUT
+from ..plant import LOCKSTEP_PERCEPTION_TIMEOUT
 from .process_faults import PLANT_LOSS_TIMEOUT, ProcessFaults, lease_settings, write_zenoh_config
 
 PR_SET_PDEATHSIG = 1
 RECORDER_GRACE = 15.0  # s the recorder may take to finalize after the plant ends
+BOOT_TIMEOUT = 60.0  # s the plant and recorder may take to come up before the agents start
 DEFAULT_IMAGE = "formation:latest"
 CONTAINER_LABEL = "formation.run"  # its value is the run id, on every container of a run
 
@@ -202,7 +203,7 @@ class Launcher:
     """Starts and supervises the processes of one distributed run."""
 
     def __init__(self, scenario_path: Path, sc: Scenario, overrides: list[str], run_dir: Path, *,
-                 mode: str, can: str, secure: bool = False, lockstep_timeout: float = LOCKSTEP_TIMEOUT) -> None:
+                 mode: str, can: str, secure: bool = False, lockstep_timeout: float | None = None) -> None:
         self.scenario_path = scenario_path
         self.sc = sc
         self.overrides = overrides
@@ -225,6 +226,10 @@ class Launcher:
         self.zenoh_settings = lease_settings(sc.faults.process)
         self.status: schemas.PlantStatus | None = None  # the plant's latest, from the status follower
         self.agent_args: dict[int, list[str]] = {}
+        self._limits = checks.Limits.of(sc)
+        self._follower: _StatusFollower | None = None
+        self._status_seen = threading.Event()
+        self._on_status: Callable[[schemas.PlantStatus], None] | None = None
 
     def use_containers(self, image: str = DEFAULT_IMAGE, docker: str = "docker") -> None:
         """Start every child as a container of ``image`` instead of a process (before ``start``)."""
@@ -270,19 +275,52 @@ class Launcher:
         common = ["--run", self.run_id, "--can", self.can]
         self.plant = self._spawn("plant", ["plant", str(self.scenario_path), *sets, *common, "--listen",
                                            self.endpoint, "--mode", self.mode, "--wait-for-recorder",
-                                           "--lockstep-timeout", str(self.lockstep_timeout),
+                                           *(["--lockstep-timeout", str(self.lockstep_timeout)]
+                                             if self.lockstep_timeout is not None else []),
                                            *self._config("plant")])
         self.recorder = self._spawn("recorder", ["record", *common, "--connect", self.endpoint,
                                                  "-o", str(self.run_dir / "run.mcap"), *self._config("recorder")])
-        # In lockstep the plant may pause a step for its lockstep timeout; that is not a lost plant.
-        timeout = ["--perception-timeout", str(max(2.0, self.lockstep_timeout + 1.0))] \
-            if self.mode == "lockstep" else []
+        self._follow()
+        self._wait_for_recorder()
+        # In lockstep the plant waits for the slowest agent (or its lockstep timeout); that is not a lost plant.
+        wait = LOCKSTEP_PERCEPTION_TIMEOUT if self.lockstep_timeout is None else self.lockstep_timeout + 1.0
+        timeout = ["--perception-timeout", str(max(2.0, wait))] if self.mode == "lockstep" else []
         # An agent without its plant safe-stops, then leaves: nothing of the run can resume it.
         loss = ["--on-plant-loss", "exit", "--plant-loss-timeout", str(PLANT_LOSS_TIMEOUT)]
         for i in range(1, self.sc.n + 1):
             self.agent_args[i] = ["agent", "--id", str(i), *common, "--connect", self.endpoint, *timeout, *loss,
                                   *self._config(f"agent-{i}")]
             self._spawn(f"agent-{i}", self.agent_args[i])
+
+    def _follow(self) -> None:
+        """Start following the plant's status (the first one says the recorder is subscribed)."""
+        def on_sample(sample) -> None:
+            try:
+                msg = checks.receive(sample.payload.to_bytes(), schemas.PlantStatus, self._limits)
+            except schemas.MessageError:
+                return
+            self.status = msg
+            self._status_seen.set()
+            if self._on_status:
+                self._on_status(msg)
+
+        self._follower = _StatusFollower(self.endpoint, Keys(self.run_id).plant_status, on_sample,
+                                         alive=lambda: self.plant.proc.poll() is None,
+                                         config_file=self._config_file("launcher"))
+        self._follower.start()
+
+    def _wait_for_recorder(self) -> None:
+        """Wait for the plant's first status before any agent starts: the plant says nothing until the recorder
+        is subscribed, so every message of the agents, their first status too, is recorded."""
+        deadline = time.monotonic() + BOOT_TIMEOUT
+        while not self._status_seen.wait(0.05):
+            for child in (self.plant, self.recorder):
+                if child.proc.poll() is not None:
+                    raise ChildFailed(f"{child.name} exited with code {child.proc.returncode} while starting; "
+                                      f"last lines of {child.log}:\n{child.tail()}")
+            if time.monotonic() > deadline:
+                raise ChildFailed(f"the plant and recorder did not come up within {BOOT_TIMEOUT:.0f} s; "
+                                  f"see {self.plant.log} and {self.recorder.log}")
 
     def restart_agent(self, robot: int) -> Child:
         """Start agent ``robot`` again with its first command line (its log appended to), in place of the old one."""
@@ -294,20 +332,11 @@ class Launcher:
                   stop: threading.Event | None = None) -> None:
         """Follow the run until the plant and recorder exit; raise ChildFailed on a crash."""
         stop = stop or threading.Event()
-
-        def on_sample(sample) -> None:
-            try:
-                msg = schemas.decode(sample.payload.to_bytes(), schemas.PlantStatus)
-            except schemas.MessageError:
-                return
-            self.status = msg
-            if on_status:
-                on_status(msg)
-
-        follower = _StatusFollower(self.endpoint, Keys(self.run_id).plant_status, on_sample,
-                                   alive=lambda: self.plant.proc.poll() is None,
-                                   config_file=self._config_file("launcher"))
-        follower.start()
+        self._on_status = on_status
+        if self._follower is None:
+            self._follow()
+        follower = self._follower
+        assert follower is not None
         try:
             plant_ended = None
             while not stop.is_set():
@@ -328,9 +357,13 @@ class Launcher:
                 time.sleep(0.05)
         finally:
             follower.close()
+            self._follower = None
 
     def stop_all(self, grace: float = 2.0) -> None:
         """SIGTERM every child still running, SIGKILL what is left after ``grace`` seconds."""
+        if self._follower is not None:
+            self._follower.close()
+            self._follower = None
         self.spawner.stop([c.name for c in self.children if c.proc.poll() is None], grace)
         for child in self.children:
             if child.proc.poll() is None:
