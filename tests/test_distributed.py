@@ -34,9 +34,25 @@ def _truth(run_dir: Path) -> np.ndarray:
     return np.stack([s.x, s.y, s.theta, s.v, s.omega, s.f1, s.f2], axis=-1)
 
 
+SHM = Path("/dev/shm")
+_shm_before: set[Path] = set()
+
+
+def shm_files() -> set[Path]:
+    """Zenoh's shared-memory files now (of any program: only new ones are this test's)."""
+    return set(SHM.glob("*zenoh*"))
+
+
+@pytest.fixture(autouse=True)
+def _shm_snapshot() -> None:
+    """What /dev/shm holds before the test: a stale file of another program is none of its business."""
+    _shm_before.clear()
+    _shm_before.update(shm_files())
+
+
 def _no_children_left() -> None:
     assert leftover_children() == []
-    assert not list(Path("/dev/shm").glob("*zenoh*")), "no shared-memory file is left behind"
+    assert not shm_files() - _shm_before, "no shared-memory file is left behind"
 
 
 @pytest.mark.parametrize("name", ["formation", "flocking", "obstacle"])
@@ -57,7 +73,7 @@ def test_lockstep_equals_sim(name: str, paper_sims: dict[str, Path], tmp_path: P
 
 def test_two_lockstep_runs_are_identical(tmp_path: Path) -> None:
     _run("formation", tmp_path / "a", "--mode", "lockstep", "--set", "duration=5", "--lockstep-timeout", "5")
-    _run("formation", tmp_path / "b", "--mode", "lockstep", "--set", "duration=5")
+    _run("formation", tmp_path / "b", "--mode", "lockstep", "--set", "duration=5")  # no timeout: the default
     assert np.array_equal(_truth(tmp_path / "a"), _truth(tmp_path / "b"))
     # A longer lockstep timeout reaches the plant, and the agents wait longer than it for a perception.
     meta = Recording(tmp_path / "a").metadata
