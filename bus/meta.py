@@ -78,21 +78,33 @@ class InfoServer:
         self._queryable.undeclare()
 
 
+MAX_INFO = 64 << 10  # bytes of a process description taken (ours are 1-3 KB)
+
+
 def ask(session: zenoh.Session, key: str, timeout: float = 2.0) -> dict[str, str] | None:
-    """The description served at ``key``, or None if nobody answered in time."""
+    """The description served at ``key``, or None if nobody answered in time, or with a usable one."""
     for reply in session.get(key, timeout=timeout):
         if reply.ok is not None:
+            if len(reply.ok.payload) > MAX_INFO:
+                return None
             try:
                 data = json.loads(reply.ok.payload.to_bytes())
-            except ValueError:
+            except (ValueError, RecursionError):  # not JSON, or nested beyond the parser's depth
                 return None
             if isinstance(data, dict):
                 return {str(k): str(v) for k, v in data.items()}
     return None
 
 
+def _json_or_text(value: str) -> object:
+    try:
+        return json.loads(value)
+    except (ValueError, RecursionError):  # a description not of this project's making: kept as it came
+        return value
+
+
 def config_json(described: dict[str, dict[str, str]]) -> bytes:
     """The ``config.json`` attachment: every process's description, its options as JSON again."""
-    config = {name: {k: (json.loads(v) if k in ("options", "zenoh") else v) for k, v in info.items()}
+    config = {name: {k: (_json_or_text(v) if k in ("options", "zenoh") else v) for k, v in info.items()}
               for name, info in sorted(described.items())}
     return json.dumps({"processes": config}, indent=1).encode()

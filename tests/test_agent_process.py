@@ -183,9 +183,10 @@ def test_a_waiting_agent_starts_afresh_with_a_restarted_plant() -> None:
         while not got and time.monotonic() < deadline:  # the agent's declarations reach a new router in any order
             plant.session.put(plant.keys.perception(3), schemas.encode(first))
             got = [c for c in plant.commands(0.2) if c.enable]
-        assert [c.step for c in got] == [0], "the new plant's step 0 is answered (once)"
+        assert {c.step for c in got} == {0}, "the new plant's step 0 is answered"
         fresh = RobotProgram(plant.sc, 3).step(first)
-        assert (got[0].f1, got[0].f2) == (quantize_force(fresh.f1), quantize_force(fresh.f2)), \
+        # Asked again (the loop's puts may arrive twice), it answers the same.
+        assert {(c.f1, c.f2) for c in got} == {(float(quantize_force(fresh.f1)), float(quantize_force(fresh.f2)))}, \
             "with a fresh controller memory"
         agent.terminate()
         out, _ = agent.communicate(timeout=10)

@@ -7,6 +7,7 @@ realtime runs reach the same outcomes, with latency and misses in the plant's st
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from pathlib import Path
 
@@ -53,6 +54,18 @@ def _shm_snapshot() -> None:
 def _no_children_left() -> None:
     assert leftover_children() == []
     assert not shm_files() - _shm_before, "no shared-memory file is left behind"
+
+
+def test_a_stale_shared_memory_file_of_another_program_is_none_of_ours(tmp_path: Path) -> None:
+    stale = SHM / f"zenoh-not-ours-{os.getpid()}"  # as another program would leave one
+    stale.write_bytes(b"")
+    try:
+        _shm_before.clear()
+        _shm_before.update(shm_files())
+        _run("formation", tmp_path, "--mode", "lockstep", "--set", "duration=0.2")
+        _no_children_left()
+    finally:
+        stale.unlink()
 
 
 @pytest.mark.parametrize("name", ["formation", "flocking", "obstacle"])

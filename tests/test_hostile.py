@@ -211,7 +211,8 @@ def test_bad_tokens_in_realtime_do_not_crash_the_plant(tmp_path: Path) -> None:
         session.close()
     assert launcher.plant.proc.returncode == 0
     assert "liveliness tokens: rejected (bad_id)" in (tmp_path / "logs" / "plant.log").read_text()
-    assert Recording(tmp_path).scenario.n == 5
+    live = [r.message.live_agents for r in Recording(tmp_path).messages(["plant/status"])]
+    assert live and all(set(x) <= {1, 2, 3, 4, 5} for x in live)
 
 
 def test_an_agent_starved_by_garbage_safe_stops() -> None:
@@ -250,3 +251,22 @@ def test_the_step_bound_allows_what_a_run_can_do() -> None:
     sc = make_scenario("formation")
     assert checks.plausible_ahead(0.0, sc.dt) == 50
     assert checks.plausible_ahead(2.0, sc.dt) >= 2.0 / sc.dt * 10, "a lockstep run 10x real time after a 2 s gap"
+
+
+def test_a_process_description_of_no_use_is_ignored() -> None:
+    """A stranger's info queryable answering garbage: the recorder's ask gives None, config.json keeps text."""
+    from formation.bus.meta import ask, config_json
+    from formation.bus.session import router_options
+
+    session = open_session(router_options(f"tcp/127.0.0.1:{_port()}"))
+    try:
+        answers = {"deep": b"[" * 100_000, "huge": b'{"a": "' + b"x" * (1 << 20) + b'"}', "text": b"\xff\xfe"}
+        queryables = [session.declare_queryable(f"t/info/{name}", lambda q, d=data: q.reply(q.key_expr, d))
+                      for name, data in answers.items()]
+        for name in answers:
+            assert ask(session, f"t/info/{name}", timeout=1.0) is None, name
+        for q in queryables:
+            q.undeclare()
+    finally:
+        session.close()
+    assert json.loads(config_json({"agent/1": {"options": "{not json", "zenoh": "[" * 10_000}}))

@@ -162,15 +162,17 @@ def test_a_failing_can_bus_does_not_stop_the_recording(endpoint: str, tmp_path: 
     import can
     import zenoh
 
+    from formation.bus import checks
     from formation.bus.meta import METADATA_PREFIX
     from formation.bus.publisher import NumberedPublisher
     from formation.bus.recorder import RecorderNode, RecorderOptions
     from formation.bus.recording import Recorder
     from formation.bus.session import client_options, open_session
 
-    sc, _ = read_scenario(SCENARIOS / "formation.toml", ["duration=0.01"])
+    sc, _ = read_scenario(SCENARIOS / "formation.toml", ["duration=0.1"])  # 20 steps: the status's 3 is one
     opts = client_options(endpoint)
     node = RecorderNode(RecorderOptions(run="canerr", out=tmp_path / "run.mcap", zenoh=opts))
+    node.limits = checks.Limits.of(sc)  # as run() sets them from the plant's scenario
     session = open_session(opts)
     broken = can.Bus(interface="virtual", channel="canerr")
     broken.shutdown()  # every recv now raises CanOperationError, as on a bus whose interface went away

@@ -179,7 +179,8 @@ def test_agent_reaches_only_its_own_keys(tmp_path: Path) -> None:
         perceptions = [router.declare_publisher(KEYS.perception(i)) for i in (1, 2)]
         attempts = {key: agent.declare_publisher(key) for key in [
             KEYS.control(1), KEYS.can("can0") + "/201",  # its own
-            KEYS.control(2), KEYS.can("can0") + "/202", KEYS.perception(2), KEYS.truth]}  # not its own
+            KEYS.control(2), KEYS.can("can0") + "/202", KEYS.perception(2), KEYS.truth,
+            KEYS.plant_status]}  # not its own: a forged "finished" would stop every agent
         time.sleep(0.5)  # declarations reach the router
 
         def burst() -> None:
@@ -195,7 +196,7 @@ def test_agent_reaches_only_its_own_keys(tmp_path: Path) -> None:
                      and own.got(KEYS.perception(1)) == 10, 3.0), (recorder.keys[-5:], drivers.keys, own.keys[-3:])
         time.sleep(0.3)
     assert recorder.got(KEYS.can("can0") + "/201") == 10
-    for key in [KEYS.control(2), KEYS.can("can0") + "/202", KEYS.truth]:
+    for key in [KEYS.control(2), KEYS.can("can0") + "/202", KEYS.truth, KEYS.plant_status]:
         assert recorder.got(key) == 0, f"{key} got through to the recorder"
     assert recorder.got(KEYS.perception(2)) == 10, "only the plant's own perceptions"
     assert drivers.got(KEYS.can("can0") + "/202") == 0, "robot 2's driver never saw robot 1's frame"
