@@ -125,6 +125,7 @@ class Agent:
         lim = self._limits
         assert lim is not None
         try:
+            checks.check_size(len(sample.payload), schemas.PlantStatus, lim)  # before copying it
             status = checks.receive(sample.payload.to_bytes(), schemas.PlantStatus, lim)
         except schemas.MessageError as err:
             self._reject(f"plant_status_{err.kind}", err.detail)

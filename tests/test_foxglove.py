@@ -16,7 +16,7 @@ import pytest
 from mcap.reader import make_reader
 
 from formation.bus import foxglove as fx
-from formation.bus import schemas
+from formation.bus import checks, schemas
 from formation.bus.recorder import RecorderNode, RecorderOptions
 from formation.bus.recording import TRUTH_TOPIC, Recorder, Recording
 from formation.bus.session import ZenohOptions
@@ -257,6 +257,7 @@ def test_recorder_process_writes_the_same_views(obstacle_run: Path, tmp_path: Pa
     sc = make_scenario("obstacle", duration=DURATION)
     sim_msgs, _, truth = _read(obstacle_run)
     node = RecorderNode(RecorderOptions(run="fox", out=tmp_path / "rec.mcap", zenoh=ZenohOptions()))
+    node.limits = checks.Limits.of(sc)  # as run() sets them from the plant's scenario
     with Recorder(tmp_path / "rec.mcap", sc, metadata={"mode": "distributed"}) as rec:
         node._viz = fx.FoxgloveViz(sc, rec)
         for ns, ws in sorted(truth.items()):
