@@ -7,10 +7,19 @@ attached to every recording as JSON, so a run can be analysed from its MCAP file
 
 Robots are numbered 1..N in the order of ``[[robots]]`` (the paper's numbering); arrays
 inside the program are indexed 0..N-1.
+
+Limits, so that no file can hang or exhaust a process: a scenario file is at most
+:data:`MAX_FILE_BYTES` (16 MiB; a dense 64-robot formation is 30 kB); a run is at most
+:data:`MAX_STEPS` (10^7) steps of ``dt`` (13.9 h of run time at the default 5 ms step, past any
+soak; a ``sim`` of them takes hours); numbers are numbers (``duration = "20"`` is an error) and
+finite (``inf`` only where a key allows it, never a literal like ``1e400`` that overflows);
+``name`` is a run name: 1-64 letters, digits, '_', '.' or '-', not starting with '.'.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import re
 import tomllib
@@ -28,9 +37,33 @@ Finite = Annotated[float, msgspec.Meta(ge=-1e9, le=1e9)]
 PositiveOrInf = Annotated[float, msgspec.Meta(gt=0.0)]
 Matrix = list[list[Finite]]
 
+MAX_FILE_BYTES = 16 << 20  # bytes of a scenario file
+MAX_STEPS = 10_000_000  # duration / dt
+_NAME = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}$")  # a run id's characters (bus.keys), no leading '.'
+
 
 class ScenarioError(ValueError):
     """A scenario file that cannot be used; the message names the key and the problem."""
+
+    def __init__(self, message: str, key: str = "") -> None:
+        super().__init__(message)
+        self.key = key
+
+
+class _Overflow:
+    """A TOML float literal beyond the float range (``1e400``), kept as such so validation names its key."""
+
+    def __init__(self, text: str) -> None:
+        self.text = text
+
+    def __repr__(self) -> str:
+        return self.text
+
+
+def _parse_float(text: str) -> float | _Overflow:
+    """tomllib's float parser, except that a finite literal that overflows is not taken as infinity."""
+    value = float(text)
+    return _Overflow(text) if math.isinf(value) and "inf" not in text else value
 
 
 class _Table(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, omit_defaults=False):
@@ -364,6 +397,14 @@ class Scenario(_Table):
         """Plain-data form (for JSON attachments and messages)."""
         return msgspec.to_builtins(self)
 
+    def canonical_json(self) -> bytes:
+        """The resolved scenario as JSON with sorted keys and no spaces: what the plant serves, what is digested."""
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
+
+    def digest(self) -> str:
+        """sha256 (hex) of :meth:`canonical_json`: which scenario a process of a run may accept (--scenario-digest)."""
+        return hashlib.sha256(self.canonical_json()).hexdigest()
+
 
 def _fail(key: str, problem: str) -> None:
     raise ValueError(f"{key}: {problem}")
@@ -401,6 +442,9 @@ def _check_lattice(s: Scenario) -> int:
 
 
 def _check(s: Scenario) -> None:
+    if not _NAME.match(s.name):
+        _fail("name", f"{s.name!r} is not a run name: use 1-64 letters, digits, '_', '.' or '-', "
+              "not starting with '.'")
     f = s.formation
     if f.d is None and f.lattice is None:
         _fail("formation.d", "required key is missing: give formation.d (N x N desired distances) or "
@@ -431,6 +475,9 @@ def _check(s: Scenario) -> None:
         _fail("target", "a target needs a leader (formation.leader)")
     if s.dt > s.duration:
         _fail("dt", f"step {s.dt} s is longer than the duration {s.duration} s")
+    if s.duration / s.dt > MAX_STEPS:
+        _fail("dt", f"step {s.dt} s makes {s.duration / s.dt:.3g} steps of the duration {s.duration} s; "
+              f"a run is at most {MAX_STEPS:,} steps (duration / dt)")
     for kind, faults in (("zenoh", s.faults.zenoh), ("can", s.faults.can)):
         for k, f in enumerate(faults):
             if f.end <= f.start:
@@ -462,10 +509,16 @@ def _value_at(data: object, where: str) -> object:
     return node
 
 
+def _error(source: str, key: str, problem: str) -> ScenarioError:
+    return ScenarioError(f"{source}: {key or '(top level)'}: {problem}", key)
+
+
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
-    """Validate plain data as a Scenario; raise ScenarioError naming key and problem."""
+    """Validate plain data as a Scenario (strictly: a string is never a number); raise ScenarioError naming key and problem."""
     try:
-        return msgspec.convert(data, Scenario, strict=False)
+        return msgspec.convert(data, Scenario, strict=True)
+    except RecursionError:
+        raise _error(source, "", "nested too deeply to be a scenario") from None
     except msgspec.ValidationError as err:
         where, problem = _path_of(err)
         if problem.startswith("Object contains unknown field"):
@@ -478,27 +531,54 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
             problem = "required key is missing"
         elif problem.startswith(("Expected", "Invalid enum")):
             value = _value_at(data, where)
-            if value is not ... and "got" not in problem:
+            if isinstance(value, _Overflow):
+                problem = f"{value.text} is beyond the float range: give a finite number (inf where the key allows it)"
+            elif isinstance(value, str) and "got `str`" in problem:
+                problem = f"{problem} {value[:40]!r}" + (" (a number is written without quotes)"
+                                                         if _looks_numeric(value) else "")
+            elif value is not ... and "got" not in problem:
                 problem = f"{problem}, got {value!r}"
-        # Cross-checks raised from __post_init__ already carry "key: problem".
-        if ": " in problem and not problem.startswith(("Expected", "Invalid enum")):
+        elif ": " in problem:  # cross-checks raised from __post_init__ already carry "key: problem"
             key, _, rest = problem.partition(": ")
             if where:
                 key = f"{where}.{key}" if not key.startswith(where) else key
             where, problem = key, rest
-        raise ScenarioError(f"{source}: {where or '(top level)'}: {problem}") from None
+        raise _error(source, where, problem) from None
+
+
+def _looks_numeric(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+_BARE_WORD = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]*$")  # --set ddphi=filtered: taken as the string "filtered"
+_SET_FORM = "expected KEY=VALUE with a TOML value, e.g. gains.k_v=0.5, 'initial.box=[0,0,4,4]', name='\"v2\"'"
 
 
 def apply_override(data: dict, assignment: str) -> None:
     """Apply ``dotted.key=TOML-value`` (e.g. ``gains.k_v=0.5``, ``initial.box=[0,0,4,4]``) in place."""
     key, sep, text = assignment.partition("=")
-    key = key.strip()
+    key, text = key.strip(), text.strip()
     if not sep or not key:
-        raise ScenarioError(f"--set {assignment!r}: expected KEY=VALUE, e.g. gains.k_v=0.5")
+        raise ScenarioError(f"--set {assignment!r}: {_SET_FORM}")
     try:
-        value = tomllib.loads(f"v = {text.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = text.strip()  # a bare word is taken as a string
+        parsed = tomllib.loads(f"v = {text}", parse_float=_parse_float)
+        if list(parsed) != ["v"]:
+            raise tomllib.TOMLDecodeError("more than one value")
+        value = parsed["v"]
+    except RecursionError:
+        raise ScenarioError(f"--set {assignment!r}: the value is nested too deeply") from None
+    except tomllib.TOMLDecodeError as err:
+        if not _BARE_WORD.match(text):
+            raise ScenarioError(f"--set {assignment!r}: {text!r} is not a valid TOML value "
+                                f"({str(err).split(' (at ')[0]}); {_SET_FORM}") from None
+        value = text  # a bare word is taken as a string
+    if isinstance(value, _Overflow):
+        raise ScenarioError(f"--set {assignment!r}: {text} is beyond the float range: give a finite number "
+                            "(inf where the key allows it)")
     node = data
     parts = key.split(".")
     for part in parts[:-1]:
@@ -509,20 +589,66 @@ def apply_override(data: dict, assignment: str) -> None:
     node[parts[-1]] = value
 
 
-def read_scenario(path: str | Path, overrides: list[str] = ()) -> tuple[Scenario, str]:
-    """Read, override and validate a scenario TOML file; also return its source text."""
-    path = Path(path)
+def _overlaps(a: str, b: str) -> bool:
+    """Whether scenario keys ``a`` and ``b`` are the same, or one holds the other (``gains`` / ``gains.k_p``)."""
+    a, b = re.sub(r"\[\d+\]", "", a), re.sub(r"\[\d+\]", "", b)
+    return a == b or a.startswith(b + ".") or b.startswith(a + ".")
+
+
+def read_text(path: Path) -> str:
+    """The text of a scenario file, read with a bound (/dev/zero and endless FIFOs end too); ScenarioError if unusable."""
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
     except OSError as err:
         raise ScenarioError(f"{path}: cannot read: {err.strerror or err}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ScenarioError(f"{path}: larger than {MAX_FILE_BYTES >> 20} MiB, too large to be a scenario file")
     try:
-        data = tomllib.loads(text)
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"{path}: not UTF-8 text (byte {err.start}): not a scenario file") from None
+
+
+def read_scenario(path: str | Path, overrides: list[str] = ()) -> tuple[Scenario, str]:
+    """Read, override and validate a scenario TOML file; also return its source text.
+
+    An error in a key that a ``--set`` override gave is said to come from that override.
+    """
+    path = Path(path)
+    text = read_text(path)
+    try:
+        data = tomllib.loads(text, parse_float=_parse_float)
+    except RecursionError:
+        raise ScenarioError(f"{path}: nested too deeply to be a scenario") from None
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"{path}: not valid TOML: {err}") from None
     for assignment in overrides:
         apply_override(data, assignment)
-    return parse_scenario(data, str(path)), text
+    try:
+        return parse_scenario(data, str(path)), text
+    except ScenarioError as err:
+        blamed = [a for a in overrides if _overlaps(a.partition("=")[0].strip(), err.key)]
+        if not overrides:
+            raise
+        message = str(err).removeprefix(f"{path}: ")
+        if blamed:
+            raise ScenarioError(f"--set {blamed[-1]!r}: {message}", err.key) from None
+        sets = " ".join(f"--set {a!r}" for a in overrides)
+        raise ScenarioError(f"{path} with {sets}: {message}", err.key) from None
+
+
+_DIGEST = re.compile(r"^[0-9a-f]{64}$")
+
+
+def check_digest(text: str | None) -> str | None:
+    """A --scenario-digest value: 64 hex digits (sha256), lower-cased; empty or None is none; else ValueError."""
+    if not text:
+        return None
+    if not _DIGEST.match(text.strip().lower()):
+        raise ValueError(f"--scenario-digest {text!r}: expected the 64 hex digits of a scenario's sha256 "
+                         "(formation certs --scenario or formation compose print it)")
+    return text.strip().lower()
 
 
 def load_scenario(path: str | Path) -> Scenario:
