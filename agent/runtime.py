@@ -48,6 +48,7 @@ class AgentOptions:
     safe_stop_period: float = 0.02
     status_period: float = 0.5
     scenario: Scenario | None = None
+    scenario_digest: str | None = None  # take only the plant's scenario with this sha256 (Scenario.digest)
     boot_timeout: float = 30.0
     exit_with_plant: bool = True
     on_plant_loss: Literal["exit", "wait"] = "wait"  # plant gone: leave after plant_loss_timeout, or stay safe
@@ -141,7 +142,11 @@ class Agent:
             info = InfoServer(session, self.keys, "agent", self.id,
                               describe("agent", self.id, options=o, zenoh_options=o.zenoh))
             self._publish_status()
-            sc = o.scenario or fetch_scenario(session, self.keys, o.boot_timeout, o.stop)
+            try:
+                sc = o.scenario or fetch_scenario(session, self.keys, o.boot_timeout, o.stop, o.scenario_digest)
+            except TimeoutError as err:
+                log.error("robot %d: %s", self.id, err)
+                return 2
             if not 1 <= self.id <= sc.n:
                 log.error("robot %d: --id %d is not in the scenario, which has robots 1..%d", self.id, self.id, sc.n)
                 return 2

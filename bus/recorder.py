@@ -76,6 +76,7 @@ class RecorderOptions:
     can: str = "auto"
     drain: float = 0.5
     boot_timeout: float = 60.0
+    scenario_digest: str | None = None  # take only the plant's scenario with this sha256 (Scenario.digest)
     metadata: dict[str, str] = field(default_factory=dict)
     stop: threading.Event = field(default_factory=threading.Event)
 
@@ -171,7 +172,11 @@ class RecorderNode:
             self._session = session = open_session(o.zenoh)
             me = describe("recorder", "recorder", options=o, zenoh_options=o.zenoh, output=str(o.out))
             info = InfoServer(session, self.keys, "recorder", "recorder", me)
-            sc = fetch_scenario(session, self.keys, o.boot_timeout, o.stop)
+            try:
+                sc = fetch_scenario(session, self.keys, o.boot_timeout, o.stop, o.scenario_digest)
+            except TimeoutError as err:
+                log.error("recorder: %s", err)
+                return 2
             subs = [session.declare_subscriber(key, zenoh.handlers.FifoChannel(SUBSCRIPTION_CAPACITY))
                     for key in self.keys.recorded]
             self.processes[("recorder", "recorder")] = me

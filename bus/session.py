@@ -9,6 +9,7 @@ from the command line (default: loopback only).
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 from dataclasses import dataclass, field
@@ -18,8 +19,10 @@ from typing import Literal
 import zenoh
 
 from .keys import Keys
+from .rejections import Rejections
 from .scenario import Scenario, parse_scenario
 
+log = logging.getLogger("formation.session")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 Mode = Literal["router", "peer", "client"]
 
@@ -110,14 +113,56 @@ def client_options(connect: str | None = None, config_file: Path | None = None,
                         connect_timeout_ms=int(timeout * 1000))
 
 
-def fetch_scenario(session: zenoh.Session, keys: Keys, timeout: float, stop: threading.Event) -> Scenario:
-    """Ask the plant for the run's scenario, retrying until it answers or ``timeout`` passes."""
+def fetch_scenario(session: zenoh.Session, keys: Keys, timeout: float, stop: threading.Event,
+                   digest: str | None = None) -> Scenario:
+    """Ask the plant for the run's scenario, retrying until it answers or ``timeout`` passes.
+
+    Any session of the run's network can declare a queryable on the scenario key, so not the
+    first reply is taken: with ``digest`` only a scenario whose :meth:`Scenario.digest` it is,
+    from whoever; without, only the reply of the plant, i.e. of the Zenoh router this client
+    is connected to (the plant is the run's router, reached at the endpoint it was told,
+    authenticated by TLS with --secure; any other queryable has another Zenoh id, which a
+    reply carries as ``replier_id``). Other replies are counted, logged once per kind, and
+    the query is asked again.
+    """
+    rejections = Rejections(log, f"replies to {keys.scenario}")
     deadline = time.monotonic() + timeout
     while not stop.is_set():
-        for reply in session.get(keys.scenario, timeout=1.0):
-            if reply.ok is not None:
-                return parse_scenario(json.loads(reply.ok.payload.to_bytes()), f"plant {keys.scenario}")
+        plant = set(session.info.routers_zid())
+        # Every queryable, every reply: the default (best matching, consolidated) could hide the plant's.
+        for reply in session.get(keys.scenario, timeout=1.0, target=zenoh.QueryTarget.ALL,
+                                 consolidation=zenoh.ConsolidationMode.NONE):
+            sc = _accept(reply, keys, digest, plant, rejections)
+            if sc is not None:
+                if rejections.counts:
+                    log.warning("%s: took scenario %r (sha256 %s) after rejecting %s", keys.scenario, sc.name,
+                                sc.digest(), dict(rejections.counts))
+                return sc
         if time.monotonic() > deadline:
-            raise TimeoutError(f"no plant answered {keys.scenario} within {timeout:.0f} s")
+            rejected = f"; rejected replies: {dict(rejections.counts)}" if rejections.counts else ""
+            wanted = f"the scenario with sha256 {digest}" if digest else "the plant (the Zenoh router)"
+            raise TimeoutError(f"no reply from {wanted} on {keys.scenario} within {timeout:.0f} s{rejected}")
         stop.wait(0.2)
     raise InterruptedError("stopped while waiting for the plant")
+
+
+def _accept(reply: zenoh.Reply, keys: Keys, digest: str | None, plant: set,
+            rejections: Rejections) -> Scenario | None:
+    """The scenario of a reply if it is one to take (see :func:`fetch_scenario`), else None, counted."""
+    replier = reply.replier_id.zid if reply.replier_id is not None else None
+    if reply.ok is None:
+        rejections.reject("error", f"an error reply from {replier}")
+        return None
+    if digest is None and replier not in plant:
+        rejections.reject("not_plant", f"a reply from {replier}, not from the plant (router "
+                          f"{', '.join(map(str, plant)) or 'none'}); pass --scenario-digest to take any that matches")
+        return None
+    try:
+        sc = parse_scenario(json.loads(reply.ok.payload.to_bytes()), f"scenario from {replier}")
+    except (ValueError, RecursionError) as err:  # not JSON, not UTF-8, not a scenario, nested without end
+        rejections.reject("invalid", str(err)[:300])
+        return None
+    if digest is not None and sc.digest() != digest:
+        rejections.reject("digest", f"scenario {sc.name!r} from {replier} has sha256 {sc.digest()}, not {digest}")
+        return None
+    return sc

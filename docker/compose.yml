@@ -20,6 +20,8 @@
 #   FORMATION_USER        uid:gid the processes run as, e.g. "$(id -u):$(id -g)"
 #   FORMATION_PERCEPTION_TIMEOUT  s an agent waits for perception before its safe stop
 #   FORMATION_PLANT_ARGS  more plant arguments, e.g. "--set duration=5"
+#   FORMATION_SCENARIO_DIGEST  sha256 of the scenario (formation compose prints it): the recorder
+#                         and agents take only it; empty, they take the plant's (the router's) reply
 version: "2.4"
 
 x-formation: &formation
@@ -44,29 +46,29 @@ services:
   recorder:
     <<: *formation
     stop_grace_period: 15s
-    command: record --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447} -o /run-dir/run.mcap
+    command: record --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --scenario-digest=${FORMATION_SCENARIO_DIGEST:-} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447} -o /run-dir/run.mcap
   agent-1:
     <<: *formation
     command: >-
-      agent --id 1 --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447}
+      agent --id 1 --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --scenario-digest=${FORMATION_SCENARIO_DIGEST:-} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447}
       --perception-timeout ${FORMATION_PERCEPTION_TIMEOUT:-2.0}
   agent-2:
     <<: *formation
     command: >-
-      agent --id 2 --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447}
+      agent --id 2 --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --scenario-digest=${FORMATION_SCENARIO_DIGEST:-} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447}
       --perception-timeout ${FORMATION_PERCEPTION_TIMEOUT:-2.0}
   agent-3:
     <<: *formation
     command: >-
-      agent --id 3 --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447}
+      agent --id 3 --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --scenario-digest=${FORMATION_SCENARIO_DIGEST:-} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447}
       --perception-timeout ${FORMATION_PERCEPTION_TIMEOUT:-2.0}
   agent-4:
     <<: *formation
     command: >-
-      agent --id 4 --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447}
+      agent --id 4 --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --scenario-digest=${FORMATION_SCENARIO_DIGEST:-} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447}
       --perception-timeout ${FORMATION_PERCEPTION_TIMEOUT:-2.0}
   agent-5:
     <<: *formation
     command: >-
-      agent --id 5 --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447}
+      agent --id 5 --run ${FORMATION_RUN_ID:-compose} --can ${FORMATION_CAN:-auto} --scenario-digest=${FORMATION_SCENARIO_DIGEST:-} --connect ${FORMATION_ENDPOINT:-tcp/127.0.0.1:7447}
       --perception-timeout ${FORMATION_PERCEPTION_TIMEOUT:-2.0}

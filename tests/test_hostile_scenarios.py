@@ -207,3 +207,187 @@ def test_a_name_never_leaves_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     assert main(["run", str(FORMATION), "--set", 'name="[bold]x"', "-q", "--no-plots"]) == 2
     assert "name: '[bold]x' is not a run name" in _error(capsys)
     assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == ["a", "a/b"]
+
+
+def test_the_longest_name_still_makes_a_run_id(tmp_path: Path) -> None:
+    sc, _ = read_scenario(FORMATION, [f'name="{"n" * 64}"'])
+    launcher = Launcher(FORMATION, sc, [], tmp_path, mode="lockstep", can="zenoh:can0")
+    assert check_run_id(launcher.run_id) and launcher.run_id.startswith("n" * 41 + "-")
+
+
+def test_a_fleet_beyond_the_can_node_ids_is_refused_before_any_process(tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    # 65 first: old code spawns 67 processes before it fails, not 10^7
+    assert main(["run", str(SCENARIOS / "lattice.toml"), "--set", "formation.lattice.count=65", "-o",
+                 str(tmp_path / "run"), "-q"]) == 2
+    assert "formation run: 65 robots" in _error(capsys) and leftover_children() == []
+    assert not (tmp_path / "run").exists()
+    huge = ["--set", "formation.lattice.count=10000000"]
+    started = time.monotonic()
+    assert main(["run", str(SCENARIOS / "lattice.toml"), *huge, "-o", str(tmp_path / "run"), "-q"]) == 2
+    assert _error(capsys) == ("error: formation run: 10000000 robots; a distributed run has one agent process per "
+                              "robot, each a CAN node id, so 1..64 robots (formation sim runs any number in one "
+                              "process)")
+    assert time.monotonic() - started < 30 and leftover_children() == [] and not (tmp_path / "run").exists()
+    sc, _ = read_scenario(SCENARIOS / "lattice.toml", ["formation.lattice.count=65"])
+    launcher = Launcher(SCENARIOS / "lattice.toml", sc, [], tmp_path / "l", mode="lockstep", can="zenoh:can0")
+    with pytest.raises(ChildFailed, match="65 robots"):
+        launcher.start()  # the launcher caps what it spawns, whoever calls it
+    assert launcher.children == [] and leftover_children() == []
+    assert main(["compose", str(SCENARIOS / "lattice.toml"), *huge]) == 2
+    assert "formation compose: 10000000 robots" in _error(capsys)
+    assert main(["certs", str(tmp_path / "creds"), "--robots", "100000"]) == 2
+    assert "formation certs --robots: 100000 robots" in _error(capsys) and not (tmp_path / "creds").exists()
+
+
+# -- item 5: replies to the scenario query -------------------------------------------------------
+
+def _json(sc_data: dict) -> bytes:
+    return json.dumps(parse_scenario(sc_data).to_dict()).encode()
+
+
+def test_the_digest_is_the_resolved_scenarios_and_survives_the_wire() -> None:
+    for path in sorted(SCENARIOS.glob("*.toml")):
+        sc, _ = read_scenario(path)
+        again = parse_scenario(json.loads(json.dumps(sc.to_dict())))
+        assert again.digest() == sc.digest() and len(sc.digest()) == 64, path
+    a, _ = read_scenario(FORMATION)
+    b, _ = read_scenario(FORMATION, ["gains.k_p=4.5"])
+    assert a.digest() != b.digest()
+
+
+class _Hostile:
+    """A second Zenoh session that answers the scenario query of ``run`` with ``payloads`` at once, and with
+    ``late`` after 0.6 s: the last reply, which Zenoh's default consolidation (the latest per key) keeps."""
+
+    def __init__(self, endpoint: str, run: str, payloads: list[bytes], late: list[bytes] = ()) -> None:
+        self.key = Keys(run).scenario
+        self.payloads, self.late = payloads, list(late)
+        self.asked = 0
+        self.session = None
+        self.ready = threading.Event()
+        self._thread = threading.Thread(target=self._open, args=(endpoint,), daemon=True)
+        self._thread.start()  # before the plant: it connects as soon as the plant listens
+
+    def _open(self, endpoint: str) -> None:
+        self.session = open_session(client_options(endpoint, timeout=60.0))
+        self.queryable = self.session.declare_queryable(self.key, self._answer)
+        self.ready.set()
+
+    def _answer(self, query) -> None:
+        self.asked += 1
+        for p in self.payloads:
+            query.reply(self.key, p)
+        if self.late:
+            time.sleep(0.6)
+            for p in self.late:
+                query.reply(self.key, p)
+
+    def close(self) -> None:
+        self._thread.join(timeout=60)
+        if self.session is not None:
+            self.session.close()
+
+
+def test_without_a_digest_only_the_plants_reply_is_taken(caplog: pytest.LogCaptureFixture) -> None:
+    """The plant is the router the client connects to; a queryable in any other session is not the plant."""
+    run, ep = "hostile-a", f"tcp/127.0.0.1:{free_port()}"
+    plant_sc = parse_scenario(scenario_data("formation"))
+    evil = _data(name="evil")
+    evil["gains"]["k_p"] = 0.5
+    deep = b"[" * 100_000 + b"]" * 100_000
+    hostile = _Hostile(ep, run, [_json(evil), b"\xff not json", deep, json.dumps({"name": 3}).encode()],
+                       late=[_json(evil)])
+    time.sleep(0.5)  # the hostile session is trying to connect before the plant listens
+    plant = open_session(router_options(ep))
+    agent = None
+    try:
+        def answer(query) -> None:
+            time.sleep(0.2)  # after the hostile's replies: taking the first would take the hostile's
+            query.reply(Keys(run).scenario, json.dumps(plant_sc.to_dict()).encode())
+
+        plant.declare_queryable(Keys(run).scenario, answer)
+        assert hostile.ready.wait(30)
+        agent = open_session(client_options(ep))
+        time.sleep(0.5)  # the hostile's queryable reached the router
+        with caplog.at_level(logging.WARNING, "formation.session"):
+            for _ in range(3):  # every time, whatever the order of replies
+                sc = fetch_scenario(agent, Keys(run), 10.0, threading.Event())
+                assert sc.to_dict() == plant_sc.to_dict()
+        deadline = time.monotonic() + 10
+        while hostile.asked < 3:  # its answers take 0.6 s each, one query after the other
+            assert time.monotonic() < deadline, hostile.asked
+            time.sleep(0.05)
+        time.sleep(0.8)  # its last late answer is sent: the next query finds it idle
+        warnings = [r.getMessage() for r in caplog.records]
+        assert any("rejected (not_plant): a reply from" in w for w in warnings), warnings
+        assert any("after rejecting {'not_plant': 4}" in w for w in warnings), "logged once, then counted"
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, "formation.session"):
+            sc = fetch_scenario(agent, Keys(run), 10.0, threading.Event(), digest=plant_sc.digest())
+        assert sc.digest() == plant_sc.digest(), "with a digest, the one scenario that has it"
+        warnings = [r.getMessage() for r in caplog.records]
+        assert any("rejected (digest): scenario 'evil'" in w for w in warnings), warnings
+        assert any("rejected (invalid)" in w for w in warnings), "garbage is counted, not raised"
+        started = time.monotonic()
+        with pytest.raises(TimeoutError) as err:
+            fetch_scenario(agent, Keys(run), 2.0, threading.Event(), digest="0" * 64)
+        assert time.monotonic() - started < 10
+        assert f"no reply from the scenario with sha256 {'0' * 64}" in str(err.value)
+        assert "'digest': " in str(err.value) and "'invalid': " in str(err.value)
+    finally:
+        if agent is not None:
+            agent.close()
+        hostile.close()
+        plant.close()
+
+
+def test_a_malformed_digest_option_is_a_usage_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert main(["agent", "--id", "1", "--scenario-digest", "abc"]) == 2
+    assert _error(capsys).startswith("error: --scenario-digest 'abc': expected the 64 hex digits")
+    assert main(["record", "-o", str(tmp_path / "r.mcap"), "--scenario-digest", "z" * 64]) == 2
+    assert "expected the 64 hex digits" in _error(capsys)
+
+
+def test_certs_and_compose_say_the_digest(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    sc, _ = read_scenario(FORMATION, ["duration=3"])
+    assert main(["certs", str(tmp_path / "creds"), "--scenario", str(FORMATION), "--set", "duration=3"]) == 0
+    out = capsys.readouterr().out
+    lines = {line.split()[0]: line for line in out.splitlines() if line.startswith("  ")}
+    assert sorted(lines) == ["agent-1", "agent-2", "agent-3", "agent-4", "agent-5", "launcher", "plant", "recorder"]
+    for name in ("recorder", "agent-1", "agent-5"):
+        assert lines[name].endswith(f"--scenario-digest {sc.digest()}"), lines[name]
+    assert "--scenario-digest" not in lines["plant"]
+    assert main(["compose", str(FORMATION), "--set", "duration=3", "-o", str(tmp_path / "c.yml")]) == 0
+    assert f"FORMATION_SCENARIO_DIGEST={sc.digest()}" in capsys.readouterr().err
+    assert (tmp_path / "c.yml").read_text().count("--scenario-digest=${FORMATION_SCENARIO_DIGEST:-}") == 6
+
+
+@pytest.mark.distributed
+def test_a_live_run_takes_the_plants_scenario_past_a_hostile_queryable(tmp_path: Path) -> None:
+    """``formation run`` (lockstep, 1 s) with a queryable answering another scenario, started before the plant."""
+    sc, _ = read_scenario(FORMATION, ["duration=1"])
+    launcher = Launcher(FORMATION, sc, ["duration=1"], tmp_path / "run", mode="lockstep", can="zenoh:can0")
+    evil, _ = read_scenario(FORMATION, ["duration=1", 'name="evil"', "gains.k_p=0.5"])
+    evil_json = json.dumps(evil.to_dict()).encode()
+    hostile = _Hostile(launcher.endpoint, launcher.run_id, [evil_json], late=[evil_json])
+    try:
+        launcher.start()
+        assert hostile.ready.wait(60)
+        launcher.supervise()
+    finally:
+        launcher.stop_all()
+        hostile.close()
+    assert launcher.recorder.proc.returncode == 0 and launcher.plant.proc.returncode == 0
+    assert hostile.asked >= 1, "the hostile queryable was asked"
+    rec = Recording(tmp_path / "run" / "run.mcap")
+    assert rec.scenario.to_dict() == sc.to_dict(), "the recorder took the plant's scenario"
+    logs = {c.name: c.log.read_text() for c in launcher.children}
+    for name in ("recorder", *(f"agent-{i}" for i in range(1, sc.n + 1))):
+        assert launcher.children[[c.name for c in launcher.children].index(name)].proc.returncode == 0, logs[name]
+    rejected = [name for name, text in logs.items() if "rejected (digest): scenario 'evil'" in text]
+    assert rejected, "the hostile reply reached some child and was rejected"
+    for name in rejected:
+        assert f"took scenario 'formation' (sha256 {sc.digest()})" in logs[name], logs[name]
+    statuses = [r.message for r in rec.messages(["robot/1/status"])]
+    assert statuses and statuses[-1].step == sc.steps, "agent 1 acted on the plant's scenario to the last step"

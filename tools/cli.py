@@ -15,7 +15,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from ..bus.recording import RecordingError, project_version
-from ..bus.scenario import ScenarioError, read_scenario
+from ..bus.scenario import ScenarioError, check_digest, read_scenario
 from ..bus.schemas import SCHEMAS, json_schema
 from .signals import stop_on_signals
 
@@ -229,6 +229,14 @@ def cmd_plant(args: argparse.Namespace) -> int:
             audit.close()
 
 
+def _digest(args: argparse.Namespace) -> str | None:
+    """The --scenario-digest of an agent or recorder (None: take the plant's reply), UsageError if malformed."""
+    try:
+        return check_digest(args.scenario_digest)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
 def cmd_agent(args: argparse.Namespace) -> int:
     """Run one robot's agent process."""
     from ..agent.runtime import Agent, AgentOptions
@@ -237,7 +245,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     sc = read_scenario(args.scenario, args.set)[0] if args.scenario else None
     opts = AgentOptions(robot_id=args.id, run=args.run, zenoh=_zenoh_options(args, "agent"), can=args.can,
                         perception_timeout=args.perception_timeout, scenario=sc, boot_timeout=args.boot_timeout,
-                        on_plant_loss=args.on_plant_loss, plant_loss_timeout=args.plant_loss_timeout)
+                        on_plant_loss=args.on_plant_loss, plant_loss_timeout=args.plant_loss_timeout,
+                        scenario_digest=_digest(args))
     stop_on_signals(opts.stop)
     return Agent(opts).run()
 
@@ -250,9 +259,19 @@ def cmd_record(args: argparse.Namespace) -> int:
     if args.output.exists() and not args.force:
         raise FileExistsError(f"{args.output} exists: choose another -o or pass --force")
     opts = RecorderOptions(run=args.run, out=args.output, zenoh=_zenoh_options(args, "recorder"), can=args.can,
-                           boot_timeout=args.boot_timeout)
+                           boot_timeout=args.boot_timeout, scenario_digest=_digest(args))
     stop_on_signals(opts.stop)
     return RecorderNode(opts).run()
+
+
+def _check_fleet(n: int, what: str) -> None:
+    """UsageError unless ``n`` agents fit a distributed run (one process and CAN node id per robot)."""
+    from .launcher import check_fleet
+
+    try:
+        check_fleet(n, what)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
 
 
 def _run_ended(err: BaseException, run_dir: Path) -> int:
@@ -277,6 +296,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     overrides = [*args.set, *with_cli_faults(sc.faults.process, args.fault)]
     if args.fault:
         sc, _ = read_scenario(args.scenario, overrides)
+    _check_fleet(sc.n, "formation run")
     run_dir = _run_dir(args.out, sc.name, args.force)
     launcher = Launcher(args.scenario, sc, overrides, run_dir, mode=args.mode, can=args.can, secure=args.secure,
                         lockstep_timeout=args.lockstep_timeout)
@@ -372,15 +392,26 @@ def cmd_certs(args: argparse.Namespace) -> int:
     if (args.outdir / "ca.pem").exists() and not args.force:
         raise FileExistsError(f"{args.outdir} already holds credentials (ca.pem): choose another OUTDIR or "
                               "pass --force")
-    if args.robots < 1 or not 1 <= args.port <= 65535:
-        raise UsageError("--robots must be at least 1 and --port 1-65535")
-    sec = write_run_security(args.outdir, args.run, args.robots, hosts=tuple(args.hosts), port=args.port,
+    sc = read_scenario(args.scenario, args.set)[0] if args.scenario else None
+    if args.set and sc is None:
+        raise UsageError("--set overrides the --scenario: give one")
+    robots = args.robots if args.robots is not None else sc.n if sc is not None else 5
+    if not 1 <= args.port <= 65535:
+        raise UsageError("--port must be 1-65535")
+    _check_fleet(robots, "formation certs --robots")
+    sec = write_run_security(args.outdir, args.run, robots, hosts=tuple(args.hosts), port=args.port,
                              days=args.days)
-    console = Console()
-    console.print(f"run {args.run}: CA, certificates and Zenoh configs in [bold]{sec.outdir}[/] "
+    console = Console(soft_wrap=True)  # one line per process, to copy
+    console.print(f"run {escape(args.run)}: CA, certificates and Zenoh configs in [bold]{escape(str(sec.outdir))}[/] "
                   f"(keys and configs mode 0600)")
+    digest = f" --scenario-digest {sc.digest()}" if sc is not None else ""
     for name in ["plant", "recorder", "launcher", *(f"agent-{i}" for i in sec.agents)]:
-        console.print(f"  {name:10} --zenoh-config {sec.config(name)}", highlight=False)
+        takes = digest if name == "recorder" or name.startswith("agent-") else ""
+        console.print(f"  {name:10} --zenoh-config {sec.config(name)}{takes}", highlight=False, markup=False)
+    if sc is not None:
+        console.print(f"scenario {sc.name} ({args.scenario}{''.join(f' --set {s}' for s in args.set)}): sha256 "
+                      f"{sc.digest()}; with --scenario-digest the recorder and agents take only it", highlight=False,
+                      markup=False)
     return 0
 
 
@@ -389,13 +420,17 @@ def cmd_compose(args: argparse.Namespace) -> int:
     from .containers import compose_for
 
     sc, _ = read_scenario(args.scenario, args.set)
+    _check_fleet(sc.n, "formation compose")
     text = compose_for(args.scenario, sc.n, args.output, args.set)
     if args.output is None:
         sys.stdout.write(text)
     else:
         args.output.write_text(text)
         err_console.print(f"{args.output}: plant, recorder and {sc.n} agents; start with "
-                          f"'docker-compose -f {args.output} up'", highlight=False)
+                          f"'docker-compose -f {args.output} up'", highlight=False, markup=False)
+    err_console.print(f"scenario {sc.name}: sha256 {sc.digest()}; FORMATION_SCENARIO_DIGEST={sc.digest()} has the "
+                      "recorder and agents take only it (without, they take the plant's reply)", highlight=False,
+                      markup=False)
     return 0
 
 
@@ -573,6 +608,14 @@ def _set_arg(p: argparse.ArgumentParser, help: str = "override, as for sim") -> 
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=help)
 
 
+def _digest_arg(p: argparse.ArgumentParser) -> None:
+    """``--scenario-digest``: which scenario an agent or recorder takes from the replies to its query."""
+    p.add_argument("--scenario-digest", metavar="SHA256",
+                   help="take only the scenario with this sha256 (formation run passes it; formation certs "
+                        "--scenario and formation compose print it); default: only the plant's reply (the Zenoh "
+                        "router's), whatever other queryables answer")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     from ..plant import LOCKSTEP_TIMEOUT
@@ -697,7 +740,11 @@ def build_parser() -> argparse.ArgumentParser:
                                      "(mutual TLS and access control: who may talk)")
     p.add_argument("outdir", type=Path, help="directory to write them to")
     p.add_argument("--run", default="run", help="run id the access control is written for (default 'run')")
-    p.add_argument("--robots", type=int, default=5, help="number of agents, agent-1..agent-N (default 5)")
+    p.add_argument("--robots", type=int, help="number of agents, agent-1..agent-N (default: the --scenario's, "
+                                              "else 5)")
+    p.add_argument("--scenario", type=Path, help="scenario TOML of the run: its sha256 is printed for the "
+                                                 "agents' and recorder's --scenario-digest")
+    _set_arg(p, "override, with --scenario, as for sim (pass the same to the plant)")
     p.add_argument("--hosts", nargs="+", default=["127.0.0.1", "localhost"], metavar="HOST",
                    help="addresses the plant is reached at: its certificate's names; the configs connect to "
                         "the first (default 127.0.0.1 localhost)")
@@ -730,12 +777,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "--plant-loss-timeout, or wait in safe stop (default) until it returns or SIGTERM")
     p.add_argument("--plant-loss-timeout", type=float, default=2.0, metavar="S",
                    help="with --on-plant-loss exit: s in safe stop without the plant before exiting (2)")
+    _digest_arg(p)
     runtime_args(p, "agent")
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("record", help="the recorder process alone: the run's messages and CAN frames to MCAP")
     p.add_argument("-o", "--output", type=Path, required=True, help="MCAP file to write")
     p.add_argument("--force", action="store_true", help="overwrite --output")
+    _digest_arg(p)
     runtime_args(p, "recorder")
     p.set_defaults(func=cmd_record)
 

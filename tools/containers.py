@@ -78,6 +78,7 @@ def compose_file(n: int, *, scenario: str = "formation.toml", scenarios_dir: str
 
     run, ep, can = var("RUN_ID", "compose"), var("ENDPOINT", "tcp/127.0.0.1:7447"), var("CAN", "auto")
     common = f"--run {run} --can {can}"
+    digest = f"--scenario-digest={var('SCENARIO_DIGEST', '')}"
     lines = [
         f"# Plant, recorder and {n} agent{'s' if n > 1 else ''} of one formation run, each a container of the",
         "# formation image (docker/Dockerfile), all in the host's network namespace: the plant",
@@ -101,6 +102,8 @@ def compose_file(n: int, *, scenario: str = "formation.toml", scenarios_dir: str
         "#   FORMATION_USER        uid:gid the processes run as, e.g. \"$(id -u):$(id -g)\"",
         "#   FORMATION_PERCEPTION_TIMEOUT  s an agent waits for perception before its safe stop",
         "#   FORMATION_PLANT_ARGS  more plant arguments, e.g. \"--set duration=5\"",
+        "#   FORMATION_SCENARIO_DIGEST  sha256 of the scenario (formation compose prints it): the recorder",
+        "#                         and agents take only it; empty, they take the plant's (the router's) reply",
         'version: "2.4"',
         "",
         "x-formation: &formation",
@@ -124,11 +127,11 @@ def compose_file(n: int, *, scenario: str = "formation.toml", scenarios_dir: str
         "  recorder:",
         "    <<: *formation",
         "    stop_grace_period: 15s",
-        f"    command: record {common} --connect {ep} -o /run-dir/run.mcap",
+        f"    command: record {common} {digest} --connect {ep} -o /run-dir/run.mcap",
     ]
     for i in range(1, n + 1):
         lines += [f"  agent-{i}:", "    <<: *formation",
-                  f"    command: >-\n      agent --id {i} {common} --connect {ep}\n"
+                  f"    command: >-\n      agent --id {i} {common} {digest} --connect {ep}\n"
                   f"      --perception-timeout {var('PERCEPTION_TIMEOUT', '2.0')}"]
     return "\n".join(lines) + "\n"
 

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..bus import schemas
+from ..bus.can_frames import NODES
 from ..bus.keys import Keys
 from ..bus.scenario import Scenario
 from ..bus.security import RunSecurity, load_config, write_run_security
@@ -43,6 +44,15 @@ PR_SET_PDEATHSIG = 1
 RECORDER_GRACE = 15.0  # s the recorder may take to finalize after the plant ends
 DEFAULT_IMAGE = "formation:latest"
 CONTAINER_LABEL = "formation.run"  # its value is the run id, on every container of a run
+MAX_AGENTS = NODES  # one agent process per robot, and a robot is a CAN node id 1..64
+RUN_ID_SUFFIX = len("-20260101-120000-abcdef")  # what a run id adds to the scenario name
+
+
+def check_fleet(n: int, what: str = "a distributed run") -> None:
+    """ValueError unless ``n`` agents fit: one process per robot, each robot a CAN node id 1..MAX_AGENTS."""
+    if not 1 <= n <= MAX_AGENTS:
+        raise ValueError(f"{what}: {n} robots; a distributed run has one agent process per robot, each a CAN "
+                         f"node id, so 1..{MAX_AGENTS} robots (formation sim runs any number in one process)")
 
 
 def free_port() -> int:
@@ -210,7 +220,8 @@ class Launcher:
         self.mode = mode
         self.can = can
         self.lockstep_timeout = lockstep_timeout
-        self.run_id = f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
+        self.digest = sc.digest()  # every child takes only this scenario from the plant
+        self.run_id = f"{sc.name[:64 - RUN_ID_SUFFIX]}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
         port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{port}"
         self.security: RunSecurity | None = None
@@ -265,14 +276,19 @@ class Launcher:
         """Start the plant, the recorder and every agent."""
         if self.faults is not None and not isinstance(self.spawner, ProcessSpawn):
             raise ChildFailed("process faults ([[faults.process]]) signal processes: they need --spawn process")
+        try:
+            check_fleet(self.sc.n)  # before any child: 10^7 robots would otherwise be 10^7 processes
+        except ValueError as err:
+            raise ChildFailed(str(err)) from None
         self.spawner.prepare()
         sets = [a for s in self.overrides for a in ("--set", s)]
         common = ["--run", self.run_id, "--can", self.can]
+        digest = ["--scenario-digest", self.digest]
         self.plant = self._spawn("plant", ["plant", str(self.scenario_path), *sets, *common, "--listen",
                                            self.endpoint, "--mode", self.mode, "--wait-for-recorder",
                                            "--lockstep-timeout", str(self.lockstep_timeout),
                                            *self._config("plant")])
-        self.recorder = self._spawn("recorder", ["record", *common, "--connect", self.endpoint,
+        self.recorder = self._spawn("recorder", ["record", *common, *digest, "--connect", self.endpoint,
                                                  "-o", str(self.run_dir / "run.mcap"), *self._config("recorder")])
         # In lockstep the plant may pause a step for its lockstep timeout; that is not a lost plant.
         timeout = ["--perception-timeout", str(max(2.0, self.lockstep_timeout + 1.0))] \
@@ -280,8 +296,8 @@ class Launcher:
         # An agent without its plant safe-stops, then leaves: nothing of the run can resume it.
         loss = ["--on-plant-loss", "exit", "--plant-loss-timeout", str(PLANT_LOSS_TIMEOUT)]
         for i in range(1, self.sc.n + 1):
-            self.agent_args[i] = ["agent", "--id", str(i), *common, "--connect", self.endpoint, *timeout, *loss,
-                                  *self._config(f"agent-{i}")]
+            self.agent_args[i] = ["agent", "--id", str(i), *common, *digest, "--connect", self.endpoint, *timeout,
+                                  *loss, *self._config(f"agent-{i}")]
             self._spawn(f"agent-{i}", self.agent_args[i])
 
     def restart_agent(self, robot: int) -> Child:
