@@ -20,7 +20,7 @@ import zenoh
 
 from .keys import Keys
 from .rejections import Rejections
-from .scenario import Scenario, parse_scenario
+from .scenario import MAX_FILE_BYTES, Scenario, parse_scenario
 
 log = logging.getLogger("formation.session")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -157,8 +157,12 @@ def _accept(reply: zenoh.Reply, keys: Keys, digest: str | None, plant: set,
         rejections.reject("not_plant", f"a reply from {replier}, not from the plant (router "
                           f"{', '.join(map(str, plant)) or 'none'}); pass --scenario-digest to take any that matches")
         return None
+    payload = reply.ok.payload.to_bytes()
+    if len(payload) > MAX_FILE_BYTES:
+        rejections.reject("too_large", f"{len(payload)} bytes from {replier}, more than a scenario file may be")
+        return None
     try:
-        sc = parse_scenario(json.loads(reply.ok.payload.to_bytes()), f"scenario from {replier}")
+        sc = parse_scenario(json.loads(payload), f"scenario from {replier}")
     except (ValueError, RecursionError) as err:  # not JSON, not UTF-8, not a scenario, nested without end
         rejections.reject("invalid", str(err)[:300])
         return None

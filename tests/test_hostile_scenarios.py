@@ -296,7 +296,8 @@ def test_without_a_digest_only_the_plants_reply_is_taken(caplog: pytest.LogCaptu
     evil = _data(name="evil")
     evil["gains"]["k_p"] = 0.5
     deep = b"[" * 100_000 + b"]" * 100_000
-    hostile = _Hostile(ep, run, [_json(evil), b"\xff not json", deep, json.dumps({"name": 3}).encode()],
+    huge = b" " * (MAX_FILE_BYTES + 1)
+    hostile = _Hostile(ep, run, [_json(evil), b"\xff not json", deep, json.dumps({"name": 3}).encode(), huge],
                        late=[_json(evil)])
     time.sleep(0.5)  # the hostile session is trying to connect before the plant listens
     plant = open_session(router_options(ep))
@@ -321,7 +322,7 @@ def test_without_a_digest_only_the_plants_reply_is_taken(caplog: pytest.LogCaptu
         time.sleep(0.8)  # its last late answer is sent: the next query finds it idle
         warnings = [r.getMessage() for r in caplog.records]
         assert any("rejected (not_plant): a reply from" in w for w in warnings), warnings
-        assert any("after rejecting {'not_plant': 4}" in w for w in warnings), "logged once, then counted"
+        assert any("after rejecting {'not_plant': 5}" in w for w in warnings), "logged once, then counted"
         caplog.clear()
         with caplog.at_level(logging.WARNING, "formation.session"):
             sc = fetch_scenario(agent, Keys(run), 10.0, threading.Event(), digest=plant_sc.digest())
@@ -335,11 +336,19 @@ def test_without_a_digest_only_the_plants_reply_is_taken(caplog: pytest.LogCaptu
         assert time.monotonic() - started < 10
         assert f"no reply from the scenario with sha256 {'0' * 64}" in str(err.value)
         assert "'digest': " in str(err.value) and "'invalid': " in str(err.value)
+        assert "'too_large': " in str(err.value)
     finally:
         if agent is not None:
             agent.close()
         hostile.close()
         plant.close()
+
+
+def test_a_run_directory_with_markup_in_its_name_is_printed_as_it_is(tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "[/]x"
+    assert main(["sim", str(FORMATION), "--set", "duration=0.05", "-o", str(out), "--no-plots"]) == 0
+    assert f"run directory: {out}" in capsys.readouterr().out.replace("\n", "")
 
 
 def test_a_malformed_digest_option_is_a_usage_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
