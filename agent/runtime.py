@@ -163,6 +163,9 @@ class Agent:
             except TimeoutError as err:
                 log.error("robot %d: %s", self.id, err)
                 return 2
+            except InterruptedError:  # SIGTERM or Ctrl-C before the plant answered: nothing to clean up but the session
+                log.info("robot %d: stopped while waiting for the plant's scenario", self.id)
+                return 0
             if not 1 <= self.id <= sc.n:
                 log.error("robot %d: --id %d is not in the scenario, which has robots 1..%d", self.id, self.id, sc.n)
                 return 2

@@ -187,6 +187,9 @@ class RecorderNode:
             except TimeoutError as err:
                 log.error("recorder: %s", err)
                 return 2
+            except InterruptedError:  # SIGTERM or Ctrl-C before the plant answered: no run, no file
+                log.info("recorder: stopped while waiting for the plant's scenario")
+                return 0
             self.limits = checks.Limits.of(sc)
             self.max_processes = sc.n + 16  # plant, recorder, agents and a few tools
             subs = [session.declare_subscriber(key, zenoh.handlers.FifoChannel(SUBSCRIPTION_CAPACITY))

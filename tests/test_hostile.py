@@ -270,3 +270,19 @@ def test_a_process_description_of_no_use_is_ignored() -> None:
     finally:
         session.close()
     assert json.loads(config_json({"agent/1": {"options": "{not json", "zenoh": "[" * 10_000}}))
+
+
+@pytest.mark.parametrize("role", ["agent", "record"])
+def test_sigterm_while_waiting_for_the_plant_is_a_clean_exit(role: str, tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{_port()}"
+    args = ["--id", "1"] if role == "agent" else ["-o", str(tmp_path / "r.mcap")]
+    # A router with no scenario queryable: the child connects and keeps asking.
+    from formation.bus.session import router_options
+    with open_session(router_options(endpoint)):
+        proc = subprocess.Popen([sys.executable, "-m", "formation.tools.cli", role, *args, "--run", "lonely",
+                                 "--connect", endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        time.sleep(3.0)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0 and "Traceback" not in out, out
+    assert "stopped while waiting for the plant's scenario" in out

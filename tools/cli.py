@@ -336,7 +336,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             return 0
     _finish(console, analyse(run_dir / "run.mcap"), run_dir, plots=not args.no_plots, quiet=args.quiet)
     if not args.quiet:
-        console.print(f"run directory: [bold]{run_dir}[/]")
+        console.print(f"run directory: [bold]{escape(str(run_dir))}[/]")
     return 0
 
 
