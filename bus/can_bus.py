@@ -27,6 +27,7 @@ from can.interfaces.socketcan import SocketcanBus
 from can.interfaces.virtual import VirtualBus
 from can.typechecking import CanFilters
 
+from .can_frames import BAUDRATE
 from .keys import Keys
 from .session import ZenohOptions
 from .zenoh_can import ZenohCanBus, check_channel
@@ -107,6 +108,7 @@ def open_can_bus(
     receive_own_messages: bool = False,
     can_filters: CanFilters | None = None,
     receive: bool = True,
+    bitrate: int = BAUDRATE,
 ) -> tuple[can.BusABC, str]:
     """Open the bus ``spec`` names for run ``run``; returns it and a line saying what was used.
 
@@ -118,7 +120,10 @@ def open_can_bus(
     SocketCAN, in the subscription for the Zenoh transport. ``receive=False`` opens a
     send-only bus (SocketCAN: an empty kernel filter; Zenoh: no subscription), for a node
     that never reads, so nothing is delivered to it only to pile up (the virtual bus, for
-    tests in one process, still receives). Raises ValueError for a bad spec,
+    tests in one process, still receives). ``bitrate`` is the Zenoh transport's emulated wire
+    (:class:`ZenohCanBus`: what it carries, in arbitration order; the rest is dropped and
+    counted); a SocketCAN interface has its own, set with ``ip link``, and the virtual bus
+    none. Raises ValueError for a bad spec,
     can.CanInitializationError if SocketCAN was asked for and cannot be used here.
     """
     kind, name = parse_can_spec(spec)
@@ -143,7 +148,7 @@ def open_can_bus(
     if kind == "zenoh":
         bus = ZenohCanBus(
             name, run=run, session=session, zenoh_options=None if session is not None else zenoh_options,
-            receive_own_messages=receive_own_messages, can_filters=can_filters, receive=receive,
+            receive_own_messages=receive_own_messages, can_filters=can_filters, receive=receive, bitrate=bitrate,
         )
         return bus, f"Zenoh transport on {keys.can(name)} via {_zenoh_where(session, zenoh_options)}{note}"
     channel_id = keys.can(name)

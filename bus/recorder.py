@@ -24,11 +24,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
+import msgspec
 import zenoh
 
 from . import schemas
 from .can_bus import open_can_bus
-from .can_frames import database, describe_frame
+from .can_frames import BAUDRATE, bus_load, database, describe_frame
 from .foxglove import FoxgloveViz
 from .keys import Keys
 from .meta import METADATA_PREFIX, InfoServer, ask, config_json, describe
@@ -36,6 +37,7 @@ from .publisher import sequence_of
 from .rejections import Rejections
 from .recording import CONFIG_ATTACHMENT, Recorder
 from .session import ZenohOptions, fetch_scenario, open_session
+from .zenoh_can import ZenohCanBus
 
 log = logging.getLogger("formation.recorder")
 RCVBUF = 8 << 20
@@ -105,6 +107,9 @@ class RecorderNode:
         self.described: dict[str, dict[str, str]] = {}
         self._session: zenoh.Session | None = None
         self.can_errors = 0
+        self._can_bus: can.BusABC | None = None  # the CAN bus and channel _drain reads, for _summarise
+        self._can_channel = ""
+        self._can_span = (0, 0)  # receive times (ns) of the first and last CAN frame recorded
 
     def _item(self, sample: zenoh.Sample) -> tuple:
         """A Zenoh sample as the writer's item; its log time is now, when the writer takes it."""
@@ -142,6 +147,7 @@ class RecorderNode:
                     break
                 self._write(rec, self._item(sample))
                 n += 1
+        self._can_bus, self._can_channel = bus, channel
         for _ in range(BATCH):
             try:
                 frame = bus.recv(timeout=0.0)
@@ -152,7 +158,9 @@ class RecorderNode:
                 break
             if frame is None:
                 break
-            self._write(rec, ("can", channel, frame, time.time_ns(), None))
+            now = time.time_ns()
+            self._can_span = (self._can_span[0] or now, now)
+            self._write(rec, ("can", channel, frame, now, None))
             n += 1
         while True:
             try:
@@ -247,8 +255,32 @@ class RecorderNode:
             "reordered": json.dumps(self.reordered, sort_keys=True),
             "invalid": json.dumps(self.rejections.as_dict(), sort_keys=True),
             "can_errors": str(self.can_errors),
+            "can": json.dumps([msgspec.to_builtins(load) for load in self._can_loads()]),
         })
+        for load in self._can_loads():
+            log.info("recorder: CAN %s: %d frames recorded, at most %.3f s after they were sent", load.channel,
+                     load.frames, getattr(self._can_bus, "lag_max", 0.0))
+            if (note := load.losses()) is not None:
+                log.warning("recorder: %s", note)
         rec.add_attachment(CONFIG_ATTACHMENT, "application/json", config_json(self.described))
+
+    def _can_loads(self) -> list[schemas.ChannelLoad]:
+        """The recorder's view of its CAN channel: frames recorded and what its bus dropped (docs/can.md)."""
+        bus = self._can_bus
+        if bus is None:
+            return []
+        frames = self.counts.get(f"can/{self._can_channel}", 0)
+        span = (self._can_span[1] - self._can_span[0]) / 1e9
+        rate = (frames - 1) / span if span > 0 else 0.0
+        bitrate = int(getattr(bus, "bitrate", None) or BAUDRATE)
+        lo, hi = bus_load(rate, bitrate)
+        counts = getattr(bus, "counts", dict)()  # the Zenoh transport's; other buses count nothing
+        return [schemas.ChannelLoad(
+            channel=self._can_channel, transport=(f"Zenoh transport on {bus.key}" if isinstance(bus, ZenohCanBus)
+                                                  else str(getattr(bus, "channel_info", "") or type(bus).__name__)),
+            bitrate=bitrate, frames=frames, frames_per_s=rate, load_min=lo, load_max=hi, receiver="recorder",
+            received=counts.get("received", frames), dropped_overload=counts.get("dropped_overload", 0),
+            dropped_queue_full=counts.get("dropped_queue_full", 0), malformed=counts.get("malformed", 0))]
 
     def _write(self, rec: Recorder, item: tuple) -> None:
         kind, where, data, recv_ns, extra = item

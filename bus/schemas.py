@@ -142,7 +142,15 @@ class RobotTiming(msgspec.Struct, forbid_unknown_fields=True):
 
 
 class ChannelLoad(msgspec.Struct, forbid_unknown_fields=True):
-    """Frames a run put on one CAN channel and the share of a classic CAN bus they take."""
+    """One receiver's view of one CAN channel: the frames on it, the share of the bus they take, and every loss.
+
+    ``frames`` counts what the receiver knows went over the channel (the plant: received,
+    sent, flooded; the recorder: recorded). The drop counts are of this receiver's bus
+    (docs/can.md): ``dropped_overload`` frames its emulated wire could not have carried in
+    time (a real bus never delivers them), ``dropped_queue_full`` frames delivered while its
+    receive queue was full, ``malformed`` samples on the channel that were no frame,
+    ``send_failed`` frames it could not send. Older recordings lack them (0).
+    """
 
     channel: str
     transport: str
@@ -151,6 +159,24 @@ class ChannelLoad(msgspec.Struct, forbid_unknown_fields=True):
     frames_per_s: Real
     load_min: Real
     load_max: Real
+    receiver: str = "plant"
+    received: int = 0
+    dropped_overload: int = 0
+    dropped_queue_full: int = 0
+    malformed: int = 0
+    send_failed: int = 0
+
+    def lost(self) -> int:
+        """Frames this receiver lost or could not send."""
+        return self.dropped_overload + self.dropped_queue_full + self.send_failed
+
+    def losses(self) -> str | None:
+        """One line on what this receiver lost on the channel, None if nothing (malformed samples included)."""
+        if not self.lost() and not self.malformed:
+            return None
+        return (f"CAN {self.channel} ({self.receiver}): {self.dropped_overload} frames dropped as bus overload "
+                f"(more than {self.bitrate // 1000} kbit/s carries), {self.dropped_queue_full} with its receive "
+                f"queue full, {self.send_failed} not sent, {self.malformed} malformed samples")
 
     def overload(self) -> str | None:
         """What to say when these frames cannot fit on one classic CAN bus at its bitrate (else None)."""

@@ -28,31 +28,50 @@ Wire format of one frame (one Zenoh sample, little-endian, 24-byte header then d
 CAN FD is not supported: sending an FD frame raises ``ValueError``, as does an id out of
 range or more than 8 data bytes, so what crosses this bus is exactly what a classic
 SocketCAN ``vcan`` would carry. Received messages have ``channel`` set to the bus's
-channel, ``is_rx`` False only for own frames, and ``timestamp`` = receive time
-(``time.time()``); the sender's timestamp of the frame :meth:`recv` returned last is
+channel, ``is_rx`` False only for own frames, and ``timestamp`` = when the frame won the
+emulated wire (``time.time()`` clock, not before its sender's timestamp; on an idle bus about
+when it was sent); the sender's timestamp of the frame :meth:`recv` returned last is
 :attr:`ZenohCanBus.last_sender_timestamp`.
 
 Own frames: a Zenoh subscriber also receives the puts of its own session, so the sender id
 in the payload, not Zenoh's locality, decides what is own. Two buses sharing one session
 therefore exchange frames like two sockets on one ``vcan``, and a bus sees its own frames
 only with ``receive_own_messages=True``.
+
+The wire has a bitrate (docs/can.md). Zenoh carries a hundred times what a 500 kbit/s bus
+can, and a sender cannot be trusted to keep to the bus's rate, so each receiving bus keeps
+its own emulation of the wire (:class:`Wire`): a frame occupies it for its unstuffed bit
+time (:func:`formation.bus.can_frames.frame_bits`), frames that arrive while it is busy wait
+and the lowest arbitration id goes next, as arbitration decides on a real bus, and a frame
+that would wait behind more than ``rx_backlog`` seconds of others is dropped and counted
+as overload: the highest id waiting goes first, so a flood on a high id never displaces a
+lower one. A frame is delivered when it wins the wire, so an idle bus adds no latency and
+no receiver gets more frames than the bus could have carried in that time. The callback
+that does this decodes the 24-byte header only and drops before building a message, so a
+flood costs the receiving process little. A receiver filtered to some ids (a hardware
+acceptance filter) is offered and sees the load of those ids only. Senders keep to the bitrate
+too, as a blocking CAN socket does: :meth:`ZenohCanBus.send` waits while its own frames
+would be more than TX_BACKLOG s ahead of the wire, so an honest node's burst is never
+lost (``paced=False``: a node that ignores the bus, for flood tests).
 """
 
 from __future__ import annotations
 
+import bisect
 import logging
-import queue
 import re
 import secrets
 import struct
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import can
 import zenoh
 from can.typechecking import CanFilters
 
+from .can_frames import BAUDRATE, frame_bits
 from .keys import Keys, check_run_id
 from .rejections import Rejections
 from .session import ZenohOptions, open_session
@@ -61,6 +80,7 @@ log = logging.getLogger(__name__)
 
 WIRE_VERSION = 1
 HEADER = struct.Struct("<BBBxIdQ")
+_unpack_header = HEADER.unpack_from
 FLAG_EXTENDED = 0x01
 FLAG_REMOTE = 0x02
 FLAG_ERROR = 0x04
@@ -69,6 +89,9 @@ MAX_DLC = 8
 MAX_STANDARD_ID = 0x7FF
 MAX_EXTENDED_ID = 0x1FFF_FFFF
 DEFAULT_RX_QUEUE = 10_000
+RX_BACKLOG = 0.05  # s of wire time frames may wait behind before the highest id waiting is dropped (overload)
+TX_BACKLOG = 0.01  # s a paced sender's own frames may be ahead of the wire before send() waits
+RX_LAG = 5.0  # s a receiver may fall behind its frames' send times and still judge them by those
 RELEASE_TIMEOUT = 5.0  # s shutdown() waits for the subscriber's callback thread to end
 _CHANNEL = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
@@ -140,19 +163,93 @@ def decode_frame(payload: bytes) -> tuple[int, int, int, int, float, bytes]:
     return flags, dlc, can_id, sender, timestamp, data
 
 
+def arbitration_key(can_id: int, extended: bool, remote: bool) -> int:
+    """Arbitration order of a frame, lower wins: the bits a controller sends from the id to RTR, 0 dominant.
+
+    Standard: ID10-0, RTR, IDE=0; extended: ID28-18, SRR=1, IDE=1, ID17-0, RTR. So a standard
+    frame beats an extended one of the same base id, and a data frame the remote frame of its id.
+    """
+    if extended:
+        return (can_id >> 18) << 21 | 3 << 19 | (can_id & 0x3FFFF) << 1 | int(remote)
+    return can_id << 21 | int(remote) << 20
+
+
+_BITS = {(ext, dlc): frame_bits(dlc, ext)[0] for ext in (False, True) for dlc in range(MAX_DLC + 1)}
+
+
+def frame_times(bitrate: int) -> dict[tuple[int, int], float]:
+    """Seconds a classic frame (extended 0/1, data bytes) takes on the wire at ``bitrate``, unstuffed: the least it can."""
+    return {(int(ext), dlc): bits / bitrate for (ext, dlc), bits in _BITS.items()}
+
+
+class Wire:
+    """One receiver's emulation of a CAN wire: a frame takes its bit time, the lowest id waiting goes next,
+    and a frame that would wait behind more than ``backlog`` s of others is dropped (overload, highest id first).
+
+    Times are time.monotonic() seconds. Not thread-safe: the bus calls it under its lock.
+    """
+
+    def __init__(self, backlog: float = RX_BACKLOG) -> None:
+        self.backlog = backlog
+        self.free_at = 0.0  # when the frame on the wire ends
+        # (arbitration key, arrival number, arrival, duration, item), in arbitration order
+        self._waiting: list[tuple[int, int, float, float, tuple]] = []
+        self._waiting_time = 0.0  # wire time of the frames waiting
+        self._arrivals = 0
+        self.overload = 0
+        """Frames dropped because the bus could not have carried them (they never reach the receiver)."""
+
+    def offer(self, key: int, duration: float, now: float, item: tuple, out: deque) -> None:
+        """A frame arrives at ``now``: onto the wire (appended to ``out`` with its start) if it is free, else wait or drop."""
+        self.advance(now, out)
+        waiting = self._waiting
+        if not waiting and self.free_at <= now:
+            self.free_at = now + duration
+            out.append((now, item))
+            return
+        if self._waiting_time + duration > self.backlog and (not waiting or key >= waiting[-1][0]):
+            self.overload += 1  # the flood's usual case: it loses to everything waiting (a later arrival loses a tie)
+            return
+        self._arrivals += 1
+        bisect.insort(waiting, (key, self._arrivals, now, duration, item))
+        self._waiting_time += duration
+        while self._waiting_time > self.backlog:
+            self._waiting_time -= waiting.pop()[3]
+            self.overload += 1
+
+    def advance(self, now: float, out: deque) -> None:
+        """Put on the wire, lowest arbitration key first, each waiting frame whose turn came by ``now``."""
+        waiting = self._waiting
+        while waiting and self.free_at <= now:
+            _, _, arrival, duration, item = waiting.pop(0)
+            start = max(self.free_at, arrival)
+            self.free_at = start + duration
+            self._waiting_time -= duration
+            out.append((start, item))
+        if not waiting:
+            self._waiting_time = 0.0  # no float drift left over
+
+    def next_turn(self) -> float | None:
+        """When the next waiting frame gets the wire; None if nothing waits."""
+        return self.free_at if self._waiting else None
+
+
 class ZenohCanBus(can.BusABC):
-    """A CAN bus whose wire is the Zenoh key ``formation/<run>/can/<channel>``.
+    """A CAN bus whose wire is the Zenoh key ``formation/<run>/can/<channel>``, at ``bitrate`` bit/s.
 
     ``session``: use this session and leave it open on :meth:`shutdown` (the caller
     closes it, after the bus); otherwise a session is opened with
     ``open_session(zenoh_options)`` (default :class:`ZenohOptions`: a client of
-    ``tcp/127.0.0.1:7447``) and closed on :meth:`shutdown`. ``bitrate`` is only recorded
-    (there is no arbitration or bus load here). Received frames wait in a queue of
-    ``rx_queue_size`` frames; when it is full new frames are dropped and counted in
-    :attr:`dropped`, so a slow reader never blocks Zenoh's threads. ``can_filters``
-    that each match one identifier become the subscription itself (see :func:`frame_key`);
-    any other filters are applied in software by :class:`can.BusABC`. ``receive=False``
-    makes a send-only node: no subscription at all, :meth:`recv` only times out.
+    ``tcp/127.0.0.1:7447``) and closed on :meth:`shutdown`. ``bitrate`` (default the DBC's,
+    500 kbit/s) is the emulated wire's (see the module docstring): what arrives faster than
+    it carries waits, lowest id first, up to ``rx_backlog`` s, and beyond that is dropped and
+    counted in :attr:`dropped_overload`; :meth:`send` keeps to it unless ``paced=False``.
+    Delivered frames wait for :meth:`recv` in a queue of ``rx_queue_size`` frames; when it is
+    full new frames are dropped and counted in :attr:`dropped_queue_full`, so a slow reader
+    never blocks Zenoh's threads. ``can_filters`` that each match one identifier become the
+    subscription itself (see :func:`frame_key`); any other filters are applied in software by
+    :class:`can.BusABC` (after the wire: those frames still took their time on it).
+    ``receive=False`` makes a send-only node: no subscription at all, :meth:`recv` only times out.
 
     Frames published before another bus's subscription has reached the network are not
     delivered to it (as on a wire a node that is not up yet misses frames): wait for a
@@ -167,8 +264,10 @@ class ZenohCanBus(can.BusABC):
         session: zenoh.Session | None = None,
         zenoh_options: ZenohOptions | None = None,
         receive_own_messages: bool = False,
-        bitrate: int = 500_000,
+        bitrate: int = BAUDRATE,
         rx_queue_size: int = DEFAULT_RX_QUEUE,
+        rx_backlog: float = RX_BACKLOG,
+        paced: bool = True,
         can_filters: CanFilters | None = None,
         receive: bool = True,
         **kwargs: Any,
@@ -179,22 +278,42 @@ class ZenohCanBus(can.BusABC):
             raise ValueError("CAN FD is not supported by the zenoh CAN transport (classic CAN only)")
         if rx_queue_size < 1:
             raise ValueError(f"rx_queue_size must be >= 1, got {rx_queue_size}")
+        if not 0 < int(bitrate) <= 1_000_000:
+            raise ValueError(f"bitrate must be 1..1000000 bit/s (classic CAN), got {bitrate}")
+        if not rx_backlog > 0:
+            raise ValueError(f"rx_backlog must be > 0 s, got {rx_backlog}")
         # can.Bus() turns numeric strings from its config into ints: take them back as text.
         self.channel = check_channel(str(channel))
         self.run = check_run_id(str(run))
         self.key = Keys(self.run).can(self.channel)
-        self.bitrate = bitrate
+        self.bitrate = int(bitrate)
         self.receive_own_messages = receive_own_messages
         self.channel_info = f"Zenoh CAN {self.key}"
-        self.dropped = 0
-        """Frames lost because the receive queue was full."""
+        self.paced = paced
+        self.received = 0
+        """Frames :meth:`recv` returned (before python-can's software filters)."""
+        self.dropped_queue_full = 0
+        """Frames the wire delivered but the full receive queue could not take (a reader too slow)."""
         self.malformed = 0
         """Samples on the key that were not valid frames (ignored)."""
+        self.sent = 0
+        """Frames :meth:`send` published."""
+        self.lag_max = 0.0
+        """Longest a frame took from its sender's send to this bus's callback, s (up to RX_LAG)."""
+        self.send_failed = 0
+        """Frames :meth:`send` refused: the wire stayed busy past its timeout, or Zenoh refused the put."""
         self._rejections = Rejections(log, self.channel_info)
         self.last_sender_timestamp: float | None = None
         """The sender's time.time() at send of the frame :meth:`recv` returned last."""
         self._sender = secrets.randbits(64)
-        self._rx: queue.Queue[tuple[can.Message, float]] = queue.Queue(maxsize=rx_queue_size)
+        self._times = frame_times(self.bitrate)
+        self._wire = Wire(rx_backlog)
+        self._rx: deque[tuple[float, tuple]] = deque()
+        self._rx_size = rx_queue_size
+        self._lock = threading.Lock()  # the wire's and the receive queue's; taken directly in the callback (cheaper)
+        self._cond = threading.Condition(self._lock)
+        self._tx_lock = threading.Lock()
+        self._tx_free_at = 0.0
         self._released = threading.Event()
         self._release_lock = threading.Lock()
         self._rx_thread: threading.Thread | None = None
@@ -221,34 +340,77 @@ class ZenohCanBus(can.BusABC):
         self._can_protocol = can.CanProtocol.CAN_20
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
+    @property
+    def dropped_overload(self) -> int:
+        """Frames dropped because the bus could not have carried them in time (a real bus never delivers them)."""
+        return self._wire.overload
+
+    @property
+    def dropped(self) -> int:
+        """Every frame this bus lost on receive: bus overload and full receive queue."""
+        return self._wire.overload + self.dropped_queue_full
+
+    def counts(self) -> dict[str, int]:
+        """The bus's frame counters by name, as ChannelLoad reports them."""
+        return {"received": self.received, "sent": self.sent, "dropped_overload": self.dropped_overload,
+                "dropped_queue_full": self.dropped_queue_full, "malformed": self.malformed,
+                "send_failed": self.send_failed}
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh callback: rebuild the frame and enqueue it, never blocking."""
-        received = time.time()
+        """Zenoh callback: header only, then the wire decides; never blocks, builds no message (see recv)."""
         self._rx_thread = threading.current_thread()
+        payload = sample.payload.to_bytes()
         try:
-            flags, dlc, can_id, sender, sent, data = decode_frame(sample.payload.to_bytes())
-        except ValueError as exc:
-            self.malformed += 1
-            self._rejections.reject("malformed", f"{self.key}: {exc}")
+            version, flags, dlc, can_id, sent, sender = _unpack_header(payload)
+        except struct.error:
+            version = flags = dlc = 0xFF  # too short: decode_frame says so
+        if (version != WIRE_VERSION or flags & ~_KNOWN_FLAGS or dlc > MAX_DLC
+                or len(payload) != HEADER.size + (0 if flags & FLAG_REMOTE else dlc)):
+            self._malformed(payload)
             return
         own = sender == self._sender
         if own and not self.receive_own_messages:
             return
-        msg = can.Message(
-            timestamp=received,
-            arbitration_id=can_id,
-            is_extended_id=bool(flags & FLAG_EXTENDED),
-            is_remote_frame=bool(flags & FLAG_REMOTE),
-            is_error_frame=bool(flags & FLAG_ERROR),
-            channel=self.channel,
-            dlc=dlc,
-            data=data,
-            is_rx=not own,
-        )
+        remote = flags & FLAG_REMOTE
+        duration = self._times[flags & FLAG_EXTENDED, 0 if remote else dlc]
+        if flags & FLAG_EXTENDED:
+            key = arbitration_key(can_id, True, bool(remote))
+        else:
+            key = can_id << 21 | bool(remote) << 20
+        # The wire runs on send times (the sender's clock: one host), so frames that waited in
+        # this process behind a busy GIL are judged by when they were on the bus, not bunched
+        # up as they are read; a sender's stamp counts at most RX_LAG s back, never ahead.
+        now = time.monotonic()
+        lag = time.time() - sent
+        if not 0.0 <= lag <= RX_LAG:  # NaN, ahead of this clock or too far back
+            lag = RX_LAG if lag > RX_LAG else 0.0
+        if lag > self.lag_max:
+            self.lag_max = lag
+        arrival = now - lag
+        rx = self._rx
+        with self._lock:
+            before = len(rx)
+            self._wire.offer(key, duration, arrival, (flags, dlc, can_id, payload, sent, own), rx)
+            if len(rx) > before:
+                self._trim()
+                self._cond.notify()
+
+    def _malformed(self, payload: bytes) -> None:
+        """Count and note a sample that is no frame."""
+        self.malformed += 1
         try:
-            self._rx.put_nowait((msg, sent))
-        except queue.Full:
-            self.dropped += 1
+            decode_frame(payload)
+            why = "not a frame"
+        except ValueError as exc:
+            why = str(exc)
+        self._rejections.reject("malformed", f"{self.key}: {why}")
+
+    def _trim(self) -> None:
+        """Drop what the receive queue cannot hold, newest first (under the lock)."""
+        rx = self._rx
+        while len(rx) > self._rx_size:
+            rx.pop()
+            self.dropped_queue_full += 1
 
     def _on_released(self) -> None:
         """Zenoh calls this last on a callback thread, once its subscriber is undeclared."""
@@ -272,26 +434,74 @@ class ZenohCanBus(can.BusABC):
         return pub
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        try:
-            msg, sent = self._rx.get(timeout=timeout)
-        except queue.Empty:
-            return None, False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while True:
+                now = time.monotonic()
+                self._wire.advance(now, self._rx)
+                self._trim()
+                if self._rx:
+                    start, (flags, dlc, can_id, payload, sent, own) = self._rx.popleft()
+                    break
+                wait = None if deadline is None else deadline - now
+                if wait is not None and wait <= 0:
+                    return None, False
+                turn = self._wire.next_turn()
+                if turn is not None:
+                    wait = max(turn - now, 0.0) if wait is None else min(wait, max(turn - now, 0.0))
+                self._cond.wait(wait)
+        self.received += 1
         self.last_sender_timestamp = sent
+        wall = time.time()
+        won = wall - (time.monotonic() - start)
+        msg = can.Message(
+            timestamp=max(won, sent) if sent <= wall else won,  # when it won the wire, not before it was sent
+            arbitration_id=can_id,
+            is_extended_id=bool(flags & FLAG_EXTENDED),
+            is_remote_frame=bool(flags & FLAG_REMOTE),
+            is_error_frame=bool(flags & FLAG_ERROR),
+            channel=self.channel,
+            dlc=dlc,
+            data=payload[HEADER.size:],
+            is_rx=not own,
+        )
         return msg, False
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Publish ``msg`` (reliable, blocking congestion control; ``timeout`` is not used).
+    def _pace(self, msg: can.Message, timeout: float | None) -> None:
+        """Wait, as a blocking CAN socket does, while this node's frames are more than TX_BACKLOG s ahead of the wire."""
+        duration = self._times[int(msg.is_extended_id), 0 if msg.is_remote_frame else msg.dlc]
+        with self._tx_lock:  # one transmit queue: concurrent senders wait in turn
+            now = time.monotonic()
+            start = max(self._tx_free_at, now)
+            wait = start - now - TX_BACKLOG
+            if wait > 0:
+                if timeout is not None and wait > timeout:
+                    self.send_failed += 1
+                    raise can.CanOperationError(
+                        f"{self.channel_info}: transmit buffer full: the {self.bitrate} bit/s bus is busy "
+                        f"for {wait * 1e3:.1f} ms more than the {timeout * 1e3:.1f} ms timeout")
+                time.sleep(wait)
+            self._tx_free_at = start + duration
 
-        Raises ValueError for frames classic CAN cannot carry, CanOperationError after
-        :meth:`shutdown` or if Zenoh refuses the put.
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Publish ``msg`` (reliable, blocking congestion control), at most at the bus's bitrate.
+
+        A paced bus waits while its earlier frames still hold the wire for more than TX_BACKLOG s;
+        ``timeout`` bounds that wait (None: as long as it takes). Raises ValueError for frames
+        classic CAN cannot carry, CanOperationError after :meth:`shutdown`, if the wait would
+        exceed ``timeout`` or if Zenoh refuses the put.
         """
         if self._is_shutdown:
             raise can.CanOperationError(f"{self.channel_info}: bus is shut down")
         payload = encode_frame(msg, self._sender, time.time())
+        if self.paced:
+            self._pace(msg, timeout)
         try:
             self._publisher_for(msg).put(payload)
         except zenoh.ZError as exc:
+            self.send_failed += 1
             raise can.CanOperationError(f"{self.channel_info}: {exc}") from exc
+        self.sent += 1
 
     def shutdown(self) -> None:
         """Stop periodic tasks, undeclare the subscriber and publisher, close an own session. Idempotent.

@@ -117,8 +117,10 @@ class Plant:
         self._expected_step = -1
         self._frames = 0
         self._frames_sent = 0
+        self._send_failed = 0
         self._flood_frames = 0
         self.overruns = 0
+        self.bus: can.BusABC | None = None
         self.recorder_alive = False
         self.state: Literal["waiting", "running", "finished", "stopped"] = "waiting"
 
@@ -210,7 +212,9 @@ class Plant:
                 truth = injector.wrap(truth, "truth")
             handles += [*perception, truth, status, stats_pub]
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
-                                          can_filters=[command_filter(i) for i in range(1, sc.n + 1)])
+                                          can_filters=[command_filter(i) for i in range(1, sc.n + 1)],
+                                          bitrate=o.bitrate)
+            self.bus = bus
             info.update(can=transport)
             database()  # load the DBC before the first step, not inside its deadline
             self.channel = getattr(bus, "channel", None) or getattr(bus, "channel_info", "can")
@@ -323,7 +327,13 @@ class Plant:
         """Publish a step's truth and the drivers' status frames (after the next perceptions are out)."""
         truth.put(schemas.encode(msg))
         for frame in self.drivers.status_frames(now, msg.step):
-            bus.send(frame)
+            try:
+                bus.send(frame)
+            except can.CanError as err:  # counted in plant/stats; the run goes on without that status
+                self._send_failed += 1
+                if self._send_failed == 1:
+                    log.error("plant: CAN send failed: %s (further failures are counted)", err)
+                continue
             self._frames_sent += 1
 
     def _lockstep(self, perception, truth, status, bus) -> None:
@@ -395,15 +405,22 @@ class Plant:
         rate = frames / wall if wall > 0 else 0.0
         lo, hi = bus_load(rate, self.opts.bitrate)
         channel = str(self.channel)
+        counts = getattr(self.bus, "counts", dict)()  # the Zenoh transport's; other buses count nothing
         return schemas.PlantStats(
             mode=self.opts.mode, steps=self.world.step_index, wall_s=wall, overruns=self.overruns,
             robots=self.timing.summary(list(range(1, self.sc.n + 1))),
             rejected=self.drivers.rejected_counts(),
             can=[schemas.ChannelLoad(channel=channel, transport=transport, bitrate=self.opts.bitrate,
-                                     frames=frames, frames_per_s=rate, load_min=lo, load_max=hi)],
+                                     frames=frames, frames_per_s=rate, load_min=lo, load_max=hi,
+                                     receiver="plant", received=self._frames,
+                                     dropped_overload=counts.get("dropped_overload", 0),
+                                     dropped_queue_full=counts.get("dropped_queue_full", 0),
+                                     malformed=counts.get("malformed", 0), send_failed=self._send_failed)],
         )
 
     def _log_stats(self, stats: schemas.PlantStats) -> None:
         for ch in stats.can:
             if (note := ch.overload()) is not None:
+                log.warning("plant: %s", note)
+            if (note := ch.losses()) is not None:
                 log.warning("plant: %s", note)

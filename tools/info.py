@@ -24,9 +24,9 @@ from rich.console import Group
 from rich.table import Table
 
 from ..bus.meta import METADATA_PREFIX
-from ..bus.recording import TRUTH_TOPIC, Recording, RecordingError
-from ..bus.schemas import WorldState, decode
-from .report import fmt
+from ..bus.recording import STATS_TOPIC, TRUTH_TOPIC, Recording, RecordingError
+from ..bus.schemas import MessageError, PlantStats, WorldState, decode
+from .report import fmt, recorder_can_loads
 
 
 def topic_counts(path: Path) -> dict[str, int]:
@@ -83,6 +83,7 @@ def recording_info(path: Path) -> dict[str, Any]:
     channels: dict[int, _Channel] = {}
     truth_first: tuple[int, bytes] | None = None
     truth_last: tuple[int, bytes] | None = None
+    stats: bytes | None = None
     with open(rec.path, "rb") as f:
         for schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
             ch = channels.get(channel.id)
@@ -94,7 +95,14 @@ def recording_info(path: Path) -> dict[str, Any]:
                     truth_first = (msg.log_time, msg.data)
                 if truth_last is None or msg.log_time >= truth_last[0]:
                     truth_last = (msg.log_time, msg.data)
+            elif channel.topic == STATS_TOPIC:
+                stats = msg.data
+    can = _can_loads(rec, stats)
     rows = sorted((c.as_dict() for c in channels.values()), key=lambda c: c["topic"])
+    for row in rows:  # CAN frames carry no sequence number: what the recorder's bus dropped is what is missing
+        lost = [c["lost"] for c in can if c["receiver"] == "recorder" and row["topic"] == f"can/{c['channel']}"]
+        if lost:
+            row["missing"] = lost[0]
     start = min((c["first_ns"] for c in rows), default=0)
     end = max((c["last_ns"] for c in rows), default=0)
     truth_count = sum(c["messages"] for c in rows if c["topic"] == TRUTH_TOPIC)
@@ -111,8 +119,38 @@ def recording_info(path: Path) -> dict[str, Any]:
         "messages": sum(c["messages"] for c in rows),
         "start_ns": start, "end_ns": end, "recorded_duration": (end - start) / 1e9,
         "channels": rows,
+        "can": can,
         "truth": _truth(truth_first and truth_first[1], truth_last and truth_last[1], truth_count),
     }
+
+
+def _can_loads(rec: Recording, stats: bytes | None) -> list[dict[str, Any]]:
+    """Each receiver's view of each CAN channel: the plant's (plant/stats) and the recorder's (its metadata)."""
+    loads = []
+    if stats is not None:
+        try:
+            loads += decode(stats, PlantStats).can
+        except MessageError:
+            pass  # an invalid stats message: the recorder's view is still worth showing
+    loads += recorder_can_loads(rec)
+    return [{"channel": c.channel, "receiver": c.receiver, "transport": c.transport, "bitrate": c.bitrate,
+             "frames": c.frames, "received": c.received, "dropped_overload": c.dropped_overload,
+             "dropped_queue_full": c.dropped_queue_full, "send_failed": c.send_failed, "malformed": c.malformed,
+             "lost": c.lost()} for c in loads]
+
+
+def _can_table(info: dict[str, Any]) -> Table:
+    table = Table(title="CAN channels (plant/stats, metadata recorder.can)")
+    for col in ("channel", "receiver", "bitrate", "frames", "received", "bus overload", "queue full", "not sent",
+                "malformed"):
+        table.add_column(col, justify="left" if col in ("channel", "receiver") else "right")
+    for c in info["can"]:
+        table.add_row(c["channel"], c["receiver"], f"{c['bitrate'] // 1000} kbit/s", str(c["frames"]),
+                      str(c["received"]), str(c["dropped_overload"]), str(c["dropped_queue_full"]),
+                      str(c["send_failed"]), str(c["malformed"]), style="red" if c["lost"] else None)
+    table.caption = ("bus overload: frames the receiver's emulated wire could not carry in time (a real bus never "
+                     "delivers them); queue full: delivered while its receive queue was full (docs/can.md)")
+    return table
 
 
 def _size(n: int) -> str:
@@ -181,13 +219,15 @@ def _channel_table(info: dict[str, Any]) -> Table:
                       f"+{(c['last_ns'] - start) / 1e9:.3f}", f"{c['duration']:.3f}", fmt(c["rate"]),
                       fmt(missing), str(c["first_sequence"]), style="red" if missing else None)
     table.caption = ("first/last: log time after the recording's first message, s; missing: sequence numbers "
-                     "never received; first seq > 0: sent before the recorder heard the publisher")
+                     "never received (can/<channel>: frames the recorder's bus dropped); first seq > 0: sent before the recorder heard the publisher")
     return table
 
 
 def info_table(info: dict[str, Any]) -> Group:
     """The summary and the per-channel table of :func:`recording_info`, as one rich renderable."""
     parts = [_summary_table(info), _channel_table(info)]
+    if info.get("can"):
+        parts.append(_can_table(info))
     if info["processes"]:
         parts.append(_process_table(info))
     return Group(*parts)

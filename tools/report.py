@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import numpy as np
 from rich.table import Table
 
 from ..bus.recording import Recording
-from ..bus.schemas import PlantStats
+from ..bus.schemas import ChannelLoad, PlantStats
 from .metrics import Report, compute_report, formation_errors, lyapunov
 from .timeseries import RunSeries, load_series
 
@@ -26,12 +27,25 @@ class Analysis:
     report: Report
 
 
+def recorder_can_loads(rec: Recording) -> list[ChannelLoad]:
+    """The recorder's view of each CAN channel (metadata ``recorder.can``), empty for older recordings."""
+    try:
+        return msgspec.convert(json.loads(rec.metadata.get("recorder", {}).get("can") or "[]"), list[ChannelLoad])
+    except (ValueError, msgspec.ValidationError):
+        return []
+
+
 def analyse(path: str | Path) -> Analysis:
     """Read a recording (file or run directory) and compute everything from it alone."""
-    series = load_series(Recording(path))
+    rec = Recording(path)
+    series = load_series(rec)
     errors = formation_errors(series)
     W = lyapunov(series)
-    return Analysis(series, errors, W, compute_report(series, errors=errors, W=W))
+    report = compute_report(series, errors=errors, W=W)
+    if report.runtime is not None:  # the CAN channels as the recorder saw them, beside the plant's view
+        runtime = msgspec.structs.replace(report.runtime, can=[*report.runtime.can, *recorder_can_loads(rec)])
+        report = msgspec.structs.replace(report, runtime=runtime)
+    return Analysis(series, errors, W, report)
 
 
 def report_dict(report: Report) -> dict:
@@ -77,10 +91,11 @@ def runtime_table(stats: PlantStats) -> Table:
     for r in stats.robots:
         table.add_row(str(r.id), str(r.commands), fmt(r.latency_p50_ms), fmt(r.latency_p99_ms),
                       fmt(r.latency_max_ms), str(r.late), str(r.missed), str(r.timeouts))
-    for ch in stats.can:
-        table.caption = (f"CAN {ch.transport}: {ch.frames} frames, {ch.frames_per_s:.0f}/s = "
-                         f"{ch.load_min:.0%}-{ch.load_max:.0%} of {ch.bitrate // 1000} kbit/s; "
-                         f"driver rejections: {dict(stats.rejected) or 'none'}")
+    lines = [f"CAN {ch.channel} ({ch.receiver}, {re.split(r' on | via | [(]', ch.transport)[0]}): {ch.frames} frames, {ch.frames_per_s:.0f}/s = "
+             f"{ch.load_min:.0%}-{ch.load_max:.0%} of {ch.bitrate // 1000} kbit/s; dropped: bus overload "
+             f"{ch.dropped_overload}, queue full {ch.dropped_queue_full}, not sent {ch.send_failed}; "
+             f"malformed {ch.malformed}" for ch in stats.can]
+    table.caption = "\n".join([*lines, f"driver rejections: {dict(stats.rejected) or 'none'}"])
     return table
 
 
@@ -105,5 +120,7 @@ def notes(report: Report) -> list[str]:
             f"{who} " + ", ".join(f"{k} {n}" for k, n in sorted(kinds.items())) for who, kinds in rejected.items()))
     for ch in report.runtime.can if report.runtime is not None else []:
         if (note := ch.overload()) is not None:
+            out.append(note)
+        if (note := ch.losses()) is not None:
             out.append(note)
     return out
