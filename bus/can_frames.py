@@ -15,8 +15,12 @@ All signals are little-endian (Intel); bit n is bit n % 8 of data byte n // 8.
     bits 53-55  reserved, sent as 0
     bits 56-63  Checksum  uint8            CRC-8 SAE J1850 of the ID (2 bytes LE) + bytes 0-6
 
-``DriverStatus_<n>``, ID 0x180 + n (like TPDO1), driver n -> agent n, DLC 8. ``Step`` is
-cut to 12 bits so that an 8-bit fault byte fits::
+``DriverStatus_<n>``, ID 0x180 + n (like TPDO1), driver n -> agent n, DLC 8, one per plant
+step k, sent right after ``plant/truth`` of step k: what driver n applied over step k, the
+forces that truth holds and the plant integrated from k to k + 1 (so the two agree for every
+step, in realtime as in lockstep; docs/can.md), with the ``Step`` of the command those forces
+came from and the faults at that moment. ``Step`` is cut to 12 bits so that an 8-bit fault
+byte fits::
 
     bits  0-15  F1Applied  int16, 0.001 N  force applied to wheel 1
     bits 16-31  F2Applied  int16, 0.001 N  force applied to wheel 2
@@ -127,8 +131,8 @@ _COMMAND = (
     _CHECKSUM,
 )
 _STATUS = (
-    _force("F1Applied", 0, "force applied to wheel 1"),
-    _force("F2Applied", 16, "force applied to wheel 2"),
+    _force("F1Applied", 0, "force applied to wheel 1 over the plant step (as plant/truth f1 of that step)"),
+    _force("F2Applied", 16, "force applied to wheel 2 over the plant step (as plant/truth f2 of that step)"),
     _Signal("Step", 32, 12, "Step of the command applied, mod 4096"),
     _Signal("Alive", 44, 4, "plant step of this status, mod 16"),
     *(
@@ -141,7 +145,8 @@ _LAYOUTS: dict[FrameKind, tuple[_Signal, ...]] = {"command": _COMMAND, "status":
 _SENDERS: dict[FrameKind, tuple[str, str]] = {"command": ("Agent", "Driver"), "status": ("Driver", "Agent")}
 _MESSAGE_COMMENTS: dict[FrameKind, str] = {
     "command": "wheel forces of robot {n} for its motor driver, one frame per control step",
-    "status": "what motor driver {n} applies, sent by the plant once per control step",
+    "status": ("what motor driver {n} applied over one plant step (the forces of plant/truth for that step), "
+               "sent by the plant once per step after that truth"),
 }
 
 

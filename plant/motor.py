@@ -19,6 +19,7 @@ agent computed for it, as in `formation sim`.
 from __future__ import annotations
 
 from collections import Counter
+from typing import NamedTuple
 
 import can
 import numpy as np
@@ -42,6 +43,15 @@ _FAULT_OF_REJECTION: dict[str, Fault] = {
     "alive_skip": Fault.ALIVE_SKIP,
     "stale": Fault.STALE_COMMAND,
 }
+
+
+class Applied(NamedTuple):
+    """What the drivers apply at one instant, per robot: forces (N), the Step of the command and the Fault bits."""
+
+    f1: FloatArray
+    f2: FloatArray
+    step: NDArray[np.int64]
+    faults: NDArray[np.int64]
 
 
 class DriverBank:
@@ -136,12 +146,22 @@ class DriverBank:
         )
         return f1, f2, faults.astype(np.int64)
 
-    def status_frames(self, now: float, step: int) -> list[can.Message]:
-        """One DriverStatus frame per robot for plant step `step` (its Alive is step mod 16); clears the error flags."""
+    def snapshot(self, now: float) -> Applied:
+        """What `applied` gives at `now`, with each robot's command Step, kept for the status frames of that step."""
         f1, f2, faults = self.applied(now)
+        return Applied(f1, f2, self.step.copy(), faults)
+
+    def status_frames(self, now: float | Applied, step: int) -> list[can.Message]:
+        """One DriverStatus frame per robot for plant step `step` (its Alive is step mod 16); clears the error flags.
+
+        Given a `snapshot` (the one the step's truth was made from) the frames report exactly
+        those forces, Steps and faults; given a time, what the drivers apply then.
+        """
+        a = now if isinstance(now, Applied) else self.snapshot(now)
         frames = [
-            encode_status(DriverStatus(i + 1, float(f1[i]), float(f2[i]), int(self.step[i]), step, Fault(int(faults[i]))))
+            encode_status(DriverStatus(i + 1, float(a.f1[i]), float(a.f2[i]), int(a.step[i]), step,
+                                       Fault(int(a.faults[i]))))
             for i in range(self.n)
         ]
-        self.events[:] = 0
+        self.events &= ~a.faults  # the errors reported; any seen since the snapshot wait for the next status
         return frames

@@ -35,7 +35,7 @@ from ..bus.scenario import Scenario, ScenarioError
 from ..bus.session import ZenohOptions, open_session
 from ..bus.wire import perception_messages, truth_message
 from . import LOCKSTEP_TIMEOUT
-from .motor import DriverBank
+from .motor import Applied, DriverBank
 from .world import World
 
 log = logging.getLogger("formation.plant")
@@ -119,6 +119,7 @@ class Plant:
         self._frames_sent = 0
         self._send_failed = 0
         self._flood_frames = 0
+        self._applied: tuple[int, Applied] | None = None  # the step whose truth was made last, and its forces
         self.overruns = 0
         self.bus: can.BusABC | None = None
         self.recorder_alive = False
@@ -317,16 +318,26 @@ class Plant:
     def _apply_and_advance(self, k: int, t: float, now: float) -> schemas.WorldState:
         """Apply the drivers' forces to step k's state and integrate; return its truth (to publish)."""
         with self._cond:
-            f1, f2, _faults = self.drivers.applied(now)
+            self._applied = (k, applied := self.drivers.snapshot(now))
+        f1, f2 = applied.f1, applied.f2
         msg = truth_message(k, t, self.world.state, f1, f2, self.world.contacts())
         if k < self.sc.steps:
             self.world.advance(f1, f2)
         return msg
 
     def _publish_truth(self, truth, bus, msg: schemas.WorldState, now: float) -> None:
-        """Publish a step's truth and the drivers' status frames (after the next perceptions are out)."""
+        """Publish a step's truth and the drivers' status frames (after the next perceptions are out).
+
+        The status frames report what the truth was integrated with (the snapshot
+        _apply_and_advance took), not what the drivers apply by now: in realtime a command may
+        have arrived in between, and a DriverStatus must agree with plant/truth for its step.
+        """
         truth.put(schemas.encode(msg))
-        for frame in self.drivers.status_frames(now, msg.step):
+        with self._cond:
+            made = self._applied
+            frames = self.drivers.status_frames(made[1] if made is not None and made[0] == msg.step else now,
+                                                msg.step)
+        for frame in frames:
             try:
                 bus.send(frame)
             except can.CanError as err:  # counted in plant/stats; the run goes on without that status

@@ -3,7 +3,8 @@
 In process, over a real Zenoh router on loopback: the emulated wire's arbitration and
 overload, a flood from a node that ignores the bus, a paced sender's burst. Distributed
 (formation run): a second real ZenohCanBus on the run's router floods 50,000 frames on a
-high id and 50,000 on random higher ids with valid checksums while a lockstep run goes on.
+high id and 50,000 on random higher ids with valid checksums while a lockstep run goes on,
+and every DriverStatus of a realtime run equals plant/truth for its step.
 """
 
 from __future__ import annotations
@@ -24,10 +25,12 @@ import numpy as np
 import pytest
 
 from formation.bus import schemas
-from formation.bus.can_frames import BAUDRATE, COMMAND_BASE, STATUS_BASE, frame_bits
+from formation.bus.can_frames import (BAUDRATE, COMMAND_BASE, STATUS_BASE, Fault, WheelCommand, decode_frame,
+                                       encode_command, frame_bits, quantize_force)
 from formation.bus.recording import Recording
 from formation.bus.session import client_options
 from formation.bus.zenoh_can import RX_BACKLOG, TX_BACKLOG, Wire, ZenohCanBus, arbitration_key
+from formation.plant.motor import DriverBank
 from formation.tools.cli import main
 from formation.tools.info import recording_info
 from formation.tools.report import analyse, notes
@@ -292,3 +295,44 @@ def test_a_flood_from_another_node_during_a_lockstep_run(tmp_path: Path) -> None
           f"{span:.2f} s (the bus carries {span / FRAME_S:.0f}), dropped {mine[0]['dropped_overload']} "
           f"as overload, {mine[0]['dropped_queue_full']} with its queue full")
     assert during >= 0.25 * before, "the plant kept stepping through the flood"
+
+
+# ---- DriverStatus agrees with plant/truth -----------------------------------------------------
+
+
+def test_a_status_reports_the_snapshot_its_truth_was_made_from() -> None:
+    """A command (and an error) that arrive between the truth and the status frames go into the next status."""
+    bank = DriverBank(2, np.full(2, 20.0), watchdog=0.05)
+    bank.accept(encode_command(WheelCommand(1, 1.0, -1.0, 7, 0)), now=0.0)
+    snap = bank.snapshot(0.001)  # what the truth of the step is made from
+    bank.accept(encode_command(WheelCommand(1, 5.0, -5.0, 8, 1)), now=0.002)
+    bad = encode_command(WheelCommand(2, 1.0, 1.0, 8, 0))
+    bad.data[0] ^= 1
+    bank.accept(bad, now=0.002)
+    first = [decode_frame(f) for f in bank.status_frames(snap, step=3)]
+    assert (first[0].f1, first[0].f2, first[0].step, first[0].alive) == (1.0, -1.0, 7, 3)
+    assert first[1].faults == Fault.WATCHDOG, "the checksum error came after the snapshot"
+    second = [decode_frame(f) for f in bank.status_frames(bank.snapshot(0.003), step=4)]
+    assert (second[0].f1, second[0].f2, second[0].step) == (5.0, -5.0, 8)
+    assert second[1].faults == Fault.WATCHDOG | Fault.CHECKSUM_ERROR
+
+
+@pytest.mark.distributed
+def test_every_driver_status_equals_the_truth_of_its_step_in_realtime(tmp_path: Path) -> None:
+    assert main(["run", str(SCENARIOS / "formation.toml"), "-o", str(tmp_path), "-q", "--no-plots",
+                 "--mode", "realtime", "--set", "duration=3"]) == 0
+    rec = Recording(tmp_path)
+    truth = sorted((r.message for r in rec.messages(["plant/truth"])), key=lambda m: m.step)
+    assert [m.step for m in truth] == list(range(rec.scenario.steps + 1))
+    status: dict[int, list[schemas.CanFrame]] = {}
+    for r in rec.messages(["can/can0"]):
+        if r.message.name.startswith("DriverStatus_"):
+            status.setdefault(r.message.arbitration_id - STATUS_BASE, []).append(r.message)
+    differ = 0
+    for robot, frames in sorted(status.items()):
+        assert len(frames) == len(truth), f"robot {robot}: one DriverStatus per step"
+        for m, f in zip(truth, frames):
+            assert f.signals["Alive"] == m.step % 16, "in step order"
+            want = quantize_force([m.f1[robot - 1], m.f2[robot - 1]])
+            differ += (f.signals["F1Applied"], f.signals["F2Applied"]) != tuple(want)
+    assert differ == 0, f"{differ} of {sum(map(len, status.values()))} DriverStatus frames differ from plant/truth"
