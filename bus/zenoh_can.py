@@ -298,6 +298,7 @@ class ZenohCanBus(can.BusABC):
         """Samples on the key that were not valid frames (ignored)."""
         self.sent = 0
         """Frames :meth:`send` published."""
+        self._lag = 0.0  # how far behind its sender the frame the callback read last was, s
         self.lag_max = 0.0
         """Longest a frame took from its sender's send to this bus's callback, s (up to RX_LAG)."""
         self.send_failed = 0
@@ -386,6 +387,7 @@ class ZenohCanBus(can.BusABC):
             lag = RX_LAG if lag > RX_LAG else 0.0
         if lag > self.lag_max:
             self.lag_max = lag
+        self._lag = lag
         arrival = now - lag
         rx = self._rx
         with self._lock:
@@ -438,7 +440,9 @@ class ZenohCanBus(can.BusABC):
         with self._cond:
             while True:
                 now = time.monotonic()
-                self._wire.advance(now, self._rx)
+                # The wire's clock is the send time of what the callback reads now: a receiver that
+                # lags gets no more frames than the bus carried while they were sent.
+                self._wire.advance(now - self._lag, self._rx)
                 self._trim()
                 if self._rx:
                     start, (flags, dlc, can_id, payload, sent, own) = self._rx.popleft()
@@ -448,6 +452,7 @@ class ZenohCanBus(can.BusABC):
                     return None, False
                 turn = self._wire.next_turn()
                 if turn is not None:
+                    turn += self._lag
                     wait = max(turn - now, 0.0) if wait is None else min(wait, max(turn - now, 0.0))
                 self._cond.wait(wait)
         self.received += 1
