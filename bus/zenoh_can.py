@@ -186,20 +186,24 @@ class Wire:
     """One receiver's emulation of a CAN wire: a frame takes its bit time, the lowest id waiting goes next,
     and a frame that would wait behind more than ``backlog`` s of others is dropped (overload, highest id first).
 
-    Times are time.monotonic() seconds. Not thread-safe: the bus calls it under its lock.
+    A node's own frames leave in the order it sent them (one transmit queue, as SocketCAN
+    has): a frame waits behind its sender's earlier frames, so it competes with at least
+    their arbitration key. Times are time.monotonic() seconds. Not thread-safe: the bus calls
+    it under its lock.
     """
 
     def __init__(self, backlog: float = RX_BACKLOG) -> None:
         self.backlog = backlog
         self.free_at = 0.0  # when the frame on the wire ends
-        # (arbitration key, arrival number, arrival, duration, item), in arbitration order
-        self._waiting: list[tuple[int, int, float, float, tuple]] = []
+        # (arbitration key, arrival number, arrival, duration, sender, item), in arbitration order
+        self._waiting: list[tuple[int, int, float, float, int, tuple]] = []
         self._waiting_time = 0.0  # wire time of the frames waiting
+        self._senders: dict[int, list] = {}  # sender -> [frames waiting, key of its last one]
         self._arrivals = 0
         self.overload = 0
         """Frames dropped because the bus could not have carried them (they never reach the receiver)."""
 
-    def offer(self, key: int, duration: float, now: float, item: tuple, out: deque) -> None:
+    def offer(self, key: int, duration: float, now: float, item: tuple, out: deque, sender: int = 0) -> None:
         """A frame arrives at ``now``: onto the wire (appended to ``out`` with its start) if it is free, else wait or drop."""
         self.advance(now, out)
         waiting = self._waiting
@@ -207,24 +211,42 @@ class Wire:
             self.free_at = now + duration
             out.append((now, item))
             return
+        queued = self._senders.get(sender)
+        if queued is not None and queued[1] > key:
+            key = queued[1]  # behind its sender's earlier frame: no overtaking within one node
         if self._waiting_time + duration > self.backlog and (not waiting or key >= waiting[-1][0]):
             self.overload += 1  # the flood's usual case: it loses to everything waiting (a later arrival loses a tie)
             return
         self._arrivals += 1
-        bisect.insort(waiting, (key, self._arrivals, now, duration, item))
+        bisect.insort(waiting, (key, self._arrivals, now, duration, sender, item))
+        if queued is None:
+            self._senders[sender] = [1, key]
+        else:
+            queued[0] += 1
+            queued[1] = key
         self._waiting_time += duration
         while self._waiting_time > self.backlog:
-            self._waiting_time -= waiting.pop()[3]
+            dropped = waiting.pop()
+            self._waiting_time -= dropped[3]
+            self._gone(dropped[4])
             self.overload += 1
+
+    def _gone(self, sender: int) -> None:
+        """One of ``sender``'s waiting frames left (on the wire or dropped)."""
+        queued = self._senders[sender]
+        queued[0] -= 1
+        if not queued[0]:
+            del self._senders[sender]
 
     def advance(self, now: float, out: deque) -> None:
         """Put on the wire, lowest arbitration key first, each waiting frame whose turn came by ``now``."""
         waiting = self._waiting
         while waiting and self.free_at <= now:
-            _, _, arrival, duration, item = waiting.pop(0)
+            _, _, arrival, duration, sender, item = waiting.pop(0)
             start = max(self.free_at, arrival)
             self.free_at = start + duration
             self._waiting_time -= duration
+            self._gone(sender)
             out.append((start, item))
         if not waiting:
             self._waiting_time = 0.0  # no float drift left over
@@ -392,7 +414,7 @@ class ZenohCanBus(can.BusABC):
         rx = self._rx
         with self._lock:
             before = len(rx)
-            self._wire.offer(key, duration, arrival, (flags, dlc, can_id, payload, sent, own), rx)
+            self._wire.offer(key, duration, arrival, (flags, dlc, can_id, payload, sent, own), rx, sender)
             if len(rx) > before:
                 self._trim()
                 self._cond.notify()

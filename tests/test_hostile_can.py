@@ -94,17 +94,26 @@ def collect(rx: ZenohCanBus, until: Callable[[], bool], quiet: float = 0.5) -> l
 def test_the_wire_lets_the_lowest_id_go_next_and_drops_the_highest_on_overload() -> None:
     wire, out = Wire(backlog=3 * FRAME_S + 1e-9), deque()
     key = {i: arbitration_key(i, False, False) for i in (0x100, 0x201, 0x7FF)}
-    wire.offer(key[0x7FF], FRAME_S, 0.0, ("a",), out)  # idle wire: on it at once
+    flooder, agent, other = 1, 2, 3  # sender ids
+    wire.offer(key[0x7FF], FRAME_S, 0.0, ("a",), out, flooder)  # idle wire: on it at once
     for name in "bcd":
-        wire.offer(key[0x7FF], FRAME_S, 1e-6, (name,), out)  # wait: the wire is busy
-    wire.offer(key[0x7FF], FRAME_S, 2e-6, ("e",), out)  # a fourth would wait too long: dropped at once
-    wire.offer(key[0x201], FRAME_S, 3e-6, ("cmd",), out)  # wins over every 0x7FF waiting; the last of them goes
-    wire.offer(key[0x100], FRAME_S, 4e-6, ("low",), out)
+        wire.offer(key[0x7FF], FRAME_S, 1e-6, (name,), out, flooder)  # wait: the wire is busy
+    wire.offer(key[0x7FF], FRAME_S, 2e-6, ("e",), out, flooder)  # a fourth would wait too long: dropped at once
+    wire.offer(key[0x201], FRAME_S, 3e-6, ("cmd",), out, agent)  # wins over every 0x7FF waiting; the last goes
+    wire.offer(key[0x100], FRAME_S, 4e-6, ("low",), out, other)
     assert [item for _, (item,) in out] == ["a"] and wire.overload == 3
     wire.advance(10.0, out)
     assert [item for _, (item,) in out] == ["a", "low", "cmd", "b"]
     starts = [t for t, _ in out]
     assert np.allclose(np.diff(starts), FRAME_S), "back to back, one frame time each"
+    # One node's frames keep their order (one transmit queue): its 0x100 waits behind its 0x7FF.
+    wire, out = Wire(), deque()
+    wire.offer(key[0x201], FRAME_S, 0.0, ("busy",), out, agent)
+    wire.offer(key[0x7FF], FRAME_S, 1e-6, ("first",), out, flooder)
+    wire.offer(key[0x100], FRAME_S, 2e-6, ("second",), out, flooder)
+    wire.offer(key[0x201], FRAME_S, 3e-6, ("cmd",), out, agent)
+    wire.advance(10.0, out)
+    assert [item for _, (item,) in out] == ["busy", "cmd", "first", "second"]
     # Standard beats extended of the same base id, data beats remote.
     assert arbitration_key(0x123, False, False) < arbitration_key(0x123, False, True) \
         < arbitration_key(0x123 << 18, True, False) < arbitration_key((0x123 << 18) + 1, True, False) \
