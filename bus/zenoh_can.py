@@ -42,11 +42,14 @@ The wire has a bitrate (docs/can.md). Zenoh carries a hundred times what a 500 k
 can, and a sender cannot be trusted to keep to the bus's rate, so each receiving bus keeps
 its own emulation of the wire (:class:`Wire`): a frame occupies it for its unstuffed bit
 time (:func:`formation.bus.can_frames.frame_bits`), frames that arrive while it is busy wait
-and the lowest arbitration id goes next, as arbitration decides on a real bus, and a frame
+and the lowest arbitration id goes next, as arbitration decides on a real bus (one node's
+frames in the order it sent them: one transmit queue), and a frame
 that would wait behind more than ``rx_backlog`` seconds of others is dropped and counted
 as overload: the highest id waiting goes first, so a flood on a high id never displaces a
 lower one. A frame is delivered when it wins the wire, so an idle bus adds no latency and
-no receiver gets more frames than the bus could have carried in that time. The callback
+no receiver gets more frames than the bus could have carried in that time. The wire runs
+on the senders' send times (the header's timestamp, at most RX_LAG s back), so a receiver
+whose callback lags behind is not misled into dropping real frames. The callback
 that does this decodes the 24-byte header only and drops before building a message, so a
 flood costs the receiving process little. A receiver filtered to some ids (a hardware
 acceptance filter) is offered and sees the load of those ids only. Senders keep to the bitrate
