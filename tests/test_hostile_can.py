@@ -28,8 +28,9 @@ from formation.bus import schemas
 from formation.bus.can_frames import (BAUDRATE, COMMAND_BASE, STATUS_BASE, Fault, WheelCommand, decode_frame,
                                        encode_command, frame_bits, quantize_force)
 from formation.bus.recording import Recording
-from formation.bus.session import client_options
-from formation.bus.zenoh_can import RX_BACKLOG, TX_BACKLOG, Wire, ZenohCanBus, arbitration_key
+from formation.bus.keys import Keys
+from formation.bus.session import client_options, open_session
+from formation.bus.zenoh_can import RX_BACKLOG, RX_LAG, TX_BACKLOG, Wire, ZenohCanBus, arbitration_key, encode_frame
 from formation.plant.motor import DriverBank
 from formation.tools.cli import main
 from formation.tools.info import recording_info
@@ -196,6 +197,23 @@ def test_a_full_wire_refuses_a_send_with_a_timeout(make_bus: Callable[..., Zenoh
     assert tx.send_failed == 1 and tx.sent >= TX_BACKLOG / FRAME_S
 
 
+@pytest.mark.parametrize("stamp", [float("nan"), float("inf"), -float("inf"), 0.0, 1e300])
+def test_a_lying_send_time_is_clamped_and_the_frame_still_counts(
+        endpoint: str, run_id: str, make_bus: Callable[..., ZenohCanBus], stamp: float) -> None:
+    rx, probe = make_bus(), make_bus()
+    sync(probe, rx)
+    session = open_session(client_options(endpoint))
+    try:
+        session.put(Keys(run_id).can("can0") + "/123", encode_frame(frame(0x123, 7), sender=99, timestamp=stamp))
+        got = rx.recv(5.0)
+    finally:
+        session.close()
+    assert got is not None and got.arbitration_id == 0x123 and int.from_bytes(got.data, "little") == 7
+    assert 0.0 <= rx.lag_max <= RX_LAG and rx.dropped == 0 and rx.malformed == 0
+    probe.send(frame(0x124))
+    assert rx.recv(5.0) is not None, "the bus goes on"
+
+
 # ---- a flood against a live run --------------------------------------------------------------
 
 # A second node on the run's router: 50,000 frames on 0x7FF as fast as it can, then 50,000 on random
@@ -204,7 +222,8 @@ FLOODER = textwrap.dedent(
     """
     import json, random, sys, time, can
     from formation.bus.can_frames import crc8_j1850
-    from formation.bus.session import client_options
+    from formation.bus.keys import Keys
+from formation.bus.session import client_options, open_session
     from formation.bus.zenoh_can import ZenohCanBus
     endpoint, run, n, low = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4], 16)
     rng = random.Random(7)
