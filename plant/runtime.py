@@ -40,7 +40,7 @@ from ..bus.rejections import Rejections
 from ..bus.scenario import Scenario, ScenarioError
 from ..bus.session import ZenohOptions, open_session
 from ..bus.wire import perception_messages, truth_message
-from .motor import DriverBank
+from .motor import Applied, DriverBank
 from .world import World
 
 log = logging.getLogger("formation.plant")
@@ -126,8 +126,11 @@ class Plant:
         self._expected_step = -1
         self._frames = 0
         self._frames_sent = 0
+        self._send_failed = 0
         self._flood_frames = 0
+        self._applied: tuple[int, Applied] | None = None  # the step whose truth was made last, and its forces
         self.overruns = 0
+        self.bus: can.BusABC | None = None
         self.recorder_alive = False
         self.limits = checks.Limits.of(sc)
         self.tokens = Rejections(log, "plant: liveliness tokens")
@@ -225,7 +228,9 @@ class Plant:
                 truth = injector.wrap(truth, "truth")
             handles += [*perception, truth, status, stats_pub]
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
-                                          can_filters=[command_filter(i) for i in range(1, sc.n + 1)])
+                                          can_filters=[command_filter(i) for i in range(1, sc.n + 1)],
+                                          bitrate=o.bitrate)
+            self.bus = bus
             info.update(can=transport)
             database()  # load the DBC before the first step, not inside its deadline
             self.channel = getattr(bus, "channel", None) or getattr(bus, "channel_info", "can")
@@ -364,17 +369,33 @@ class Plant:
     def _apply_and_advance(self, k: int, t: float, now: float) -> schemas.WorldState:
         """Apply the drivers' forces to step k's state and integrate; return its truth (to publish)."""
         with self._cond:
-            f1, f2, _faults = self.drivers.applied(now)
+            self._applied = (k, applied := self.drivers.snapshot(now))
+        f1, f2 = applied.f1, applied.f2
         msg = truth_message(k, t, self.world.state, f1, f2, self.world.contacts())
         if k < self.sc.steps:
             self.world.advance(f1, f2)
         return msg
 
     def _publish_truth(self, truth, bus, msg: schemas.WorldState, now: float) -> None:
-        """Publish a step's truth and the drivers' status frames (after the next perceptions are out)."""
+        """Publish a step's truth and the drivers' status frames (after the next perceptions are out).
+
+        The status frames report what the truth was integrated with (the snapshot
+        _apply_and_advance took), not what the drivers apply by now: in realtime a command may
+        have arrived in between, and a DriverStatus must agree with plant/truth for its step.
+        """
         truth.put(schemas.encode(msg))
-        for frame in self.drivers.status_frames(now, msg.step):
-            bus.send(frame)
+        with self._cond:
+            made = self._applied
+            frames = self.drivers.status_frames(made[1] if made is not None and made[0] == msg.step else now,
+                                                msg.step)
+        for frame in frames:
+            try:
+                bus.send(frame)
+            except can.CanError as err:  # counted in plant/stats; the run goes on without that status
+                self._send_failed += 1
+                if self._send_failed == 1:
+                    log.error("plant: CAN send failed: %s (further failures are counted)", err)
+                continue
             self._frames_sent += 1
 
     def _lockstep(self, perception, truth, status, bus) -> None:
@@ -434,15 +455,22 @@ class Plant:
         rate = frames / wall if wall > 0 else 0.0
         lo, hi = bus_load(rate, self.opts.bitrate)
         channel = str(self.channel)
+        counts = getattr(self.bus, "counts", dict)()  # the Zenoh transport's; other buses count nothing
         return schemas.PlantStats(
             mode=self.opts.mode, steps=self.world.step_index, wall_s=wall, overruns=self.overruns,
             robots=self.timing.summary(list(range(1, self.sc.n + 1))),
             rejected=self.drivers.rejected_counts(),
             can=[schemas.ChannelLoad(channel=channel, transport=transport, bitrate=self.opts.bitrate,
-                                     frames=frames, frames_per_s=rate, load_min=lo, load_max=hi)],
+                                     frames=frames, frames_per_s=rate, load_min=lo, load_max=hi,
+                                     receiver="plant", received=self._frames,
+                                     dropped_overload=counts.get("dropped_overload", 0),
+                                     dropped_queue_full=counts.get("dropped_queue_full", 0),
+                                     malformed=counts.get("malformed", 0), send_failed=self._send_failed)],
         )
 
     def _log_stats(self, stats: schemas.PlantStats) -> None:
         for ch in stats.can:
             if (note := ch.overload()) is not None:
+                log.warning("plant: %s", note)
+            if (note := ch.losses()) is not None:
                 log.warning("plant: %s", note)
