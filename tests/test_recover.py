@@ -60,7 +60,7 @@ def test_a_file_cut_in_its_summary_loses_no_message(finished: Path, tmp_path: Pa
     assert _messages(tmp_path / "out.mcap") == _messages(finished)
 
 
-def test_a_damaged_chunk_stops_the_copy_there(finished: Path, tmp_path: Path) -> None:
+def test_a_damaged_chunk_is_skipped_and_the_copy_goes_on(finished: Path, tmp_path: Path) -> None:
     data = bytearray(finished.read_bytes())
     with open(finished, "rb") as f:  # the middle of the middle chunk, wherever the flushes put the chunks
         chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
@@ -70,8 +70,12 @@ def test_a_damaged_chunk_stops_the_copy_there(finished: Path, tmp_path: Path) ->
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data[: int(len(data) * 0.8)]))
     r = recover(bad, tmp_path / "out.mcap")
-    assert not r.complete and r.bytes_read <= pos
-    assert set(_messages(tmp_path / "out.mcap")) <= set(_messages(finished))
+    assert not r.complete and "cut off" in r.stopped and r.bytes_read > pos, "on past the damage, up to the cut"
+    assert len(r.skipped) == 1 and f"chunk at byte {mid.chunk_start_offset}" in r.skipped[0]
+    got = _messages(tmp_path / "out.mcap")
+    assert set(got) <= set(_messages(finished))
+    after = [m for m in got if m[1] > mid.message_end_time]
+    assert after and not [m for m in got if mid.message_start_time < m[1] < mid.message_end_time]
 
 
 def test_cli(finished: Path, tmp_path: Path) -> None:

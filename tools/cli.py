@@ -522,7 +522,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    """Salvage an unfinished recording (recorder killed) into a finished MCAP file."""
+    """Salvage an unfinished (recorder killed) or damaged recording into a finished MCAP file."""
     from datetime import datetime, timezone
 
     from ..bus.recover import recover
@@ -548,6 +548,8 @@ def cmd_recover(args: argparse.Namespace) -> int:
                   f"{r.metadata} metadata records: {span:.3f} s, {when(r.first_log_time_ns)} .. "
                   f"{when(r.last_log_time_ns)}")
     console.print(f"read {r.bytes_read} of {r.file_size} bytes; stopped: {escape(r.stopped)}")
+    for what in r.skipped:
+        console.print(f"skipped: {escape(what)}", highlight=False)
     print(out)
     return 0
 
@@ -815,7 +817,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the comparison as JSON instead of tables")
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("recover", help="salvage an unfinished recording (recorder killed) into a finished MCAP file")
+    p = sub.add_parser("recover", help="salvage an unfinished (recorder killed) or damaged recording into a finished "
+                                       "MCAP file: every intact chunk, damaged ones skipped and named")
     p.add_argument("run", type=Path, help="run directory or .mcap file")
     p.add_argument("-o", "--output", type=Path, help="output file (default <name>.recovered.mcap beside it)")
     p.add_argument("--force", action="store_true", help="overwrite --output")

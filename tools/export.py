@@ -88,7 +88,7 @@ def export_can(recording_path: Path, out: Path, *, channel: str | None = None, f
         raise FileExistsError(f"{out} exists (use force to overwrite)")
     rec = Recording(recording_path)
     numbers = can_channels(rec.topics, channel)
-    counts = topic_counts(rec.path)
+    counts = topic_counts(rec)
     total = sum(counts.get(CAN_PREFIX + name, 0) for name in numbers)
     if total == 0:
         raise ValueError(f"{rec.path} has no CAN frames{_where(rec, channel)}")

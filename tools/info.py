@@ -19,24 +19,18 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from mcap.reader import make_reader
 from rich.console import Group
 from rich.table import Table
 
 from ..bus.meta import METADATA_PREFIX
 from ..bus.recording import TRUTH_TOPIC, Recording, RecordingError
-from ..bus.schemas import WorldState, decode
+from ..bus.schemas import MessageError, WorldState, decode
 from .report import fmt
 
 
-def topic_counts(path: Path) -> dict[str, int]:
+def topic_counts(path: Path | Recording) -> dict[str, int]:
     """Messages per topic from the file's summary statistics (no pass over the messages)."""
-    with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
-    if summary is None or summary.statistics is None:
-        raise RecordingError(f"{path}: MCAP file has no summary statistics (unfinished recording?)")
-    counts = summary.statistics.channel_message_counts
-    return {c.topic: counts.get(c.id, 0) for c in summary.channels.values()}
+    return (path if isinstance(path, Recording) else Recording(path)).channel_counts()
 
 
 class _Channel:
@@ -68,10 +62,13 @@ class _Channel:
         }
 
 
-def _truth(first: bytes | None, last: bytes | None, count: int) -> dict[str, Any] | None:
+def _truth(path: Path, first: bytes | None, last: bytes | None, count: int) -> dict[str, Any] | None:
     if first is None or last is None:
         return None
-    a, b = decode(first, WorldState), decode(last, WorldState)
+    try:
+        a, b = decode(first, WorldState), decode(last, WorldState)
+    except MessageError as err:
+        raise RecordingError(f"{path}: {TRUTH_TOPIC}: {err}") from None
     return {"first_step": a.step, "last_step": b.step, "first_t": a.t, "last_t": b.t,
             "missing_steps": max(b.step - a.step + 1 - count, 0)}
 
@@ -83,17 +80,16 @@ def recording_info(path: Path) -> dict[str, Any]:
     channels: dict[int, _Channel] = {}
     truth_first: tuple[int, bytes] | None = None
     truth_last: tuple[int, bytes] | None = None
-    with open(rec.path, "rb") as f:
-        for schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
-            ch = channels.get(channel.id)
-            if ch is None:
-                ch = channels[channel.id] = _Channel(channel.topic, schema.name if schema else "")
-            ch.add(msg.log_time, msg.sequence)
-            if channel.topic == TRUTH_TOPIC:
-                if truth_first is None or msg.log_time < truth_first[0]:
-                    truth_first = (msg.log_time, msg.data)
-                if truth_last is None or msg.log_time >= truth_last[0]:
-                    truth_last = (msg.log_time, msg.data)
+    for schema, channel, msg in rec.raw_messages(log_time_order=False):
+        ch = channels.get(channel.id)
+        if ch is None:
+            ch = channels[channel.id] = _Channel(channel.topic, schema.name if schema else "")
+        ch.add(msg.log_time, msg.sequence)
+        if channel.topic == TRUTH_TOPIC:
+            if truth_first is None or msg.log_time < truth_first[0]:
+                truth_first = (msg.log_time, msg.data)
+            if truth_last is None or msg.log_time >= truth_last[0]:
+                truth_last = (msg.log_time, msg.data)
     rows = sorted((c.as_dict() for c in channels.values()), key=lambda c: c["topic"])
     start = min((c["first_ns"] for c in rows), default=0)
     end = max((c["last_ns"] for c in rows), default=0)
@@ -111,7 +107,7 @@ def recording_info(path: Path) -> dict[str, Any]:
         "messages": sum(c["messages"] for c in rows),
         "start_ns": start, "end_ns": end, "recorded_duration": (end - start) / 1e9,
         "channels": rows,
-        "truth": _truth(truth_first and truth_first[1], truth_last and truth_last[1], truth_count),
+        "truth": _truth(rec.path, truth_first and truth_first[1], truth_last and truth_last[1], truth_count),
     }
 
 

@@ -47,7 +47,6 @@ import can
 import msgspec
 import numpy as np
 import zenoh
-from mcap.reader import make_reader
 from rich.table import Table
 
 from ..bus.can_bus import AUTO_IFACE, open_can_bus, parse_can_spec, socketcan_available
@@ -223,54 +222,51 @@ def load_plan(path: Path | str, selection: Selection = Selection(), *, zenoh_top
     """Read the selected messages of a recording into replay order; RecordingError if none is left."""
     rec = Recording(path)
     recorded_run = rec.metadata.get(METADATA_NAME, {}).get("run")
-    with open(rec.path, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None  # Recording checked it
-        chosen: dict[int, tuple[str, bool]] = {}
-        skipped: dict[str, str] = {}
-        for ch in sorted(summary.channels.values(), key=lambda c: c.topic):
-            schema = summary.schemas.get(ch.schema_id)
-            name = schema.name if schema else ""
-            is_can = name == CAN_SCHEMA and ch.topic.startswith(CAN_PREFIX)
-            if ch.message_encoding != MESSAGE_ENCODING or name not in SCHEMAS or (name == CAN_SCHEMA) != is_can:
-                skipped[ch.topic] = f"not a project message ({ch.message_encoding} {name or 'no schema'})"
-            elif not selection.wants_topic(ch.topic):
-                skipped[ch.topic] = "filtered out"
-            elif is_can and not can_frames:
-                skipped[ch.topic] = "CAN frames (no --can)"
-            elif not is_can and not zenoh_topics:
-                skipped[ch.topic] = "Zenoh message (--no-zenoh)"
-            else:
-                chosen[ch.id] = (ch.topic, is_can)
-        stats = summary.statistics
-        start_ns = stats.message_start_time if stats and stats.message_count else 0
-        lo = None if selection.start is None else start_ns + round(selection.start * 1e9)
-        hi = None if selection.end is None else start_ns + round(selection.end * 1e9)
-        topics = sorted({t for t, _ in chosen.values()})
-        index = {t: i for i, t in enumerate(topics)}
-        rows: list[tuple[int, int, bytes | can.Message]] = []
-        if chosen:
-            read_from = None if lo is None else max(lo - WINDOW_MARGIN_NS, 0)
-            read_to = None if hi is None else hi + WINDOW_MARGIN_NS
-            for _, ch, msg in reader.iter_messages(topics=topics, starting_at=read_from, ending_at=read_to,
-                                                   log_time_order=False):
-                t = msg.publish_time or msg.log_time
-                if (lo is not None and t < lo) or (hi is not None and t > hi):
-                    continue
-                topic, is_can = chosen[ch.id]
-                if not is_can:
-                    rows.append((t, index[topic], msg.data))
-                    continue
-                try:
-                    fr = _FRAME.decode(msg.data)
-                except msgspec.DecodeError as err:
-                    raise RecordingError(f"{rec.path}: {topic} message {msg.sequence}: not a CAN frame: {err}") from None
-                if selection.wants_frame(fr.arbitration_id, fr.extended):
-                    rows.append((t, index[topic], can.Message(
-                        timestamp=fr.t, arbitration_id=fr.arbitration_id, is_extended_id=fr.extended,
-                        is_remote_frame=fr.remote, is_error_frame=fr.error, dlc=fr.dlc,
-                        data=b"" if fr.remote else bytes(fr.data))))
+    summary = rec.summary
+    chosen: dict[int, tuple[str, bool]] = {}
+    skipped: dict[str, str] = {}
+    for ch in sorted(summary.channels.values(), key=lambda c: c.topic):
+        schema = summary.schemas.get(ch.schema_id)
+        name = schema.name if schema else ""
+        is_can = name == CAN_SCHEMA and ch.topic.startswith(CAN_PREFIX)
+        if ch.message_encoding != MESSAGE_ENCODING or name not in SCHEMAS or (name == CAN_SCHEMA) != is_can:
+            skipped[ch.topic] = f"not a project message ({ch.message_encoding} {name or 'no schema'})"
+        elif not selection.wants_topic(ch.topic):
+            skipped[ch.topic] = "filtered out"
+        elif is_can and not can_frames:
+            skipped[ch.topic] = "CAN frames (no --can)"
+        elif not is_can and not zenoh_topics:
+            skipped[ch.topic] = "Zenoh message (--no-zenoh)"
+        else:
+            chosen[ch.id] = (ch.topic, is_can)
+    stats = summary.statistics
+    start_ns = stats.message_start_time if stats and stats.message_count else 0
+    lo = None if selection.start is None else start_ns + round(selection.start * 1e9)
+    hi = None if selection.end is None else start_ns + round(selection.end * 1e9)
+    topics = sorted({t for t, _ in chosen.values()})
+    index = {t: i for i, t in enumerate(topics)}
+    rows: list[tuple[int, int, bytes | can.Message]] = []
+    if chosen:
+        read_from = None if lo is None else max(lo - WINDOW_MARGIN_NS, 0)
+        read_to = None if hi is None else hi + WINDOW_MARGIN_NS
+        for _, ch, msg in rec.raw_messages(topics, starting_at=read_from, ending_at=read_to,
+                                           log_time_order=False):
+            t = msg.publish_time or msg.log_time
+            if (lo is not None and t < lo) or (hi is not None and t > hi):
+                continue
+            topic, is_can = chosen[ch.id]
+            if not is_can:
+                rows.append((t, index[topic], msg.data))
+                continue
+            try:
+                fr = _FRAME.decode(msg.data)
+            except msgspec.DecodeError as err:
+                raise RecordingError(f"{rec.path}: {topic} message {msg.sequence}: not a CAN frame: {err}") from None
+            if selection.wants_frame(fr.arbitration_id, fr.extended):
+                rows.append((t, index[topic], can.Message(
+                    timestamp=fr.t, arbitration_id=fr.arbitration_id, is_extended_id=fr.extended,
+                    is_remote_frame=fr.remote, is_error_frame=fr.error, dlc=fr.dlc,
+                    data=b"" if fr.remote else bytes(fr.data))))
     if not rows:
         no_can = can_frames and not any(t.startswith(CAN_PREFIX) for t in rec.topics)
         raise RecordingError(f"{rec.path}: nothing to replay with {selection.describe()} ({_reasons(skipped)}"

@@ -213,6 +213,13 @@ def verify_recording(path: str | Path, overrides: Sequence[str] = (), robots: Se
                      progress: ProgressFn | None = None) -> VerifyResult:
     """Re-drive every selected robot of a recording through today's agent program and compare."""
     rec = Recording(path)
+    held = rec.recorded_robots()
+    if held is None and not any(t.startswith("can/") for t in rec.topics):
+        raise RecordingError(f"{rec.path}: no WheelCommand frames and no control telemetry to compare with")
+    if held != rec.scenario.n:  # before anything is built per robot (a scenario.json may claim millions)
+        holds = str(held) if held is not None else "none (no plant/truth, no robot/<n>/ topics)"
+        raise RecordingError(f"{rec.path}: the {SCENARIO_ATTACHMENT} attachment says {rec.scenario.n} robots, the "
+                             f"recorded data holds {holds}: not the scenario this run was recorded with")
     sc = override_scenario(rec.scenario, overrides, f"{rec.path}:{SCENARIO_ATTACHMENT} with --set")
     if sc.n != rec.scenario.n:
         raise RecordingError(f"{rec.path}: --set changes the number of robots ({rec.scenario.n} -> {sc.n}); "
