@@ -249,3 +249,49 @@ def test_a_scenario_json_of_ten_million_robots_is_refused_at_once(recording: Pat
     assert r.returncode == 2 and took < QUICK
     _one_clear_line(r, "has 5 robots, scenario has 10000000")
 
+
+@pytest.mark.parametrize("args", [("report", "--json", "{run}"), ("report", "--keys"), ("schema",), ("info", "{run}"),
+                                  ("verify", "{run}", "-q")])
+def test_a_reader_that_goes_away_ends_the_output_quietly(recording: Path, args: tuple[str, ...]) -> None:
+    """``formation report --json | head``: the pipe's reader is gone before anything is written."""
+    cmd = [*FORMATION, *(a.format(run=recording.parent) for a in args)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()  # the read end closed while the command still starts: its first write fails (EPIPE)
+    try:
+        _, err = proc.communicate(timeout=2 * QUICK)
+    finally:
+        proc.kill()
+    assert proc.returncode == 141, (proc.returncode, err)  # 128 + SIGPIPE, as a shell reports a Unix tool
+    assert err == "", err
+
+
+def test_report_through_head_gives_its_first_bytes_and_no_traceback(recording: Path) -> None:
+    r = subprocess.run(["bash", "-o", "pipefail", "-c", f"{' '.join(FORMATION)} report --json {recording} | head -c 10"],
+                       capture_output=True, text=True, timeout=2 * QUICK)
+    assert r.returncode in (0, 141) and r.stdout == "{\n  \"scena" and r.stderr == "", (r.returncode, r.stderr)
+
+
+def test_a_backward_seed_range_is_one_usage_error(tmp_path: Path) -> None:
+    r, took = formation("sweep", SCENARIOS / "formation.toml", "--seeds", "5-2", "-o", tmp_path / "sweep", "-q")
+    assert r.returncode == 2 and took < QUICK
+    _one_clear_line(r, "--seeds '5-2': range 5-2 runs backwards")
+    assert not (tmp_path / "sweep").exists()
+
+
+@pytest.mark.parametrize("spec, expected", [
+    ("bogus", "--can: CAN bus spec 'bogus': use one of auto"),
+    ("socketcan:nosuchcan0", "--can socketcan:nosuchcan0: "),
+    ("socketcan:vcan0", "--can socketcan:vcan0: "),
+    ("virtual:can0", "python-can's virtual bus stays inside one process"),
+])
+def test_a_can_bus_no_process_could_open_is_refused_before_any_starts(tmp_path: Path, spec: str,
+                                                                      expected: str) -> None:
+    from formation.bus.can_bus import socketcan_available
+
+    if spec == "socketcan:vcan0" and socketcan_available("vcan0") is None:
+        pytest.skip("this machine has a vcan0 to run on")
+    out = tmp_path / "run"
+    r, took = formation("run", SCENARIOS / "formation.toml", "--set", "duration=1", "--can", spec, "-o", out, "-q")
+    assert r.returncode == 2 and took < QUICK, (r.returncode, r.stderr)
+    _one_clear_line(r, expected)
+    assert not out.exists(), "no run directory, no child started"

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import os
+import select
 import signal
 import sys
 import time
@@ -19,7 +22,18 @@ from ..bus.scenario import ScenarioError, read_scenario
 from ..bus.schemas import SCHEMAS, json_schema
 from .signals import stop_on_signals
 
-err_console = Console(stderr=True, soft_wrap=True)
+err_console = Console(stderr=True, soft_wrap=True, emoji=False)  # no :name: in a message becomes an emoji
+
+
+class StdoutConsole(Console):
+    """A rich console on standard output whose closed pipe raises BrokenPipeError (rich's own exits 1).
+
+    main() then ends every command the same way: quietly, with 141 (128 + SIGPIPE).
+    """
+
+    def on_broken_pipe(self) -> None:
+        self.quiet = True
+        raise BrokenPipeError(errno.EPIPE, "standard output closed")
 
 
 class UsageError(ValueError):
@@ -108,7 +122,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report_dict(analysis.report), indent=2))
     else:
-        _finish(Console(), analysis, None, plots=False, quiet=False)
+        _finish(StdoutConsole(), analysis, None, plots=False, quiet=False)
     return 0
 
 
@@ -131,7 +145,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     from .sweep import parse_seeds, summary, sweep, write_sweep
 
-    console = Console()
+    console = StdoutConsole()
     try:
         seeds = parse_seeds(args.seeds)
     except ValueError as err:
@@ -255,6 +269,22 @@ def cmd_record(args: argparse.Namespace) -> int:
     return RecorderNode(opts).run()
 
 
+def _check_can(spec: str) -> None:
+    """Refuse a --can that no process of a distributed run could open, before any child starts."""
+    from ..bus.can_bus import parse_can_spec, socketcan_available
+
+    try:
+        kind, name = parse_can_spec(spec)
+    except ValueError as err:
+        raise UsageError(f"--can: {err}") from None
+    if kind == "virtual":
+        raise UsageError(f"--can {spec}: python-can's virtual bus stays inside one process, a run has one per "
+                         "robot; use auto or zenoh:<channel>")
+    reason = socketcan_available(name) if kind == "socketcan" else None
+    if reason is not None:
+        raise UsageError(f"--can {spec}: {reason}; use auto or zenoh:<channel> (CAN frames over Zenoh)")
+
+
 def _run_ended(err: BaseException, run_dir: Path) -> int:
     """Say why a distributed run ended early (a child failed: 1; Ctrl-C or SIGTERM: 130), its exit status."""
     if isinstance(err, KeyboardInterrupt):
@@ -273,6 +303,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     console = Console()
     if not args.lockstep_timeout > 0:
         raise UsageError(f"--lockstep-timeout {args.lockstep_timeout}: give a time in s above 0")
+    _check_can(args.can)
     sc, _ = read_scenario(args.scenario, args.set)
     overrides = [*args.set, *with_cli_faults(sc.faults.process, args.fault)]
     if args.fault:
@@ -325,6 +356,7 @@ def cmd_soak(args: argparse.Namespace) -> int:
     if not args.minutes > 0 or not args.interval > 0:
         raise UsageError("--minutes and --interval must be > 0")
     console = Console()
+    _check_can(args.can)
     overrides = [*args.set, f"duration={args.minutes * 60:g}"]
     sc, _ = read_scenario(args.scenario, overrides)
     run_dir = args.out or Path("runs") / f"{sc.name}-soak-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -407,7 +439,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(info, indent=2))
     else:
-        Console().print(info_table(info))
+        StdoutConsole().print(info_table(info))
     return 0
 
 
@@ -459,7 +491,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     if not args.quiet:
-        Console().print(summary_table(stats))
+        StdoutConsole().print(summary_table(stats))
     for line in summary_lines(stats, args.rate):
         print(line)
     return 0
@@ -483,7 +515,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.as_dict(), indent=2))
     else:
-        Console().print(verify_table(result))
+        StdoutConsole().print(verify_table(result))
     problems = [p for p in (r.problem() for r in result.robots) if p]
     for problem in problems:
         err_console.print(f"[red]mismatch:[/] {escape(problem)}", highlight=False)
@@ -835,13 +867,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``formation`` console script."""
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()  # a reader gone away shows here, inside the try, not at the interpreter's exit
+        return code
+    except BrokenPipeError as err:
+        if not _stdout_gone():
+            err_console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
+            return 1
+        # `formation report --json | head`: stop quietly, as Unix tools do (the recipe of Python's signal docs)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except (ScenarioError, RecordingError, FileExistsError, UsageError) as err:
         err_console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
         return 2
     except KeyboardInterrupt:
         err_console.print("[red]interrupted[/]")
         return 130
+
+
+def _stdout_gone() -> bool:
+    """Whether standard output is a pipe whose reader has closed it (poll reports an error on it)."""
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poll.poll(0))
+    except (OSError, ValueError, AttributeError):  # no fileno (captured), or no poll on this platform
+        return False
 
 
 def _exit_now(code: int) -> None:

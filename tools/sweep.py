@@ -65,5 +65,7 @@ def parse_seeds(text: str) -> list[int]:
         lo, sep, hi = part.strip().partition("-")
         if not lo.isdigit() or (sep and not hi.isdigit()):
             raise ValueError(f"--seeds {text!r}: expected ranges like 0-19 or lists like 1,4,7")
+        if sep and int(hi) < int(lo):
+            raise ValueError(f"--seeds {text!r}: range {part.strip()} runs backwards (give low-high, e.g. 2-5)")
         seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
     return seeds
