@@ -62,20 +62,23 @@ def test_a_file_cut_in_its_summary_loses_no_message(finished: Path, tmp_path: Pa
 
 def test_a_damaged_chunk_is_skipped_and_the_copy_goes_on(finished: Path, tmp_path: Path) -> None:
     data = bytearray(finished.read_bytes())
-    with open(finished, "rb") as f:  # the middle of the middle chunk, wherever the flushes put the chunks
+    with open(finished, "rb") as f:  # the middle of the second chunk, wherever the flushes put the chunks
         chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
-    mid = chunks[len(chunks) // 2]
+    assert len(chunks) >= 3
+    mid = chunks[1]
     pos = mid.chunk_start_offset + mid.chunk_length // 2
     data[pos: pos + 16] = bytes(16)  # inside a chunk: its CRC or its framing no longer holds
     bad = tmp_path / "bad.mcap"
-    bad.write_bytes(bytes(data[: int(len(data) * 0.8)]))
+    last = chunks[-1]
+    bad.write_bytes(bytes(data[: last.chunk_start_offset + last.chunk_length // 2]))  # and cut in the last chunk
     r = recover(bad, tmp_path / "out.mcap")
     assert not r.complete and "cut off" in r.stopped and r.bytes_read > pos, "on past the damage, up to the cut"
     assert len(r.skipped) == 1 and f"chunk at byte {mid.chunk_start_offset}" in r.skipped[0]
     got = _messages(tmp_path / "out.mcap")
     assert set(got) <= set(_messages(finished))
-    after = [m for m in got if m[1] > mid.message_end_time]
-    assert after and not [m for m in got if mid.message_start_time < m[1] < mid.message_end_time]
+    assert not [m for m in got if mid.message_start_time < m[1] < mid.message_end_time]
+    for c in chunks[2:-1]:  # the complete chunks between the damage and the cut are kept (4 s: 4 chunks here)
+        assert [m for m in got if c.message_start_time < m[1] < c.message_end_time], c.chunk_start_offset
 
 
 def test_cli(finished: Path, tmp_path: Path) -> None:
