@@ -136,9 +136,15 @@ def huge_records_length(data: bytearray, ci: ChunkIndex) -> str:
     return f"claims {1 << 63} bytes of records, the record holds {length}"
 
 
+def unknown_compression(data: bytearray, ci: ChunkIndex) -> str:
+    at = data.index(b"zstd", ci.chunk_start_offset, ci.chunk_start_offset + 64)
+    data[at:at + 4] = b"lzma"  # mcap would raise UnsupportedCompressionError; lz4 it would inflate unbounded
+    return "compression 'lzma': formation reads zstd or uncompressed chunks"
+
+
 CHUNK_DAMAGE: dict[str, Callable[[bytearray, ChunkIndex], str]] = {  # damage -> what the error says
     f.__name__: f for f in (bomb_declared, bomb_beyond_declared, bomb_unsized, bomb_of_padding, flipped_64_bytes,
-                            huge_records_length)}
+                            huge_records_length, unknown_compression)}
 
 
 def _damaged_copy(recording: Path, tmp_path: Path, damage: Callable[[bytearray, ChunkIndex], str]
