@@ -5,6 +5,8 @@ A recording is self-contained: the resolved scenario travels in it as the attach
 metadata ``formation`` names the project version and how the run was made. Everything
 that analyses a run (report, plots) needs nothing but this file. Channels for viewers
 (``viz/``, bus.foxglove) are JSON with their own schemas; :class:`Recording` skips them.
+Every tool reads through :class:`Recording`, which checks a file's lengths, chunks and CRCs
+first: a damaged or hostile file is one RecordingError naming the damage, never a hang.
 """
 
 from __future__ import annotations
