@@ -223,7 +223,7 @@ FLOODER = textwrap.dedent(
     import json, random, sys, time, can
     from formation.bus.can_frames import crc8_j1850
     from formation.bus.keys import Keys
-from formation.bus.session import client_options, open_session
+    from formation.bus.session import client_options, open_session
     from formation.bus.zenoh_can import ZenohCanBus
     endpoint, run, n, low = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4], 16)
     rng = random.Random(7)
