@@ -38,6 +38,7 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from .can_frames import DBC_PATH
 from .scenario import Scenario, parse_scenario
+from .checks import Limits, check
 from .schemas import SCHEMAS, Message, MessageError, decode, encode, json_schema_bytes, schema_name
 
 MESSAGE_ENCODING = "msgpack"
@@ -550,12 +551,14 @@ class Recording:
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[Record]:
         """Decoded messages in log-time order, optionally only on ``topics``."""
+        lim = Limits.of(self.scenario)
         for schema, channel, msg in self.raw_messages(topics):
             cls = SCHEMAS.get(schema.name) if schema else None
             if cls is None or channel.message_encoding != MESSAGE_ENCODING:
                 continue
-            try:
+            try:  # what every receiver of the live run checks (bus.checks), so no reader meets a ragged truth
                 decoded = decode(msg.data, cls)
+                check(decoded, lim)
             except MessageError as err:
                 raise RecordingError(f"{self.path}: {channel.topic} message {msg.sequence}: {err}") from None
             yield Record(channel.topic, msg.log_time, msg.publish_time, decoded)

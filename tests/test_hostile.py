@@ -286,3 +286,19 @@ def test_sigterm_while_waiting_for_the_plant_is_a_clean_exit(role: str, tmp_path
         out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0 and "Traceback" not in out, out
     assert "stopped while waiting for the plant's scenario" in out
+
+
+def test_a_recorded_truth_of_the_wrong_width_is_one_error_line(tmp_path: Path) -> None:
+    """A file whose truth passes the schema but not the run (4 robots of 5): every reader names it, no traceback."""
+    from formation.bus.recording import Recorder
+
+    sc = make_scenario("formation")
+    with Recorder(tmp_path / "run.mcap", sc) as rec:
+        for k in range(3):
+            truth = _truth_msg(5 if k != 1 else 4)
+            truth["step"] = k
+            rec.write_encoded("plant/truth", schemas.WorldState, msgpack.packb(truth), 1000 + k)
+    r = subprocess.run([sys.executable, "-m", "formation.tools.cli", "report", str(tmp_path / "run.mcap")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "plant/truth" in r.stderr and "bad_length" in r.stderr and len(r.stderr.strip().splitlines()) == 1
