@@ -39,7 +39,7 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from .can_frames import DBC_PATH
 from .scenario import Scenario, parse_scenario
 from .checks import Limits, check
-from .schemas import SCHEMAS, Message, MessageError, decode, encode, json_schema_bytes, schema_name
+from .schemas import SCHEMAS, Message, WorldState, MessageError, decode, encode, json_schema_bytes, schema_name
 
 MESSAGE_ENCODING = "msgpack"
 JSON_ENCODING = "json"  # viewer channels (Foxglove decodes JSON, not msgpack)
@@ -508,9 +508,12 @@ class Recording:
         None if neither is recorded. Tools that build something per robot check the
         scenario.json attachment's robot count against it before they do.
         """
-        if TRUTH_TOPIC in self.topics:
-            for r in self.messages([TRUTH_TOPIC]):
-                return len(r.message.x)  # type: ignore[attr-defined]
+        if TRUTH_TOPIC in self.topics:  # decoded unchecked: the check against the scenario is what this is for
+            for _, channel, msg in self.raw_messages([TRUTH_TOPIC]):
+                try:
+                    return len(decode(msg.data, WorldState).x)
+                except MessageError as err:
+                    raise RecordingError(f"{self.path}: {channel.topic} message {msg.sequence}: {err}") from None
         ids = [int(m.group(1)) for t in self.topics if (m := re.fullmatch(r"robot/(\d+)/.+", t))]
         return max(ids, default=None)
 

@@ -185,7 +185,11 @@ def test_ctrl_c_stops_every_container(docker_env: Dockerd, tmp_path: Path) -> No
         while not (tmp_path / "run.mcap").exists() or (tmp_path / "run.mcap").stat().st_size < 200_000:
             assert time.monotonic() < deadline and proc.poll() is None, "run did not start"
             time.sleep(0.2)
-        assert len(_our_containers(docker_env)) == 7  # plant, recorder, 5 agents
+        # The agents start once the plant says the recorder is subscribed: wait for all seven.
+        while len(_our_containers(docker_env)) < 7:  # plant, recorder, 5 agents
+            assert time.monotonic() < deadline and proc.poll() is None, "not every container started"
+            time.sleep(0.2)
+        assert len(_our_containers(docker_env)) == 7
         os.killpg(proc.pid, signal.SIGINT)
         out, _ = proc.communicate(timeout=30)
     finally:

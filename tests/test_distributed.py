@@ -189,7 +189,10 @@ def test_ctrl_c_stops_every_process_and_finalizes_the_recording(tmp_path: Path) 
         while not (tmp_path / "run.mcap").exists() or (tmp_path / "run.mcap").stat().st_size < 200_000:
             assert time.monotonic() < deadline and proc.poll() is None, "run did not start"
             time.sleep(0.2)
-        group = [p.pid for p in psutil.Process(proc.pid).children(recursive=True)]
+        # The agents start once the plant says the recorder is subscribed: wait for all seven.
+        while len(group := [p.pid for p in psutil.Process(proc.pid).children(recursive=True)]) < 7:
+            assert time.monotonic() < deadline and proc.poll() is None, "not every process started"
+            time.sleep(0.1)
         assert len(group) == 7  # plant, recorder, 5 agents
         os.killpg(proc.pid, signal.SIGINT)
         out, _ = proc.communicate(timeout=10)

@@ -253,7 +253,7 @@ def test_a_scenario_json_of_ten_million_robots_is_refused_at_once(recording: Pat
     _one_clear_line(r, "the scenario.json attachment says 10000000 robots, the recorded data holds 5")
     r, took = formation("report", bogus)
     assert r.returncode == 2 and took < QUICK
-    _one_clear_line(r, "has 5 robots, scenario has 10000000")
+    _one_clear_line(r, "entries, the run has 10000000 robots")  # every message is checked against the scenario
 
 
 @pytest.mark.parametrize("args", [("report", "--json", "{run}"), ("report", "--keys"), ("schema",), ("info", "{run}"),

@@ -161,8 +161,11 @@ def _start_launcher(out: Path) -> tuple[subprocess.Popen, list[psutil.Process]]:
     while not (out / "run.mcap").exists() or (out / "run.mcap").stat().st_size < 200_000:
         assert time.monotonic() < deadline and proc.poll() is None, "run did not start"
         time.sleep(0.1)
-    children = psutil.Process(proc.pid).children(recursive=True)
-    assert len(children) == 7  # plant, recorder, 5 agents
+    # The agents start once the plant says the recorder is subscribed: wait for all seven.
+    while len(children := psutil.Process(proc.pid).children(recursive=True)) < 7:  # plant, recorder, 5 agents
+        assert time.monotonic() < deadline and proc.poll() is None, "not every process started"
+        time.sleep(0.1)
+    assert len(children) == 7
     return proc, children
 
 
