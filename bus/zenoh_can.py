@@ -421,6 +421,8 @@ class ZenohCanBus(can.BusABC):
             if len(rx) > before:
                 self._trim()
                 self._cond.notify()
+            elif self._wire.next_turn() is not None:  # it waits for the wire: a waiting reader must wake at its turn
+                self._cond.notify()
 
     def _malformed(self, payload: bytes) -> None:
         """Count and note a sample that is no frame."""

@@ -364,3 +364,23 @@ def test_every_driver_status_equals_the_truth_of_its_step_in_realtime(tmp_path: 
             want = quantize_force([m.f1[robot - 1], m.f2[robot - 1]])
             differ += (f.signals["F1Applied"], f.signals["F2Applied"]) != tuple(want)
     assert differ == 0, f"{differ} of {sum(map(len, status.values()))} DriverStatus frames differ from plant/truth"
+
+
+def test_a_reader_waiting_in_recv_gets_a_burst_at_the_wire_s_pace(make_bus: Callable[..., ZenohCanBus]) -> None:
+    """Frames that arrive while the wire is busy wait their turn, and a reader blocked in recv wakes for it.
+
+    Five back-to-back frames (five agents' commands of one step) take 1.1 ms of wire time; the
+    reader must not sleep to the end of its recv timeout for the ones that waited (a lockstep
+    run was 3x slower so).
+    """
+    tx, rx = make_bus(), make_bus()
+    sync(tx, rx)
+    took = []
+    for _ in range(20):
+        t0 = time.monotonic()
+        for i in range(5):
+            tx.send(frame(0x201 + i, i))
+        got = [rx.recv(0.5) for _ in range(5)]
+        took.append(time.monotonic() - t0)
+        assert all(m is not None for m in got)
+    assert sorted(took)[-3] < 0.1, took  # wire time plus Zenoh, not a recv timeout (0.5 s)
