@@ -257,7 +257,9 @@ def test_a_flood_from_another_node_during_a_lockstep_run(tmp_path: Path) -> None
     from formation.bus.scenario import read_scenario
     from formation.tools.launcher import Launcher
 
-    path, sets = SCENARIOS / "formation.toml", ["duration=3"]
+    # Long enough that the flood (started at step 100) has reached the recorder well before the end: frames still
+    # queued in Zenoh when the plant's router closes are lost uncounted (docs/can.md, Limits).
+    path, sets = SCENARIOS / "formation.toml", ["duration=8"]
     sc, _ = read_scenario(path, sets)
     launcher = Launcher(path, sc, sets, tmp_path / "run", mode="lockstep", can="zenoh:can0")
     flooder: list[subprocess.Popen[str]] = []
@@ -288,7 +290,7 @@ def test_a_flood_from_another_node_during_a_lockstep_run(tmp_path: Path) -> None
     own = {COMMAND_BASE + i for i in range(1, sc.n + 1)} | {STATUS_BASE + i for i in range(1, sc.n + 1)}
     flood_seen = [t for t, f in frames if f.arbitration_id not in own]
     # No flood frame drove a robot and no command was lost: the run equals formation sim bit for bit.
-    assert main(["sim", str(path), "-o", str(tmp_path / "sim"), "-q", "--no-plots", "--set", "duration=3"]) == 0
+    assert main(["sim", str(path), "-o", str(tmp_path / "sim"), "-q", "--no-plots", "--set", "duration=8"]) == 0
     a, b = load_series(rec), load_series(Recording(tmp_path / "sim"))
     assert np.array_equal(np.stack([a.x, a.y, a.theta, a.v, a.omega, a.f1, a.f2]),
                           np.stack([b.x, b.y, b.theta, b.v, b.omega, b.f1, b.f2]))

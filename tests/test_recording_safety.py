@@ -215,7 +215,8 @@ def test_sigterm_ends_a_recorder_that_cannot_keep_up(tmp_path: Path) -> None:
                                  endpoint, "--can", "zenoh:can0", "-o", str(out)], stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 60
-        while not out.exists() or out.stat().st_size < 200_000:  # the flood is being written
+        # The flood is being written: beyond the attachments a file starts with (the DBC alone is 192 KB).
+        while not out.exists() or out.stat().st_size < 600_000:
             assert recorder.poll() is None and time.monotonic() < deadline, "the recorder never got the flood"
             time.sleep(0.05)
         recorder.send_signal(signal.SIGTERM)
