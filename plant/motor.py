@@ -151,13 +151,12 @@ class DriverBank:
         f1, f2, faults = self.applied(now)
         return Applied(f1, f2, self.step.copy(), faults)
 
-    def status_frames(self, now: float | Applied, step: int) -> list[can.Message]:
+    def status_frames(self, a: Applied, step: int) -> list[can.Message]:
         """One DriverStatus frame per robot for plant step `step` (its Alive is step mod 16); clears the error flags.
 
-        Given a `snapshot` (the one the step's truth was made from) the frames report exactly
-        those forces, Steps and faults; given a time, what the drivers apply then.
+        The frames report exactly the forces, Steps and faults of the `snapshot` `a` (the one
+        the step's truth was made from).
         """
-        a = now if isinstance(now, Applied) else self.snapshot(now)
         frames = [
             encode_status(DriverStatus(i + 1, float(a.f1[i]), float(a.f2[i]), int(a.step[i]), step,
                                        Fault(int(a.faults[i]))))

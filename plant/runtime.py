@@ -40,11 +40,11 @@ from ..bus.rejections import Rejections
 from ..bus.scenario import Scenario, ScenarioError
 from ..bus.session import ZenohOptions, open_session
 from ..bus.wire import perception_messages, truth_message
+from . import RESEND
 from .motor import Applied, DriverBank
 from .world import World
 
 log = logging.getLogger("formation.plant")
-RESEND = 1.0  # s a lockstep step waits for an agent before its perception is sent again
 
 Mode = Literal["lockstep", "realtime"]
 
@@ -128,7 +128,6 @@ class Plant:
         self._frames_sent = 0
         self._send_failed = 0
         self._flood_frames = 0
-        self._applied: tuple[int, Applied] | None = None  # the step whose truth was made last, and its forces
         self.overruns = 0
         self.bus: can.BusABC | None = None
         self.recorder_alive = False
@@ -366,17 +365,17 @@ class Plant:
             for rid in set(range(1, self.sc.n + 1)) - self.live:
                 self.timing.missed[rid - 1] += 1
 
-    def _apply_and_advance(self, k: int, t: float, now: float) -> schemas.WorldState:
-        """Apply the drivers' forces to step k's state and integrate; return its truth (to publish)."""
+    def _apply_and_advance(self, k: int, t: float, now: float) -> tuple[schemas.WorldState, Applied]:
+        """Apply the drivers' forces to step k's state and integrate; return its truth and those forces (to publish)."""
         with self._cond:
-            self._applied = (k, applied := self.drivers.snapshot(now))
+            applied = self.drivers.snapshot(now)
         f1, f2 = applied.f1, applied.f2
         msg = truth_message(k, t, self.world.state, f1, f2, self.world.contacts())
         if k < self.sc.steps:
             self.world.advance(f1, f2)
-        return msg
+        return msg, applied
 
-    def _publish_truth(self, truth, bus, msg: schemas.WorldState, now: float) -> None:
+    def _publish_truth(self, truth, bus, msg: schemas.WorldState, applied: Applied) -> None:
         """Publish a step's truth and the drivers' status frames (after the next perceptions are out).
 
         The status frames report what the truth was integrated with (the snapshot
@@ -385,9 +384,7 @@ class Plant:
         """
         truth.put(schemas.encode(msg))
         with self._cond:
-            made = self._applied
-            frames = self.drivers.status_frames(made[1] if made is not None and made[0] == msg.step else now,
-                                                msg.step)
+            frames = self.drivers.status_frames(applied, msg.step)
         for frame in frames:
             try:
                 bus.send(frame)
@@ -409,7 +406,7 @@ class Plant:
                 self.drivers.held.clear()
             t, msgs = self._publish_perceptions(k, perception)
             self._wait_for_step(k, msgs, perception)
-            self._publish_truth(truth, bus, self._apply_and_advance(k, t, self.world.time), self.world.time)
+            self._publish_truth(truth, bus, *self._apply_and_advance(k, t, self.world.time))
             if time.monotonic() >= next_status:
                 self._publish_status(status)
                 next_status = time.monotonic() + self.opts.status_period
@@ -441,14 +438,14 @@ class Plant:
                 self._expected_step = k
             last_t = self._publish_perceptions(k, perception)[0]
             if done is not None:
-                self._publish_truth(truth, bus, done, now)
+                self._publish_truth(truth, bus, *done)
             if now >= next_status:
                 self._publish_status(status)
                 next_status = now + self.opts.status_period
         # The last perception's commands get one more tick to arrive, then the final state is recorded.
         time.sleep(dt)
         now = time.monotonic()
-        self._publish_truth(truth, bus, self._apply_and_advance(self.sc.steps, last_t, now), now)
+        self._publish_truth(truth, bus, *self._apply_and_advance(self.sc.steps, last_t, now))
 
     def _stats(self, wall: float, transport: str) -> schemas.PlantStats:
         frames = self._frames + self._frames_sent + self._flood_frames

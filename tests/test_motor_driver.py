@@ -129,12 +129,12 @@ def test_status_frames_report_and_clear_the_error_flags() -> None:
     b = bank(n=2, limit=10.0)
     b.accept(frame(1, 12.0, -3.0, step=5000, alive=1), 0.0)
     b.accept(frame(1, 12.0, -3.0, step=5001, alive=1), 0.001)
-    frames = b.status_frames(0.002, step=33)
+    frames = b.status_frames(b.snapshot(0.002), step=33)
     assert [m.arbitration_id for m in frames] == [0x181, 0x182]
     s1, s2 = (cf.decode_frame(m) for m in frames)
     assert s1 == DriverStatus(1, 10.0, -3.0, 5000 % 4096, 1, Fault.CLIPPED | Fault.ALIVE_ERROR)
     assert s2 == DriverStatus(2, 0.0, 0.0, 0, 1, Fault.WATCHDOG)
-    again = cf.decode_frame(b.status_frames(0.003, step=34)[0])
+    again = cf.decode_frame(b.status_frames(b.snapshot(0.003), step=34)[0])
     assert isinstance(again, DriverStatus) and (again.faults, again.alive) == (Fault.CLIPPED, 2)
 
 
