@@ -221,12 +221,17 @@ def _zenoh_options(args: argparse.Namespace, role: str):
     return client_options(args.connect, args.zenoh_config, timeout=args.boot_timeout)
 
 
+def _check_lockstep_timeout(timeout: float | None) -> None:
+    """UsageError unless --lockstep-timeout is absent (wait for every live agent) or a time above 0."""
+    if timeout is not None and not timeout > 0:
+        raise UsageError(f"--lockstep-timeout {timeout}: give a time in s above 0")
+
+
 def cmd_plant(args: argparse.Namespace) -> int:
     """Run the plant process of a distributed run."""
     from ..plant.runtime import Plant, PlantOptions
 
-    if args.lockstep_timeout is not None and not args.lockstep_timeout > 0:
-        raise UsageError(f"--lockstep-timeout {args.lockstep_timeout}: give a time in s above 0")
+    _check_lockstep_timeout(args.lockstep_timeout)
     _setup_logging()
     sc, _ = read_scenario(args.scenario, args.set)
     opts = PlantOptions(scenario=sc, run=args.run, zenoh=_zenoh_options(args, "plant"), mode=args.mode,
@@ -323,8 +328,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .report import analyse
 
     console = Console()
-    if args.lockstep_timeout is not None and not args.lockstep_timeout > 0:
-        raise UsageError(f"--lockstep-timeout {args.lockstep_timeout}: give a time in s above 0")
+    _check_lockstep_timeout(args.lockstep_timeout)
     _check_can(args.can)
     sc, _ = read_scenario(args.scenario, args.set)
     overrides = [*args.set, *with_cli_faults(sc.faults.process, args.fault)]
@@ -657,7 +661,7 @@ def _digest_arg(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
-    from ..plant.runtime import RESEND
+    from ..plant import RESEND
 
     parser = argparse.ArgumentParser(prog="formation", description=__doc__.strip() + " "
                                      "Decentralized formation control of unicycle robots (Liang & Lee).")
