@@ -158,7 +158,6 @@ class RecorderNode:
                     break
                 self._take(rec, self._item(sample))
                 n += 1
-        self._can_bus, self._can_channel = bus, channel
         for _ in range(BATCH):
             try:
                 frame = bus.recv(timeout=0.0)
@@ -208,6 +207,7 @@ class RecorderNode:
             info.update(can=transport)
             self._q.put(("meta", "recorder/recorder", info.info, time.time_ns(), None))
             channel = str(getattr(bus, "channel", None) or "can")
+            self._can_bus, self._can_channel = bus, channel
             sock = getattr(bus, "socket", None)
             if sock is not None:  # SocketCAN: room for seconds of frames while the writer is busy
                 try:  # beyond net.core.rmem_max needs CAP_NET_ADMIN
@@ -268,6 +268,7 @@ class RecorderNode:
 
     def _summarise(self, rec: Recorder) -> None:
         """What the recorder saw of the publishers' numbering, and every process's description."""
+        loads = self._can_loads()
         rec.add_metadata("recorder", {
             "received": json.dumps(self.counts, sort_keys=True),
             "gaps": json.dumps(self.gaps, sort_keys=True),
@@ -276,9 +277,9 @@ class RecorderNode:
             "invalid": json.dumps(self.rejections.as_dict(), sort_keys=True),
             "can_errors": str(self.can_errors),
             "quarantined": str(self.quarantined),
-            "can": json.dumps([msgspec.to_builtins(load) for load in self._can_loads()]),
+            "can": json.dumps([msgspec.to_builtins(load) for load in loads]),
         })
-        for load in self._can_loads():
+        for load in loads:
             log.info("recorder: CAN %s: %d frames recorded, at most %.3f s after they were sent", load.channel,
                      load.frames, getattr(self._can_bus, "lag_max", 0.0))
             if (note := load.losses()) is not None:
