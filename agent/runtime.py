@@ -75,6 +75,7 @@ class Agent:
         self.alive = 0
         self._inbox: queue.Queue[tuple[bytes, float]] = queue.Queue(INBOX)
         self._limits: checks.Limits | None = None
+        self._topic = self.keys.topic(self.keys.perception(opts.robot_id))  # its perceptions' topic, for the checks
         self._last_cmd: tuple[float, float] | None = None  # the forces sent for self.step, to answer it again
         self._session: zenoh.Session | None = None
         self._status_pub: NumberedPublisher | FaultyPublisher | None = None
@@ -287,13 +288,12 @@ class Agent:
         later perception look old.
         """
         best: schemas.Perception | None = None
-        topic = self.keys.topic(self.keys.perception(self.id))
         lim = self._limits
         assert lim is not None
         ahead = checks.plausible_ahead(elapsed, sc.dt) if self.step >= 0 else None
         for payload in payloads:
             try:
-                msg = checks.receive(payload, schemas.Perception, lim, topic=topic)
+                msg = checks.receive(payload, schemas.Perception, lim, topic=self._topic)
                 if ahead is not None and msg.step > self.step + ahead:
                     raise schemas.MessageError("implausible_step", f"step {msg.step} after step {self.step}, "
                                                                    f"{elapsed:.2f} s later (at most {ahead} ahead)")

@@ -54,9 +54,7 @@ class Limits:
             size = 512 + 4 * n
         elif cls is schemas.PlantStats:
             size = 8192 + 256 * n
-        elif cls in (schemas.Control, schemas.AgentStatus, schemas.FaultEvent, schemas.CanFrame):
-            size = 4096
-        else:
+        else:  # Control, AgentStatus, FaultEvent, CanFrame: a few hundred bytes
             size = 4096
         return min(size, MAX_PAYLOAD)
 
@@ -153,11 +151,10 @@ def check_size(data: bytes | int, cls: type[schemas.Message], lim: Limits) -> No
 def receive(data: bytes, cls: type[M], lim: Limits, topic: str | None = None) -> M:
     """Size-check, decode and check a payload from the network as a ``cls`` of the run (on ``topic``); raise MessageError."""
     check_size(data, cls, lim)
-    if topic is not None:
-        topic_robot(topic, lim)
+    rid = None if topic is None else topic_robot(topic, lim)  # before decoding: a key no robot of the run has
     msg = schemas.decode(data, cls)
-    if topic is not None:
-        check_key(topic, msg, lim)
+    if rid is not None and getattr(msg, "id", rid) != rid:
+        raise MessageError("wrong_robot", f"message of robot {msg.id} on {topic}")
     check(msg, lim)
     return msg
 
@@ -172,13 +169,6 @@ def topic_robot(topic: str, lim: Limits) -> int | None:
     rid = int(parts[1])
     _robot(rid, lim, f"topic {topic!r}: robot")
     return rid
-
-
-def check_key(topic: str, msg: schemas.Message, lim: Limits) -> None:
-    """Raise MessageError if a message's topic names another robot than the message, or one not in the run."""
-    rid = topic_robot(topic, lim)
-    if rid is not None and getattr(msg, "id", rid) != rid:
-        raise MessageError("wrong_robot", f"message of robot {msg.id} on {topic}")
 
 
 def sequence(attachment: bytes | None) -> int | None:

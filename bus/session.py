@@ -157,10 +157,11 @@ def _accept(reply: zenoh.Reply, keys: Keys, digest: str | None, plant: set,
         rejections.reject("not_plant", f"a reply from {replier}, not from the plant (router "
                           f"{', '.join(map(str, plant)) or 'none'}); pass --scenario-digest to take any that matches")
         return None
-    payload = reply.ok.payload.to_bytes()
-    if len(payload) > MAX_FILE_BYTES:
-        rejections.reject("too_large", f"{len(payload)} bytes from {replier}, more than a scenario file may be")
+    size = len(reply.ok.payload)
+    if size > MAX_FILE_BYTES:  # before copying it
+        rejections.reject("too_large", f"{size} bytes from {replier}, more than a scenario file may be")
         return None
+    payload = reply.ok.payload.to_bytes()
     try:
         sc = parse_scenario(json.loads(payload), f"scenario from {replier}")
     except (ValueError, RecursionError) as err:  # not JSON, not UTF-8, not a scenario, nested without end

@@ -100,6 +100,10 @@ class Child:
         except OSError:
             return "(no log)"
 
+    def failed(self, code: int, when: str = "") -> "ChildFailed":
+        """The error of its exit with ``code`` (``when``: e.g. " while starting"), with the end of its log."""
+        return ChildFailed(f"{self.name} exited with code {code}{when}; last lines of {self.log}:\n{self.tail()}")
+
 
 class _StatusFollower(threading.Thread):
     """Connects to the plant in the background (it may finish before a connection is up) and
@@ -332,8 +336,7 @@ class Launcher:
         while not self._status_seen.wait(0.05):
             for child in (self.plant, self.recorder):
                 if child.proc.poll() is not None:
-                    raise ChildFailed(f"{child.name} exited with code {child.proc.returncode} while starting; "
-                                      f"last lines of {child.log}:\n{child.tail()}")
+                    raise child.failed(child.proc.returncode, " while starting")
             if time.monotonic() > deadline:
                 raise ChildFailed(f"the plant and recorder did not come up within {BOOT_TIMEOUT:.0f} s; "
                                   f"see {self.plant.log} and {self.recorder.log}")
@@ -361,8 +364,7 @@ class Launcher:
                 for child in self.children:
                     code = child.proc.poll()
                     if code not in (None, 0) and not (self.faults is not None and self.faults.expected(child, code)):
-                        raise ChildFailed(f"{child.name} exited with code {code}; last lines of "
-                                          f"{child.log}:\n{child.tail()}")
+                        raise child.failed(code)
                 if self.plant.proc.poll() is not None:
                     if self.recorder.proc.poll() is not None:
                         break
