@@ -84,6 +84,7 @@ class Agent:
         self._plant_lost: float | None = None  # monotonic time the plant's liveliness token went
         self._plant_back = threading.Event()  # its token came back after that: resumed, or a new plant
         self.safe_frames = 0  # zero-force frames (Enable=0) sent in safe stop and at the end
+        self._cpu0: float | None = None  # process CPU time at the first perception acted on
 
     # -- helpers -------------------------------------------------------------------------
 
@@ -99,8 +100,10 @@ class Agent:
     def _publish_status(self) -> None:
         if self._status_pub is None:
             return
+        cpu = None if self._cpu0 is None else time.process_time() - self._cpu0
         msg = schemas.AgentStatus(id=self.id, state=self.state, reason=self.reason, step=max(self.step, 0),
-                                  perceptions=self.perceptions, commands=self.commands, rejected=self.rejections.as_dict())
+                                  perceptions=self.perceptions, commands=self.commands, rejected=self.rejections.as_dict(),
+                                  cpu_s=cpu)
         self._status_pub.put(schemas.encode(msg))
 
     def _send(self, bus, f1: float, f2: float, step: int, enable: bool) -> None:
@@ -228,6 +231,8 @@ class Agent:
                                     "the controller starts afresh", self.id, msg.step, back_from)
                         program = RobotProgram(sc, self.id)
                     back_from = None
+                if self._cpu0 is None:
+                    self._cpu0 = time.process_time()
                 cmd = program.step(msg)
                 self.step, self.t = msg.step, msg.t
                 self.perceptions += 1

@@ -109,6 +109,7 @@ def open_can_bus(
     can_filters: CanFilters | None = None,
     receive: bool = True,
     bitrate: int = BAUDRATE,
+    polled: bool = False,
 ) -> tuple[can.BusABC, str]:
     """Open the bus ``spec`` names for run ``run``; returns it and a line saying what was used.
 
@@ -123,7 +124,8 @@ def open_can_bus(
     tests in one process, still receives). ``bitrate`` is the Zenoh transport's emulated wire
     (:class:`ZenohCanBus`: what it carries, in arbitration order; the rest is dropped and
     counted); a SocketCAN interface has its own, set with ``ip link``, and the virtual bus
-    none. Raises ValueError for a bad spec,
+    none. ``polled``: the reader only polls (``recv(timeout=0)``), so the Zenoh transport wakes
+    no thread per frame (:class:`ZenohCanBus`); the other buses poll cheaply as they are. Raises ValueError for a bad spec,
     can.CanInitializationError if SocketCAN was asked for and cannot be used here.
     """
     kind, name = parse_can_spec(spec)
@@ -149,6 +151,7 @@ def open_can_bus(
         bus = ZenohCanBus(
             name, run=run, session=session, zenoh_options=None if session is not None else zenoh_options,
             receive_own_messages=receive_own_messages, can_filters=can_filters, receive=receive, bitrate=bitrate,
+            polled=polled,
         )
         return bus, f"Zenoh transport on {keys.can(name)} via {_zenoh_where(session, zenoh_options)}{note}"
     channel_id = keys.can(name)

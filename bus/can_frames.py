@@ -1,7 +1,10 @@
 """The CAN layer between each robot's agent and its motor driver: DBC, codec, checksum, bus load.
 
 One declaration below generates ``formation.dbc`` (``python -m formation.bus.can_frames``
-rewrites it); the codec encodes and decodes through that file with cantools. IDs are
+rewrites it); the codec encodes and decodes through that file: cantools parses it, and
+:class:`Codec` turns each message's signals into shifts and masks of the 8 data bytes, once,
+so that a frame costs a few integer operations instead of a cantools pass (the same bytes
+and values as cantools, tests/test_can_frames.py). IDs are
 CANopen-style 11-bit standard IDs, function code + node id, node id = robot number 1..64.
 All signals are little-endian (Intel); bit n is bit n % 8 of data byte n // 8.
 
@@ -43,7 +46,7 @@ import sqlite3
 from dataclasses import dataclass
 from enum import IntFlag
 from pathlib import Path
-from typing import Literal
+from typing import Callable, Literal
 
 import can
 import cantools
@@ -233,6 +236,78 @@ def _message(fid: int) -> cantools.database.can.Message:
     return database().get_message_by_frame_id(fid)
 
 
+@dataclass(frozen=True, slots=True)
+class _Field:
+    """One signal as bits of the frame read as a little-endian integer."""
+
+    name: str
+    shift: int
+    mask: int
+    sign: int              # the sign bit's value for a signed signal, else 0
+    scale: float | None    # None: the raw integer is the value (scale 1, offset 0)
+    offset: float
+
+
+class Codec:
+    """A DBC message's signals as shifts and masks of its data bytes read as one little-endian integer.
+
+    Derived from the parsed DBC, so the DBC stays the one declaration; refused (ValueError)
+    for what it cannot carry: big-endian, float or multiplexed signals. Values and bytes are
+    cantools' own: raw = round((value - offset) / scale), value = raw * scale + offset, and
+    the raw integer itself where scale is 1 and offset 0.
+    """
+
+    def __init__(self, message: cantools.database.can.Message) -> None:
+        fields = []
+        for sig in message.signals:
+            if sig.byte_order != "little_endian" or sig.is_float or sig.is_multiplexer or sig.multiplexer_ids:
+                raise ValueError(f"{message.name}.{sig.name}: only little-endian integer signals, no multiplexing")
+            if sig.start + sig.length > 8 * message.length:
+                raise ValueError(f"{message.name}.{sig.name}: bits {sig.start}+{sig.length} beyond the DLC")
+            identity = sig.scale == 1 and sig.offset == 0
+            fields.append(_Field(sig.name, sig.start, (1 << sig.length) - 1,
+                                 1 << (sig.length - 1) if sig.is_signed else 0,
+                                 None if identity else sig.scale, sig.offset))
+        self.length: int = message.length
+        self.fields: tuple[_Field, ...] = tuple(fields)
+        self.encode, self.decode = self._compile()
+
+    def _compile(self) -> tuple[Callable[[dict[str, float | int]], bytes], Callable[[bytes], dict[str, float | int]]]:
+        """encode and decode as one Python expression each, generated from the fields (a loop costs 6x more)."""
+        env: dict[str, object] = {}
+        packed, unpacked, steps = [], [], []
+        for i, f in enumerate(self.fields):
+            env[f"s{i}"], env[f"o{i}"] = f.scale, f.offset
+            value = f"v[{f.name!r}]"
+            raw = f"round({value})" if f.scale is None else f"round(({value} - o{i}) / s{i})"
+            packed.append(f"(({raw}) & {f.mask}) << {f.shift}")
+            steps.append(f"    r{i} = (w >> {f.shift}) & {f.mask}")
+            if f.sign:
+                steps.append(f"    if r{i} & {f.sign}: r{i} -= {f.mask + 1}")
+            unpacked.append(f"{f.name!r}: " + (f"r{i}" if f.scale is None else f"r{i} * s{i} + o{i}"))
+        source = "\n".join([
+            "def encode(v):",
+            f"    return ({' | '.join(packed) or '0'}).to_bytes({self.length}, 'little')",
+            "def decode(data):",
+            "    w = int.from_bytes(data, 'little')",
+            *steps,
+            f"    return {{{', '.join(unpacked)}}}",
+        ])
+        exec(compile(source, f"<codec of {self.length}-byte frames>", "exec"), env)  # noqa: S102 - our own text
+        return env["encode"], env["decode"]  # type: ignore[return-value]
+
+
+@functools.cache
+def codec(kind: FrameKind) -> Codec:
+    """The codec of a frame kind, derived from the DBC; every node's message must have the same layout."""
+    db = database()
+    first = Codec(db.get_message_by_frame_id(_BASES[kind] + 1))
+    for node in range(2, NODES + 1):
+        if Codec(db.get_message_by_frame_id(_BASES[kind] + node)).fields != first.fields:
+            raise ValueError(f"{_MESSAGES[kind]}_{node}: its signals differ from {_MESSAGES[kind]}_1's")
+    return first
+
+
 FORCE_SCALE: float  # N per count of F1/F2, read from the DBC on first use (module __getattr__)
 FORCE_MAX: float  # largest force sent, N (32767 counts)
 
@@ -341,9 +416,8 @@ def _encode(kind: FrameKind, node: int, values: dict[str, float | int]) -> can.M
     if not 1 <= node <= NODES:
         raise ValueError(f"node: {node} is not in 1..{NODES}")
     fid = _BASES[kind] + node
-    msg = _message(fid)
-    # Callers have clipped and wrapped every value into its signal's range, so cantools need not check them.
-    data = bytearray(msg.encode({**values, "Checksum": 0}, padding=False, strict=False))
+    # Callers have clipped and wrapped every value into its signal's range.
+    data = bytearray(codec(kind).encode({**values, "Checksum": 0}))
     data[CHECKSUM_BYTE] = _checksum(fid, data)
     return can.Message(arbitration_id=fid, data=data, is_extended_id=False, dlc=DLC)
 
@@ -364,28 +438,35 @@ def encode_command(cmd: WheelCommand) -> can.Message:
 
 def encode_status(st: DriverStatus) -> can.Message:
     """The DriverStatus frame (forces clipped to +-FORCE_MAX, step mod 4096, alive mod 16); ValueError on NaN."""
-    f1, f2 = _forces(st.f1, st.f2)
-    bits = int(st.faults)
-    flags = {name: int(bits & bit != 0) for bit, name in _FAULT_SIGNALS}
-    values = {"F1Applied": f1, "F2Applied": f2, "Step": st.step % 4096, "Alive": st.alive % 16, **flags}
-    return _encode("status", st.node, values)
+    return status_frame(st.node, st.f1, st.f2, st.step, st.alive, int(st.faults))
 
 
-def _signals(msg: can.Message) -> tuple[FrameKind, int, cantools.database.can.Message, dict[str, float]]:
-    """Kind, node, DBC message and signal values of a frame of this bus, its checksum not yet checked."""
+@functools.cache
+def _fault_flags(bits: int) -> dict[str, int]:
+    return {name: int(bits & bit != 0) for bit, name in _FAULT_SIGNALS}
+
+
+def status_frame(node: int, f1: float, f2: float, step: int, alive: int, faults: int) -> can.Message:
+    """:func:`encode_status` of the fields, without building a DriverStatus (the plant sends one per robot and step)."""
+    f1, f2 = _forces(f1, f2)
+    values = {"F1Applied": f1, "F2Applied": f2, "Step": step % 4096, "Alive": alive % 16, **_fault_flags(faults & 0xFF)}
+    return _encode("status", node, values)
+
+
+def _signals(msg: can.Message) -> tuple[FrameKind, int, dict[str, float | int]]:
+    """Kind, node and signal values of a frame of this bus, its checksum not yet checked."""
     if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
         raise FrameError("frame_type", f"0x{msg.arbitration_id:X}: not a classic standard data frame")
     kind, node = node_of(msg.arbitration_id)
     data = bytes(msg.data or b"")
     if msg.dlc != DLC or len(data) != DLC:
         raise FrameError("dlc", f"0x{msg.arbitration_id:X}: DLC {msg.dlc} with {len(data)} data bytes, expected {DLC}")
-    message = _message(msg.arbitration_id)
-    return kind, node, message, message.decode(data, decode_choices=False)  # type: ignore[return-value]
+    return kind, node, codec(kind).decode(data)
 
 
 def decode_frame(msg: can.Message) -> WheelCommand | DriverStatus:
     """The command or status a frame carries; FrameError (unknown_id, dlc, checksum, frame_type) for anything else."""
-    kind, node, _, v = _signals(msg)
+    kind, node, v = _signals(msg)
     if v["Checksum"] != _checksum(msg.arbitration_id, bytes(msg.data)):
         raise FrameError("checksum", f"0x{msg.arbitration_id:X}: checksum 0x{int(v['Checksum']):02X} does not match")
     if kind == "command":
@@ -397,10 +478,10 @@ def decode_frame(msg: can.Message) -> WheelCommand | DriverStatus:
 def describe_frame(msg: can.Message) -> tuple[str, dict[str, float]]:
     """DBC message name and signal values of a frame, checksum unchecked, for recordings; ("", {}) if not of this bus."""
     try:
-        _, _, message, values = _signals(msg)
+        kind, node, values = _signals(msg)
     except FrameError:
         return "", {}
-    return message.name, {name: float(v) for name, v in values.items()}
+    return f"{_MESSAGES[kind]}_{node}", {name: float(v) for name, v in values.items()}
 
 
 def frame_bits(dlc: int = DLC, extended: bool = False) -> tuple[int, int]:

@@ -29,6 +29,9 @@ import colorsys
 import math
 from collections import deque
 from functools import cache
+import struct
+import tempfile
+from collections.abc import Callable, Iterator
 from importlib.resources import files
 from typing import Annotated, Any, Protocol
 
@@ -340,3 +343,53 @@ class FoxgloveViz:
                 self._write(SENSING_TOPIC, SCENE_UPDATE, sensing, log_time_ns)
             if sc.obstacles or sc.target is not None:
                 self._write(WORLD_TOPIC, SCENE_UPDATE, world_objects(sc, log_time_ns), log_time_ns)
+
+
+class TruthSpool:
+    """The truths of a run, kept for their views until the run is over (the recorder's live path writes none).
+
+    The views are derived from the truth alone, so they need not be made while the run
+    needs the CPU: each truth's payload goes to an anonymous temporary file (unlinked at
+    once: nothing is left behind, whatever ends the process; memory stays flat however long
+    the run), and :meth:`write_views` makes every view from it afterwards, in order.
+    """
+
+    _HEAD = struct.Struct("<qI")
+
+    def __init__(self) -> None:
+        self._file = tempfile.TemporaryFile(prefix="formation-truths-")
+        self.count = 0
+
+    def add(self, log_time_ns: int, payload: bytes) -> None:
+        """Keep one truth's msgpack payload and its log time."""
+        self._file.write(self._HEAD.pack(log_time_ns, len(payload)))
+        self._file.write(payload)
+        self.count += 1
+
+    def truths(self) -> Iterator[tuple[int, schemas.WorldState]]:
+        """(log time, truth) of every truth kept, in the order they came."""
+        f = self._file
+        f.flush()
+        f.seek(0)
+        while head := f.read(self._HEAD.size):
+            ns, size = self._HEAD.unpack(head)
+            yield ns, schemas.decode(f.read(size), schemas.WorldState)
+
+    def write_views(self, viz: "FoxgloveViz", progress: Callable[[int], None] | None = None) -> int:
+        """Write the views of every truth kept through ``viz``; return how many truths."""
+        n = 0
+        for ns, ws in self.truths():
+            viz.on_truth(ws, ns)
+            n += 1
+            if progress is not None and n % 1000 == 0:
+                progress(n)
+        return n
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> "TruthSpool":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

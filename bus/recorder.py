@@ -7,7 +7,10 @@ Zenoh timestamp. One thread does all the work: it takes in turn what waits in th
 subscriptions' queues (held by Zenoh: no Python callback thread per subscription), on the
 CAN bus and from the metadata queries, and sleeps 1 ms when nothing does. CAN frames are
 recorded per channel as ``can/<channel>`` (formation.CanFrame: raw and decoded through the
-DBC). From every plant truth it also writes the Foxglove views (``viz/``, bus.foxglove).
+DBC). The Foxglove views (``viz/``, bus.foxglove) are derived from the plant truths once the
+run is over, not while it needs the CPU: the truths are spooled (bus.foxglove.TruthSpool)
+and their views written before the file is finished, so a finished file has every channel
+(``formation recover`` makes them for a recorder that was killed).
 Every message is checked as every receiver checks it (bus.checks: size, schema, ids,
 lengths, steps, sequence number); one that fails is counted by kind and kept as it came
 on the ``quarantine`` channel (schemas.Quarantined), so nothing sent is lost and nothing
@@ -33,7 +36,7 @@ import zenoh
 from . import checks, schemas
 from .can_bus import open_can_bus
 from .can_frames import BAUDRATE, bus_load, database, describe_frame
-from .foxglove import FoxgloveViz
+from .foxglove import FoxgloveViz, TruthSpool
 from .keys import Keys
 from .meta import METADATA_PREFIX, InfoServer, ask, config_json, describe
 from .rejections import Rejections
@@ -102,7 +105,7 @@ class RecorderNode:
         self.finished = False  # the plant reported the run finished or stopped (only the writer sets and reads it)
         self.counts: dict[str, int] = {}
         self.rejections = Rejections(log, "recorder: messages")
-        self._viz: FoxgloveViz | None = None
+        self._truths: TruthSpool | None = None
         self.gaps: dict[str, int] = {}
         self.first_seq: dict[str, int] = {}
         self.reordered: dict[str, int] = {}
@@ -117,6 +120,9 @@ class RecorderNode:
         self._can_bus: can.BusABC | None = None  # the CAN bus and channel _drain reads, for _summarise
         self._can_channel = ""
         self._can_span = (0, 0)  # receive times (ns) of the first and last CAN frame recorded
+        self._cpu_start: float | None = None  # process CPU time at the plant's first "running" status
+        self.cpu_s: float | None = None  # CPU seconds from the plant's "running" to its "finished" (all threads)
+        self.views_cpu_s = 0.0  # CPU seconds the Foxglove views took after the run
 
     def _item(self, sample: zenoh.Sample) -> tuple:
         """A Zenoh sample as the writer's item; its log time is now, when the writer takes it."""
@@ -203,7 +209,7 @@ class RecorderNode:
                     for key in self.keys.recorded]
             self.processes[("recorder", "recorder")] = me
             alive = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True)
-            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
+            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session, polled=True)
             info.update(can=transport)
             self._q.put(("meta", "recorder/recorder", info.info, time.time_ns(), None))
             channel = str(getattr(bus, "channel", None) or "can")
@@ -219,7 +225,7 @@ class RecorderNode:
             meta = {"mode": "distributed", "run": o.run, "can": transport, **o.metadata}
             log.info("recorder: run %s -> %s (CAN %s)", o.run, o.out, transport)
             with Recorder(o.out, sc, metadata=meta) as rec:
-                self._viz = FoxgloveViz(sc, rec)
+                self._truths = TruthSpool()
                 quiet_since = None
                 while not o.stop.is_set():  # checked in busy passes too: SIGTERM ends even a flood
                     if self._drain(rec, subs, bus, channel):
@@ -234,6 +240,7 @@ class RecorderNode:
                 last = time.monotonic() + o.drain  # stopped: what already waits, not a stream without end
                 while self._drain(rec, subs, bus, channel) and time.monotonic() < last:
                     pass
+                self._write_views(rec, sc)
                 self._summarise(rec)
             for sub in subs:
                 sub.undeclare()
@@ -248,10 +255,26 @@ class RecorderNode:
                 log.error("recorder: %d CAN receive failures", self.can_errors)
             return 0
         finally:
+            if self._truths is not None:
+                self._truths.close()
             if bus is not None:
                 bus.shutdown()
             if session is not None:
                 session.close()
+
+    def _write_views(self, rec: Recorder, sc) -> None:
+        """The Foxglove views of every truth recorded, written after the run (see the module docstring)."""
+        spool = self._truths
+        if spool is None or not spool.count:
+            return
+        t0, cpu0 = time.monotonic(), time.process_time()
+        viz = FoxgloveViz(sc, rec)
+        try:
+            spool.write_views(viz)
+        except Exception as err:  # noqa: BLE001 - the truths are recorded; only their views are missing
+            self.rejections.reject("viz", f"{type(err).__name__}: {err}")
+        self.views_cpu_s = time.process_time() - cpu0
+        log.info("recorder: Foxglove views of %d truths written in %.2f s", spool.count, time.monotonic() - t0)
 
     def _count(self, topic: str, seq: int) -> None:
         """Track the publisher's numbering of ``topic``: gaps are messages sent but never received."""
@@ -278,6 +301,8 @@ class RecorderNode:
             "can_errors": str(self.can_errors),
             "quarantined": str(self.quarantined),
             "can": json.dumps([msgspec.to_builtins(load) for load in loads]),
+            "cpu_s": "" if self.cpu_s is None else f"{self.cpu_s:.3f}",
+            "views_cpu_s": f"{self.views_cpu_s:.3f}",
         })
         for load in loads:
             log.info("recorder: CAN %s: %d frames recorded, at most %.3f s after they were sent", load.channel,
@@ -356,11 +381,13 @@ class RecorderNode:
             if seq is not None:
                 self._count(topic, seq)
             rec.write_encoded(topic, cls, data, recv_ns, pub_ns, seq)
-            if cls is schemas.PlantStatus and msg.state in ("finished", "stopped"):
-                self.finished = True
-            if where == self.keys.truth and self._viz is not None:
-                try:
-                    self._viz.on_truth(msg, recv_ns)
-                except Exception as err:  # noqa: BLE001 - the truth is recorded; only its view is missing
-                    self.rejections.reject("viz", f"{topic}: {type(err).__name__}: {err}")
+            if cls is schemas.PlantStatus:
+                if msg.state == "running" and self._cpu_start is None:
+                    self._cpu_start = time.process_time()
+                elif msg.state in ("finished", "stopped"):
+                    self.finished = True
+                    if self._cpu_start is not None and self.cpu_s is None:
+                        self.cpu_s = time.process_time() - self._cpu_start
+            if where == self.keys.truth and self._truths is not None:
+                self._truths.add(recv_ns, data)
         self.counts[topic] = self.counts.get(topic, 0) + 1

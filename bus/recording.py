@@ -90,31 +90,14 @@ def _unfinished(path: Path) -> bool:
         return f.read() != MCAP0_MAGIC
 
 
-class Recorder:
-    """Writes one run to an MCAP file. Use as a context manager so the file is finalized."""
+class ChannelWriter:
+    """Messages onto an mcap Writer by topic: channels and schemas registered on first use, the schema once per name."""
 
-    def __init__(self, path: str | Path, scenario: Scenario, *, source_text: str | None = None,
-                 metadata: dict[str, str] | None = None, chunk_size: int = 1 << 20,
-                 flush_interval: float | None = FLUSH_INTERVAL) -> None:
-        self.path = Path(path)
-        self.flush_interval = flush_interval
-        self._last_flush = time.monotonic()
-        self._file: IO[bytes] = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library=f"formation {project_version()}")
+    def __init__(self, writer: Writer) -> None:
+        self._writer = writer
         self._schemas: dict[str, int] = {}  # by schema name, msgpack and JSON channels alike
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
-        now = time.time_ns()
-        self._writer.add_attachment(now, now, SCENARIO_ATTACHMENT, "application/json",
-                                    json.dumps(scenario.to_dict(), indent=1).encode())
-        if source_text is not None:
-            self._writer.add_attachment(now, now, SOURCE_ATTACHMENT, "application/toml", source_text.encode())
-        self._writer.add_attachment(now, now, DBC_ATTACHMENT, "text/plain", DBC_PATH.read_bytes())
-        meta = {"version": project_version(), "scenario": scenario.name}
-        meta.update(metadata or {})
-        self._writer.add_metadata(METADATA_NAME, meta)
-        self._closed = False
 
     def _register(self, topic: str, encoding: str, name: str, schema_data: Callable[[], bytes]) -> int:
         """Register ``topic``'s channel, and its schema once per name (``schema_data`` is only called then)."""
@@ -131,14 +114,12 @@ class Recorder:
         self._sequence[topic] = seq + 1
         self._writer.add_message(channel, log_time_ns, data,
                                  log_time_ns if publish_time_ns is None else publish_time_ns, seq)
-        self.maybe_flush()
 
     def write_json(self, topic: str, schema_name: str, schema_data: bytes, obj: object, log_time_ns: int,
                    publish_time_ns: int | None = None) -> None:
         """Append ``obj`` (plain data or a msgspec struct) as JSON on ``topic``, schema ``schema_name`` (a JSON Schema).
 
-        Channel and schema are registered on first use, the schema once per name; NaN and
-        infinities become null (JSON has no such numbers).
+        NaN and infinities become null (JSON has no such numbers).
         """
         channel = self._channels.get(topic)
         if channel is None:
@@ -154,12 +135,41 @@ class Recorder:
         """Append an already msgpack-encoded (and validated) message of type ``cls``.
 
         ``sequence`` is the publisher's number of the message where it has one; otherwise the
-        recorder numbers the topic's messages 0, 1, 2, ...
+        topic's messages are numbered 0, 1, 2, ...
         """
         channel = self._channels.get(topic)
         if channel is None:
             channel = self._register(topic, MESSAGE_ENCODING, schema_name(cls), lambda: json_schema_bytes(cls))
         self._append(topic, channel, data, log_time_ns, publish_time_ns, sequence)
+
+
+class Recorder(ChannelWriter):
+    """Writes one run to an MCAP file. Use as a context manager so the file is finalized."""
+
+    def __init__(self, path: str | Path, scenario: Scenario, *, source_text: str | None = None,
+                 metadata: dict[str, str] | None = None, chunk_size: int = 1 << 20,
+                 flush_interval: float | None = FLUSH_INTERVAL) -> None:
+        self.path = Path(path)
+        self.flush_interval = flush_interval
+        self._last_flush = time.monotonic()
+        self._file: IO[bytes] = open(self.path, "wb")
+        super().__init__(Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD))
+        self._writer.start(profile="", library=f"formation {project_version()}")
+        now = time.time_ns()
+        self._writer.add_attachment(now, now, SCENARIO_ATTACHMENT, "application/json",
+                                    json.dumps(scenario.to_dict(), indent=1).encode())
+        if source_text is not None:
+            self._writer.add_attachment(now, now, SOURCE_ATTACHMENT, "application/toml", source_text.encode())
+        self._writer.add_attachment(now, now, DBC_ATTACHMENT, "text/plain", DBC_PATH.read_bytes())
+        meta = {"version": project_version(), "scenario": scenario.name}
+        meta.update(metadata or {})
+        self._writer.add_metadata(METADATA_NAME, meta)
+        self._closed = False
+
+    def _append(self, topic: str, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int | None,
+                sequence: int | None) -> None:
+        super()._append(topic, channel, data, log_time_ns, publish_time_ns, sequence)
+        self.maybe_flush()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Append a metadata record (e.g. one process's description)."""

@@ -9,12 +9,15 @@ inflated) and CRC, and copies schemas, channels, messages, attachments and metad
 new, finished file. A damaged record whose framing still holds (the next record starts where
 its length says) is skipped and named, and the walk goes on: a finished file with a damaged
 chunk gives back every other chunk. It stops at a record that is cut off, or damaged where
-its successor cannot be found, and says where.
+its successor cannot be found, and says where. A recording without Foxglove views (the
+recorder writes them after the run: one that was killed has none) gets them here, derived
+from the plant truths it holds (bus.foxglove), so the recovered file opens with every channel.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import struct
 import zlib
 from collections.abc import Callable
@@ -30,7 +33,10 @@ from mcap.stream_reader import MAGIC_SIZE, StreamReader
 from mcap.summary import Summary
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
-from .recording import BoundedFile, RecordingError, chunk_body_problem, describe_error, project_version
+from .foxglove import FoxgloveViz, TruthSpool
+from .recording import (SCENARIO_ATTACHMENT, TRUTH_TOPIC, BoundedFile, ChannelWriter, RecordingError,
+                        chunk_body_problem, describe_error, project_version)
+from .scenario import ScenarioError, parse_scenario
 
 _HEAD = struct.Struct("<BQ")
 _DATA_OPCODES = {Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK, Opcode.MESSAGE_INDEX,
@@ -53,6 +59,7 @@ class Recovered:
     complete: bool          # the data section ended intact: no message was lost
     stopped: str            # why the walk ended, for the user
     skipped: tuple[str, ...] = ()  # damaged records passed over, "chunk at byte N: what is wrong"
+    views: int = 0          # truths whose Foxglove views were derived here (the source had none)
 
 
 def _name(opcode: int) -> str:
@@ -120,7 +127,11 @@ def recover(src: Path, dst: Path, *, progress: ProgressFn | None = None) -> Reco
     pending: dict[int, Channel] = {}
     complete = False
     skipped: list[str] = []
-    with open(src, "rb") as f, open(dst, "wb") as out:
+    spool = TruthSpool()
+    truth_channels: set[int] = set()
+    has_views = False
+    scenario_json: bytes | None = None
+    with spool, open(src, "rb") as f, open(dst, "wb") as out:
         if f.read(MAGIC_SIZE) != MCAP0_MAGIC:
             raise RecordingError(f"{src}: not an MCAP file (no MCAP magic at the start)")
         declared = _summary_declarations(f, size)
@@ -177,6 +188,11 @@ def recover(src: Path, dst: Path, *, progress: ProgressFn | None = None) -> Reco
                             schema_ids[ch.schema_id] = writer.register_schema(sc.name, sc.encoding, sc.data)
                         channel_ids[r.channel_id] = writer.register_channel(
                             ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), dict(ch.metadata))
+                        has_views |= ch.topic.startswith("viz/")
+                        if ch.topic == TRUTH_TOPIC:
+                            truth_channels.add(r.channel_id)
+                    if r.channel_id in truth_channels:
+                        spool.add(r.log_time, r.data)
                     writer.add_message(channel_ids[r.channel_id], r.log_time, r.data, r.publish_time, r.sequence)
                     counts["messages"] += 1
                     first = r.log_time if first is None else min(first, r.log_time)
@@ -184,6 +200,8 @@ def recover(src: Path, dst: Path, *, progress: ProgressFn | None = None) -> Reco
                 elif isinstance(r, Attachment):
                     writer.add_attachment(r.log_time, r.create_time, r.name, r.media_type, r.data)
                     counts["attachments"] += 1
+                    if r.name == SCENARIO_ATTACHMENT:
+                        scenario_json = r.data
                 elif isinstance(r, Metadata):
                     writer.add_metadata(r.name, dict(r.metadata))
                     counts["metadata"] += 1
@@ -198,7 +216,23 @@ def recover(src: Path, dst: Path, *, progress: ProgressFn | None = None) -> Reco
                 stopped = ("reached the end of the data section: no message lost" if complete else
                            f"reached the end of the data section; skipped {len(skipped)} damaged record(s)")
                 break
+        views = 0 if has_views else _write_views(writer, scenario_json, spool)
         writer.finish()
     return Recovered(messages=counts["messages"], channels=len(channel_ids), attachments=counts["attachments"],
                      metadata=counts["metadata"], first_log_time_ns=first, last_log_time_ns=last,
-                     bytes_read=pos, file_size=size, complete=complete, stopped=stopped, skipped=tuple(skipped))
+                     bytes_read=pos, file_size=size, complete=complete, stopped=stopped, skipped=tuple(skipped),
+                     views=views)
+
+
+def _write_views(writer: Writer, scenario_json: bytes | None, spool: TruthSpool) -> int:
+    """The Foxglove views of the truths kept, for a recording that has none; 0 without a readable scenario."""
+    if scenario_json is None or not spool.count:
+        return 0
+    try:
+        sc = parse_scenario(json.loads(scenario_json), SCENARIO_ATTACHMENT)
+    except (ValueError, ScenarioError):
+        return 0  # not a scenario this version reads: the file is recovered, only without views
+    try:
+        return spool.write_views(FoxgloveViz(sc, ChannelWriter(writer)))
+    except ValueError:  # a damaged truth ends the views, not the recovery
+        return 0

@@ -115,6 +115,8 @@ class AgentStatus(Message):
     perceptions: int
     commands: int
     rejected: dict[str, int]
+    cpu_s: Annotated[Real | None, msgspec.Meta(
+        description="CPU seconds the agent process used (all threads) since its first perception; null before")] = None
 
 
 class PlantStatus(Message):
@@ -198,6 +200,8 @@ class PlantStats(Message):
     robots: list[RobotTiming]
     rejected: dict[str, int]
     can: list[ChannelLoad]
+    cpu_s: Annotated[Real | None, msgspec.Meta(
+        description="CPU seconds the plant process used (all threads, its Zenoh router's included) over the steps")] = None
 
 
 class CanFrame(Message):

@@ -84,6 +84,7 @@ log = logging.getLogger(__name__)
 WIRE_VERSION = 1
 HEADER = struct.Struct("<BBBxIdQ")
 _unpack_header = HEADER.unpack_from
+_unpack_time = struct.Struct("<d").unpack_from
 FLAG_EXTENDED = 0x01
 FLAG_REMOTE = 0x02
 FLAG_ERROR = 0x04
@@ -95,8 +96,15 @@ DEFAULT_RX_QUEUE = 10_000
 RX_BACKLOG = 0.05  # s of wire time frames may wait behind before the highest id waiting is dropped (overload)
 TX_BACKLOG = 0.01  # s a paced sender's own frames may be ahead of the wire before send() waits
 RX_LAG = 5.0  # s a receiver may fall behind its frames' send times and still judge them by those
+POLL_PERIOD = 0.0005  # s between polls of a polled bus's recv with a timeout
+TAKE_AT = 256  # payloads the callback keeps before it runs the wire itself (a reader that is not reading)
 RELEASE_TIMEOUT = 5.0  # s shutdown() waits for the subscriber's callback thread to end
 _CHANNEL = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def _send_time(payload: bytes) -> float:
+    """The sender's timestamp in a frame's header (0 for a payload too short to have one: malformed)."""
+    return _unpack_time(payload, 8)[0] if len(payload) >= HEADER.size else 0.0
 
 
 def frame_key(channel_key: str, can_id: int, extended: bool) -> str:
@@ -275,6 +283,10 @@ class ZenohCanBus(can.BusABC):
     subscription itself (see :func:`frame_key`); any other filters are applied in software by
     :class:`can.BusABC` (after the wire: those frames still took their time on it).
     ``receive=False`` makes a send-only node: no subscription at all, :meth:`recv` only times out.
+    ``polled=True`` is for a reader that polls (``recv(timeout=0)``: the recorder, the realtime
+    plant at each step): frames then wait in Zenoh's own queue (``rx_queue_size`` each
+    subscription; when full, Zenoh holds the sender back) and no Python thread is woken per
+    frame, the most a callback costs; ``recv`` with a timeout polls every POLL_PERIOD s.
 
     Frames published before another bus's subscription has reached the network are not
     delivered to it (as on a wire a node that is not up yet misses frames): wait for a
@@ -295,6 +307,7 @@ class ZenohCanBus(can.BusABC):
         paced: bool = True,
         can_filters: CanFilters | None = None,
         receive: bool = True,
+        polled: bool = False,
         **kwargs: Any,
     ) -> None:
         if session is not None and zenoh_options is not None:
@@ -334,10 +347,13 @@ class ZenohCanBus(can.BusABC):
         self._sender = secrets.randbits(64)
         self._times = frame_times(self.bitrate)
         self._wire = Wire(rx_backlog)
-        self._rx: deque[tuple[float, tuple]] = deque()
+        self._inbox: deque[bytes] = deque()  # payloads as the callback got them, not yet through the wire
+        self._rx: deque[tuple[float, tuple]] = deque()  # frames that won the wire, for recv
         self._rx_size = rx_queue_size
-        self._lock = threading.Lock()  # the wire's and the receive queue's; taken directly in the callback (cheaper)
-        self._cond = threading.Condition(self._lock)
+        self._take_at = min(TAKE_AT, rx_queue_size)
+        self._lock = threading.Lock()  # the wire's and the queues' (reader, and the callback when nobody reads)
+        self._cond = threading.Condition()  # only for a reader waiting in recv
+        self._waiting = False
         self._tx_lock = threading.Lock()
         self._tx_free_at = 0.0
         self._released = threading.Event()
@@ -353,76 +369,120 @@ class ZenohCanBus(can.BusABC):
             # thread (indirect=False, unstable API): half the latency, twice the rate, and a
             # busy GIL does not stall the session's other traffic.
             keys = subscription_keys(self.key, can_filters) if receive else []
-            self._pending_release = len(keys)
-            if not keys:
+            # Exact-id subscriptions are the filters: python-can need not check them again.
+            self._filtered = bool(can_filters) and not any(k.endswith("/*") for k in keys)
+            self._polled = polled
+            self._pending_release = 0 if polled else len(keys)
+            if not self._pending_release:
                 self._released.set()
             for key in keys:
-                self._subscribers.append(self._session.declare_subscriber(
-                    key, zenoh.handlers.Callback(self._on_sample, self._on_released)))
+                handler = (zenoh.handlers.FifoChannel(rx_queue_size) if polled
+                           else zenoh.handlers.Callback(self._on_sample, self._on_released))
+                self._subscribers.append(self._session.declare_subscriber(key, handler))
         except BaseException:
             if self._owns_session:
                 self._session.close()
             raise
         self._can_protocol = can.CanProtocol.CAN_20
+        self._subscribed_filters = can_filters
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    def _apply_filters(self, filters: CanFilters | None) -> None:
+        """Filters other than those subscribed to (set_filters later) are checked in software again."""
+        self._filtered = self._filtered and filters == self._subscribed_filters
 
     @property
     def dropped_overload(self) -> int:
         """Frames dropped because the bus could not have carried them in time (a real bus never delivers them)."""
+        with self._lock:
+            self._take()
         return self._wire.overload
 
     @property
     def dropped(self) -> int:
         """Every frame this bus lost on receive: bus overload and full receive queue."""
+        with self._lock:
+            self._take()
         return self._wire.overload + self.dropped_queue_full
 
     def counts(self) -> dict[str, int]:
-        """The bus's frame counters by name, as ChannelLoad reports them."""
+        """The bus's frame counters by name, as ChannelLoad reports them (what arrived so far taken in first)."""
+        with self._lock:
+            self._take()
         return {"received": self.received, "sent": self.sent, "dropped_overload": self.dropped_overload,
                 "dropped_queue_full": self.dropped_queue_full, "malformed": self.malformed,
                 "send_failed": self.send_failed}
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh callback: header only, then the wire decides; never blocks, builds no message (see recv)."""
-        self._rx_thread = threading.current_thread()
-        payload = sample.payload.to_bytes()
-        try:
-            version, flags, dlc, can_id, sent, sender = _unpack_header(payload)
-        except struct.error:
-            version = flags = dlc = 0xFF  # too short: decode_frame says so
-        if (version != WIRE_VERSION or flags & ~_KNOWN_FLAGS or dlc > MAX_DLC
-                or len(payload) != HEADER.size + (0 if flags & FLAG_REMOTE else dlc)):
-            self._malformed(payload)
-            return
-        own = sender == self._sender
-        if own and not self.receive_own_messages:
-            return
-        remote = flags & FLAG_REMOTE
-        duration = self._times[flags & FLAG_EXTENDED, 0 if remote else dlc]
-        if flags & FLAG_EXTENDED:
-            key = arbitration_key(can_id, True, bool(remote))
-        else:
-            key = can_id << 21 | bool(remote) << 20
-        # The wire runs on send times (the sender's clock: one host), so frames that waited in
-        # this process behind a busy GIL are judged by when they were on the bus, not bunched
-        # up as they are read; a sender's stamp counts at most RX_LAG s back, never ahead.
+        """Zenoh callback: keep the payload, wake a waiting reader; the reader does the rest (see _take).
+
+        The least a callback can do: decoding and the wire here took a second thread's work
+        and a lock per frame (82 us of CPU per frame received, against 17 us for this).
+        """
+        inbox = self._inbox
+        inbox.append(sample.payload.to_bytes())
+        if len(inbox) >= self._take_at:  # nobody reads: the wire goes on here, as a controller's does without software
+            with self._lock:
+                self._take()
+        if self._waiting:
+            with self._cond:
+                self._cond.notify()
+
+    def _take(self) -> None:
+        """Offer what the callback kept to the wire, in the order it came (under the lock).
+
+        The wire runs on send times (the sender's clock: one host), so frames that waited in
+        this process behind a busy GIL are judged by when they were on the bus, not bunched
+        up as they are read; a sender's stamp counts at most RX_LAG s back, never ahead.
+        """
+        inbox, wire, rx, times = self._inbox, self._wire, self._rx, self._times
+        if self._polled and not self._is_shutdown:
+            self._pull()
         now = time.monotonic()
-        lag = time.time() - sent
-        if not 0.0 <= lag <= RX_LAG:  # NaN, ahead of this clock or too far back
-            lag = RX_LAG if lag > RX_LAG else 0.0
-        if lag > self.lag_max:
-            self.lag_max = lag
+        wall = time.time()
+        lag = self._lag
+        while inbox:
+            payload = inbox.popleft()
+            try:
+                version, flags, dlc, can_id, sent, sender = _unpack_header(payload)
+            except struct.error:
+                version = flags = dlc = 0xFF  # too short: decode_frame says so
+            if (version != WIRE_VERSION or flags & ~_KNOWN_FLAGS or dlc > MAX_DLC
+                    or len(payload) != HEADER.size + (0 if flags & FLAG_REMOTE else dlc)):
+                self._malformed(payload)
+                continue
+            own = sender == self._sender
+            if own and not self.receive_own_messages:
+                continue
+            remote = flags & FLAG_REMOTE
+            if flags & FLAG_EXTENDED:
+                key = arbitration_key(can_id, True, bool(remote))
+            else:
+                key = can_id << 21 | bool(remote) << 20
+            lag = wall - sent
+            if not 0.0 <= lag <= RX_LAG:  # NaN, ahead of this clock or too far back
+                lag = RX_LAG if lag > RX_LAG else 0.0
+            if lag > self.lag_max:
+                self.lag_max = lag
+            wire.offer(key, times[flags & FLAG_EXTENDED, 0 if remote else dlc], now - lag,
+                       (flags, dlc, can_id, payload, sent, own), rx, sender)
         self._lag = lag
-        arrival = now - lag
-        rx = self._rx
-        with self._lock:
-            before = len(rx)
-            self._wire.offer(key, duration, arrival, (flags, dlc, can_id, payload, sent, own), rx, sender)
-            if len(rx) > before:
-                self._trim()
-                self._cond.notify()
-            elif self._wire.next_turn() is not None:  # it waits for the wire: a waiting reader must wake at its turn
-                self._cond.notify()
+        # The wire's clock is the send time of what was read last: a reader that lags gets
+        # no more frames than the bus carried while they were sent.
+        wire.advance(now - lag, rx)
+        self._trim()
+
+    def _pull(self) -> None:
+        """Move what waits in the subscriptions' queues to the inbox, in send order across them (polled)."""
+        inbox = self._inbox
+        subs = self._subscribers
+        for sub in subs:
+            while (sample := sub.try_recv()) is not None:
+                inbox.append(sample.payload.to_bytes())
+        if len(subs) > 1 and len(inbox) > 1:
+            ordered = sorted(inbox, key=_send_time)
+            inbox.clear()
+            inbox.extend(ordered)
 
     def _malformed(self, payload: bytes) -> None:
         """Count and note a sample that is no frame."""
@@ -435,7 +495,7 @@ class ZenohCanBus(can.BusABC):
         self._rejections.reject("malformed", f"{self.key}: {why}")
 
     def _trim(self) -> None:
-        """Drop what the receive queue cannot hold, newest first (under the lock)."""
+        """Drop what the receive queue cannot hold, newest first."""
         rx = self._rx
         while len(rx) > self._rx_size:
             rx.pop()
@@ -464,24 +524,31 @@ class ZenohCanBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
-        with self._cond:
-            while True:
-                now = time.monotonic()
-                # The wire's clock is the send time of what the callback reads now: a receiver that
-                # lags gets no more frames than the bus carried while they were sent.
-                self._wire.advance(now - self._lag, self._rx)
-                self._trim()
-                if self._rx:
-                    start, (flags, dlc, can_id, payload, sent, own) = self._rx.popleft()
-                    break
-                wait = None if deadline is None else deadline - now
-                if wait is not None and wait <= 0:
-                    return None, False
-                turn = self._wire.next_turn()
-                if turn is not None:
-                    turn += self._lag
-                    wait = max(turn - now, 0.0) if wait is None else min(wait, max(turn - now, 0.0))
-                self._cond.wait(wait)
+        rx = self._rx
+        while True:
+            with self._lock:
+                self._take()
+                item = rx.popleft() if rx else None
+            if item is not None:
+                start, (flags, dlc, can_id, payload, sent, own) = item
+                break
+            now = time.monotonic()
+            wait = None if deadline is None else deadline - now
+            if wait is not None and wait <= 0:
+                return None, False
+            turn = self._wire.next_turn()
+            if turn is not None:  # a frame waits for the wire: nothing can come before its turn, no wake-up needed
+                turn += self._lag
+                time.sleep(max(turn - now, 0.0) if wait is None else min(wait, max(turn - now, 0.0)))
+                continue
+            if self._polled:
+                time.sleep(POLL_PERIOD if wait is None else min(wait, POLL_PERIOD))
+                continue
+            with self._cond:
+                self._waiting = True
+                if not self._inbox:
+                    self._cond.wait(wait)
+                self._waiting = False
         self.received += 1
         self.last_sender_timestamp = sent
         wall = time.time()
@@ -497,7 +564,7 @@ class ZenohCanBus(can.BusABC):
             data=payload[HEADER.size:],
             is_rx=not own,
         )
-        return msg, False
+        return msg, self._filtered
 
     def _pace(self, msg: can.Message, timeout: float | None) -> None:
         """Wait, as a blocking CAN socket does, while this node's frames are more than TX_BACKLOG s ahead of the wire."""

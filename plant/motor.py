@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..agent.potential import FloatArray
-from ..bus.can_frames import DriverStatus, Fault, FrameError, WheelCommand, decode_frame, encode_status, node_of
+from ..bus.can_frames import Fault, FrameError, WheelCommand, decode_frame, node_of, status_frame
 from ..bus.rejections import Rejections
 
 
@@ -157,10 +157,8 @@ class DriverBank:
         The frames report exactly the forces, Steps and faults of the `snapshot` `a` (the one
         the step's truth was made from).
         """
-        frames = [
-            encode_status(DriverStatus(i + 1, float(a.f1[i]), float(a.f2[i]), int(a.step[i]), step,
-                                       Fault(int(a.faults[i]))))
-            for i in range(self.n)
-        ]
+        frames = [status_frame(i + 1, f1, f2, s, step, faults)
+                  for i, (f1, f2, s, faults) in enumerate(zip(a.f1.tolist(), a.f2.tolist(), a.step.tolist(),
+                                                              a.faults.tolist()))]
         self.events &= ~a.faults  # the errors reported; any seen since the snapshot wait for the next status
         return frames

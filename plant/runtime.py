@@ -45,6 +45,7 @@ from .motor import Applied, DriverBank
 from .world import World
 
 log = logging.getLogger("formation.plant")
+WATCH_PERIOD = 0.05  # s: how soon a waiting plant notices a stop or an agent gone
 
 Mode = Literal["lockstep", "realtime"]
 
@@ -127,6 +128,7 @@ class Plant:
         self._frames = 0
         self._frames_sent = 0
         self._send_failed = 0
+        self._recv_failed = 0
         self._flood_frames = 0
         self.overruns = 0
         self.bus: can.BusABC | None = None
@@ -162,33 +164,42 @@ class Plant:
                 self._waiting_for.discard(rid)
             self._cond.notify_all()
 
-    def _can_reader(self, bus, clock) -> None:
-        while not self._reader_stop.is_set():
-            try:
-                frame = bus.recv(timeout=0.05)
-            except can.CanError as err:  # a bus error must not end the drivers' reception
-                log.error("plant: CAN receive failed: %s", err)
-                self._reader_stop.wait(0.1)
-                continue
-            if frame is None:
-                continue
-            self._frames += 1
-            now = clock()
+    def _read_frames(self, timeout: float) -> None:
+        """Take the frames that reached the drivers, waiting up to ``timeout`` s for the first (main thread).
+
+        The plant's one thread reads the bus: no reader thread hands frames on (a wake-up and a
+        lock per frame), and in realtime the polled bus wakes nothing between steps. A frame's
+        time is its bus timestamp (when it won the wire, or the kernel's receive time), so
+        reading it late changes neither its latency nor its watchdog age.
+        """
+        bus = self.bus
+        assert bus is not None
+        try:
+            frame = bus.recv(timeout=timeout)
+            while frame is not None:
+                self._on_frame(frame)
+                frame = bus.recv(timeout=0.0)
+        except can.CanError as err:  # a bus error must not end the drivers' reception
+            self._recv_failed += 1
+            if self._recv_failed == 1:
+                log.error("plant: CAN receive failed: %s (further failures are counted)", err)
+            time.sleep(min(timeout, 0.01))
+
+    def _on_frame(self, frame: can.Message) -> None:
+        """One frame to the motor drivers; a command for the expected step is what lockstep waits for."""
+        self._frames += 1
+        received = time.monotonic() - max(0.0, time.time() - frame.timestamp)  # on the monotonic clock
+        now = self.world.time if self.opts.mode == "lockstep" else received
+        cmd = self.drivers.accept(frame, now)
+        if not isinstance(cmd, WheelCommand) or not cmd.enable:
+            return
+        robot = cmd.node - 1
+        self.timing.received(robot, self._full_step(cmd.step), received, self.sc.dt)
+        if cmd.step == self._expected_step % 65536:
+            if self.opts.mode == "lockstep":
+                self.drivers.held.add(robot)
             with self._cond:
-                cmd = self.drivers.accept(frame, now)
-                if not isinstance(cmd, WheelCommand):
-                    continue
-                if not cmd.enable:
-                    self._cond.notify_all()  # a driver disabled: what the plant waits for after the run
-                    continue
-                robot = cmd.node - 1
-                self.timing.received(robot, self._full_step(cmd.step), time.monotonic(), self.sc.dt)
-                if cmd.step == self._expected_step % 65536:
-                    if self.opts.mode == "lockstep":
-                        self.drivers.held.add(robot)
-                    self._waiting_for.discard(cmd.node)
-                    if not self._waiting_for:
-                        self._cond.notify_all()
+                self._waiting_for.discard(cmd.node)
 
     def _full_step(self, step16: int) -> int:
         """The step a 16-bit step field refers to: the latest one at or before the expected step."""
@@ -201,8 +212,6 @@ class Plant:
         """Serve the run; return a process exit code."""
         o, sc = self.opts, self.sc
         session = bus = None
-        self._reader_stop = threading.Event()
-        reader = None
         handles: list = []
         try:
             log.info("plant: starting run %s (%s), listening on %s", o.run, o.mode, ", ".join(o.zenoh.listen))
@@ -228,30 +237,27 @@ class Plant:
             handles += [*perception, truth, status, stats_pub]
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session,
                                           can_filters=[command_filter(i) for i in range(1, sc.n + 1)],
-                                          bitrate=o.bitrate)
+                                          bitrate=o.bitrate, polled=o.mode == "realtime")
             self.bus = bus
             info.update(can=transport)
             database()  # load the DBC before the first step, not inside its deadline
             self.channel = getattr(bus, "channel", None) or getattr(bus, "channel_info", "can")
             log.info("plant: run %s, %d robots, %s, CAN %s", o.run, sc.n, o.mode, transport)
             start = time.monotonic()
-            clock = (lambda: self.world.time) if o.mode == "lockstep" else time.monotonic
-            reader = threading.Thread(target=self._can_reader, args=(bus, clock), name="can-reader", daemon=True)
-            reader.start()
             self._wait_for_agents(status)
             if o.stop.is_set():
                 self.state = "stopped"
             else:
                 self.state = "running"
-                t_run = time.monotonic()
+                t_run, cpu0 = time.monotonic(), time.process_time()
                 if injector is not None:
                     injector.start_flood(bus, o.bitrate, lambda: (self.world.time, self.world.step_index))
                 (self._lockstep if o.mode == "lockstep" else self._realtime)(perception, truth, status, bus)
-                wall = time.monotonic() - t_run
+                wall, cpu = time.monotonic() - t_run, time.process_time() - cpu0
                 if injector is not None:
                     self._flood_frames = injector.stop_flood()
                 self.state = "stopped" if o.stop.is_set() else "finished"
-                stats = self._stats(wall, transport)
+                stats = self._stats(wall, transport, cpu)
                 stats_pub.put(schemas.encode(stats))
                 self._log_stats(stats)
             self._publish_status(status)
@@ -263,9 +269,6 @@ class Plant:
             if self.drivers.rejections is not None:
                 self.drivers.rejections.flush()
             self.tokens.flush()
-            self._reader_stop.set()
-            if reader is not None:
-                reader.join(timeout=1.0)
             for h in handles:
                 try:
                     h.undeclare()
@@ -291,14 +294,15 @@ class Plant:
         once lost those last frames (seen in CI: a recording without a robot's stop frame).
         """
         deadline = time.monotonic() + self.opts.settle
-        with self._cond:
-            self.drivers.held.clear()  # the last step is over: its Enable=0 frames apply
-            while True:
-                pending = sorted(rid for rid in self.live if self.drivers.enable[rid - 1])
-                left = deadline - time.monotonic()
-                if not pending or left <= 0 or self.opts.stop.is_set():
-                    break
-                self._cond.wait(timeout=left)
+        self.drivers.held.clear()  # the last step is over: its Enable=0 frames apply
+        while True:
+            with self._cond:
+                live = set(self.live)
+            pending = sorted(rid for rid in live if self.drivers.enable[rid - 1])
+            left = deadline - time.monotonic()
+            if not pending or left <= 0 or self.opts.stop.is_set():
+                break
+            self._read_frames(min(left, WATCH_PERIOD))
         if pending:
             log.warning("plant: agents %s sent no Enable=0 frame within %.1f s of the end",
                         ", ".join(map(str, pending)), self.opts.settle)
@@ -339,36 +343,42 @@ class Plant:
         return t, payloads
 
     def _wait_for_step(self, k: int, payloads: list[bytes], perception) -> None:
-        """Wait until every live agent answered step k (see the module docstring), sending it again every RESEND s."""
+        """Wait until every live agent answered step k (see the module docstring), sending it again every RESEND s.
+
+        The frames are read here, between the checks; an agent that leaves (its token gone)
+        or a stop is noticed within WATCH_PERIOD.
+        """
         timeout = self.opts.lockstep_timeout
         start = time.monotonic()
         resend = start + RESEND
+        while not self.opts.stop.is_set():
+            with self._cond:
+                waiting = sorted(self._waiting_for)
+            if not waiting:
+                break
+            now = time.monotonic()
+            if timeout is not None and now - start >= timeout:
+                for rid in waiting:
+                    self.timing.timeouts[rid - 1] += 1
+                log.warning("plant: step %d: no command from robots %s within %.1f s", k, waiting, timeout)
+                break
+            if now >= resend:
+                log.info("plant: step %d: sending the perception again to robots %s (no command for %.1f s)",
+                         k, waiting, now - start)
+                for rid in waiting:
+                    perception[rid - 1].put(payloads[rid - 1])
+                    self.timing.resent[rid - 1] += 1
+                resend = now + RESEND
+            left = resend - now if timeout is None else min(resend - now, start + timeout - now)
+            self._read_frames(max(min(left, WATCH_PERIOD), 0.0))
         with self._cond:
-            while self._waiting_for and not self.opts.stop.is_set():
-                now = time.monotonic()
-                if timeout is not None and now - start >= timeout:
-                    for rid in self._waiting_for:
-                        self.timing.timeouts[rid - 1] += 1
-                    log.warning("plant: step %d: no command from robots %s within %.1f s",
-                                k, sorted(self._waiting_for), timeout)
-                    break
-                if now >= resend:
-                    waiting = sorted(self._waiting_for)
-                    log.info("plant: step %d: sending the perception again to robots %s (no command for %.1f s)",
-                             k, waiting, now - start)
-                    for rid in waiting:
-                        perception[rid - 1].put(payloads[rid - 1])
-                        self.timing.resent[rid - 1] += 1
-                    resend = now + RESEND
-                left = resend - now if timeout is None else min(resend - now, start + timeout - now)
-                self._cond.wait(timeout=max(left, 0.0))
-            for rid in set(range(1, self.sc.n + 1)) - self.live:
-                self.timing.missed[rid - 1] += 1
+            gone = set(range(1, self.sc.n + 1)) - self.live
+        for rid in gone:
+            self.timing.missed[rid - 1] += 1
 
     def _apply_and_advance(self, k: int, t: float, now: float) -> tuple[schemas.WorldState, Applied]:
         """Apply the drivers' forces to step k's state and integrate; return its truth and those forces (to publish)."""
-        with self._cond:
-            applied = self.drivers.snapshot(now)
+        applied = self.drivers.snapshot(now)
         f1, f2 = applied.f1, applied.f2
         msg = truth_message(k, t, self.world.state, f1, f2, self.world.contacts())
         if k < self.sc.steps:
@@ -383,9 +393,7 @@ class Plant:
         have arrived in between, and a DriverStatus must agree with plant/truth for its step.
         """
         truth.put(schemas.encode(msg))
-        with self._cond:
-            frames = self.drivers.status_frames(applied, msg.step)
-        for frame in frames:
+        for frame in self.drivers.status_frames(applied, msg.step):
             try:
                 bus.send(frame)
             except can.CanError as err:  # counted in plant/stats; the run goes on without that status
@@ -403,7 +411,7 @@ class Plant:
             with self._cond:
                 self._expected_step = k
                 self._waiting_for = set(self.live)
-                self.drivers.held.clear()
+            self.drivers.held.clear()
             t, msgs = self._publish_perceptions(k, perception)
             self._wait_for_step(k, msgs, perception)
             self._publish_truth(truth, bus, *self._apply_and_advance(k, t, self.world.time))
@@ -420,22 +428,20 @@ class Plant:
             if self.opts.stop.is_set():
                 return
             deadline = t0 + k * dt
-            # Sleep, never spin: a spinning main thread holds the GIL and delays the CAN reader.
             left = deadline - time.monotonic()
             if left > 0:
                 time.sleep(left)
+            self._read_frames(0.0)  # every command that won the wire by the deadline
             now = time.monotonic()
             if now - deadline > dt:
                 self.overruns += 1
             done = None
             if k > 0:
-                with self._cond:
-                    for robot in range(self.sc.n):
-                        if self.drivers.last_step(robot) != (k - 1) % 65536:
-                            self.timing.missed[robot] += 1
+                for robot in range(self.sc.n):
+                    if self.drivers.last_step(robot) != (k - 1) % 65536:
+                        self.timing.missed[robot] += 1
                 done = self._apply_and_advance(k - 1, last_t, now)
-            with self._cond:
-                self._expected_step = k
+            self._expected_step = k
             last_t = self._publish_perceptions(k, perception)[0]
             if done is not None:
                 self._publish_truth(truth, bus, *done)
@@ -444,10 +450,11 @@ class Plant:
                 next_status = now + self.opts.status_period
         # The last perception's commands get one more tick to arrive, then the final state is recorded.
         time.sleep(dt)
+        self._read_frames(0.0)
         now = time.monotonic()
         self._publish_truth(truth, bus, *self._apply_and_advance(self.sc.steps, last_t, now))
 
-    def _stats(self, wall: float, transport: str) -> schemas.PlantStats:
+    def _stats(self, wall: float, transport: str, cpu: float | None = None) -> schemas.PlantStats:
         frames = self._frames + self._frames_sent + self._flood_frames
         rate = frames / wall if wall > 0 else 0.0
         lo, hi = bus_load(rate, self.opts.bitrate)
@@ -463,6 +470,7 @@ class Plant:
                                      dropped_overload=counts.get("dropped_overload", 0),
                                      dropped_queue_full=counts.get("dropped_queue_full", 0),
                                      malformed=counts.get("malformed", 0), send_failed=self._send_failed)],
+            cpu_s=cpu,
         )
 
     def _log_stats(self, stats: schemas.PlantStats) -> None:

@@ -253,18 +253,21 @@ def test_robot_without_links_and_unlimited_sensing() -> None:
 
 
 def test_recorder_process_writes_the_same_views(obstacle_run: Path, tmp_path: Path) -> None:
-    """The distributed recorder, fed the sim's truth as Zenoh samples, writes the viz channels the sim wrote."""
+    """The distributed recorder, fed the sim's truth as Zenoh samples, writes the viz channels the sim wrote (after the run)."""
     sc = make_scenario("obstacle", duration=DURATION)
     sim_msgs, _, truth = _read(obstacle_run)
     node = RecorderNode(RecorderOptions(run="fox", out=tmp_path / "rec.mcap", zenoh=ZenohOptions()))
     node.limits = checks.Limits.of(sc)  # as run() sets them from the plant's scenario
     with Recorder(tmp_path / "rec.mcap", sc, metadata={"mode": "distributed"}) as rec:
-        node._viz = fx.FoxgloveViz(sc, rec)
+        node._truths = fx.TruthSpool()
         for ns, ws in sorted(truth.items()):
             payload = schemas.encode(ws)
             sample = SimpleNamespace(key_expr=node.keys.truth, payload=SimpleNamespace(to_bytes=lambda p=payload: p),
                                      timestamp=None, attachment=None)
             node._write(rec, node._item(sample))
+        assert not any(t.startswith("viz/") for t in rec._channels), "no view is written while the run goes on"
+        node._write_views(rec, sc)
+        node._truths.close()
     rec_msgs, _, rec_truth = _read(tmp_path / "rec.mcap")
     assert len(rec_truth) == len(truth)
     assert {t: len(v) for t, v in rec_msgs.items()} == {t: len(v) for t, v in sim_msgs.items()}

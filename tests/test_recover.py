@@ -91,3 +91,27 @@ def test_cli(finished: Path, tmp_path: Path) -> None:
     assert main(["recover", str(tmp_path / "none.mcap")]) == 2
     (tmp_path / "junk.mcap").write_bytes(b"junk" * 10)
     assert main(["recover", str(tmp_path / "junk.mcap")]) == 2
+
+
+def test_a_recording_without_views_gets_them_from_its_truths(finished: Path, tmp_path: Path) -> None:
+    """The recorder writes the Foxglove views after the run; one killed before has none, and recover derives them."""
+    from formation.bus.foxglove import LYAPUNOV_TOPIC
+    from formation.bus.recording import Recorder
+
+    src = Recording(finished)
+    bare = tmp_path / "no-views.mcap"
+    with Recorder(bare, src.scenario) as rec:
+        for r in src.messages():
+            rec.write(r.topic, r.message, r.log_time_ns, r.publish_time_ns)
+    assert not any(t.startswith("viz/") for t in Recording(bare).topics)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(bare.read_bytes()[:-300])  # unfinished, as a killed recorder leaves it
+    r = recover(cut, tmp_path / "out.mcap")
+    truths = sum(1 for _ in src.messages(["plant/truth"]))
+    assert r.views == truths > 0
+    got = [(t, log, d) for t, log, _, d in _messages(tmp_path / "out.mcap") if t.startswith("viz/")]
+    want = [(t, log, d) for t, log, _, d in _messages(finished) if t.startswith("viz/")]
+    assert sorted(got) == sorted(want), "the same views formation sim wrote, at the same log times"
+    assert sum(1 for t, _, _ in got if t == LYAPUNOV_TOPIC) == truths
+    r2 = recover(finished, tmp_path / "copy.mcap")
+    assert r2.views == 0, "a recording with views keeps its own"

@@ -293,7 +293,7 @@ def test_malformed_samples_are_counted_and_ignored(
     session = open_session(client_options(endpoint))
     try:
         deadline = time.monotonic() + 10
-        while b.malformed == 0 and time.monotonic() < deadline:
+        while b.counts()["malformed"] == 0 and time.monotonic() < deadline:
             session.put(Keys(run_id).can("can0") + "/009", b"not a frame")
             time.sleep(0.05)
     finally:

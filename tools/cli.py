@@ -67,7 +67,7 @@ def _finish(console: Console, analysis, run_dir: Path | None, plots: bool, quiet
     if not quiet:
         console.print(report_table(analysis.report))
         if analysis.report.runtime is not None:
-            console.print(runtime_table(analysis.report.runtime))
+            console.print(runtime_table(analysis.report.runtime, analysis.report.cpu_ms_per_step))
     for note in notes(analysis.report):
         err_console.print(f"[yellow]note:[/] {escape(note)}")
 
@@ -626,6 +626,8 @@ def cmd_recover(args: argparse.Namespace) -> int:
     console.print(f"read {r.bytes_read} of {r.file_size} bytes; stopped: {escape(r.stopped)}")
     for what in r.skipped:
         console.print(f"skipped: {escape(what)}", highlight=False)
+    if r.views:
+        console.print(f"Foxglove views (viz/) derived from {r.views} truths: the recording had none")
     print(out)
     return 0
 

@@ -72,6 +72,10 @@ class Report(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         "distributed runs: faults injected on purpose (scenario [faults]) per kind (zenoh.drop, zenoh.delay, "
         "can.corrupt, can.flood, ...), in messages or frames, from the recorded FaultEvents; null for formation sim"
         )] = None
+    cpu_ms_per_step: Annotated[dict[str, float] | None, _f(
+        "distributed runs: CPU per plant step, ms, by process (plant with its Zenoh router, recorder, agent/<id>; "
+        "all threads, as each process measured itself over the run) and in all (total); the recorder's Foxglove "
+        "views, made after the run, are recorder_views; null for formation sim")] = None
 
 
 def report_keys() -> dict[str, str]:
@@ -186,4 +190,5 @@ def compute_report(s: RunSeries, *, errors: np.ndarray | None = None, W: np.ndar
         lyapunov_initial=float(W[0]), lyapunov_final=float(W[-1]), lyapunov_rises=rises,
         saturated_fraction=float(s.saturated.mean()) if s.saturated is not None else None,
         runtime=s.plant_stats, rejections=s.rejections, faults_injected=s.faults_injected,
+        cpu_ms_per_step=s.cpu_ms_per_step,
     )

@@ -75,15 +75,27 @@ def report_table(report: Report) -> Table:
     table.add_column("key", style="bold")
     table.add_column("value", justify="right")
     for key, value in report_dict(report).items():
-        if key in ("runtime", "rejections", "faults_injected"):  # tables and notes of their own
+        if key in ("runtime", "rejections", "faults_injected", "cpu_ms_per_step"):  # tables and notes of their own
             continue
         style = "red" if key == "outcome" and value in ("local_minimum", "not_settled") else None
         table.add_row(key, fmt(value), style=style)
     return table
 
 
-def runtime_table(stats: PlantStats) -> Table:
-    """Per-robot timing of a distributed run and the CAN load, as a rich table."""
+def cpu_line(cpu: dict[str, float]) -> str:
+    """Each process's CPU per step in one line: where a slow machine's time goes."""
+    agents = [v for k, v in cpu.items() if k.startswith("agent/")]
+    parts = [f"plant {cpu['plant']:.3g}"]
+    if "recorder" in cpu:
+        parts.append(f"recorder {cpu['recorder']:.3g}")
+    if agents:
+        parts.append(f"{len(agents)} agents {sum(agents):.3g} ({min(agents):.3g}-{max(agents):.3g} each)")
+    views = f"; the recorder's Foxglove views after the run {cpu['recorder_views']:.3g}" if "recorder_views" in cpu else ""
+    return f"CPU per step, ms: {', '.join(parts)}; in all {cpu['total']:.3g}{views}"
+
+
+def runtime_table(stats: PlantStats, cpu: dict[str, float] | None = None) -> Table:
+    """Per-robot timing of a distributed run, each process's CPU per step and the CAN load, as a rich table."""
     table = Table(title=f"runtime: {stats.mode}, {stats.steps} steps in {stats.wall_s:.1f} s, "
                         f"{stats.overruns} overruns")
     for col in ["robot", "commands", "p50 ms", "p99 ms", "max ms", "late", "missed", "timeouts"]:
@@ -95,7 +107,8 @@ def runtime_table(stats: PlantStats) -> Table:
              f"{ch.load_min:.0%}-{ch.load_max:.0%} of {ch.bitrate // 1000} kbit/s; dropped: bus overload "
              f"{ch.dropped_overload}, queue full {ch.dropped_queue_full}, not sent {ch.send_failed}; "
              f"malformed {ch.malformed}" for ch in stats.can]
-    table.caption = "\n".join([*lines, f"driver rejections: {dict(stats.rejected) or 'none'}"])
+    table.caption = "\n".join([*([cpu_line(cpu)] if cpu else []), *lines,
+                                f"driver rejections: {dict(stats.rejected) or 'none'}"])
     return table
 
 

@@ -31,6 +31,7 @@ class RunSeries:
     plant_stats: schemas.PlantStats | None = None  # distributed runs only
     rejections: dict[str, dict[str, int]] | None = None  # distributed runs: rejected input per process and kind
     faults_injected: dict[str, int] | None = None  # distributed runs: messages/frames hit per injected fault kind
+    cpu_ms_per_step: dict[str, float] | None = None  # distributed runs: each process's CPU per plant step
 
     @property
     def positions(self) -> np.ndarray:
@@ -95,7 +96,31 @@ def load_series(rec: Recording) -> RunSeries:
         contacts=[m.contacts for m in rows], saturated=saturated, plant_stats=stats,
         rejections=_rejections(rec, stats, status_topics, statuses),
         faults_injected=_faults_injected(stats, fault_topics, faults),
+        cpu_ms_per_step=_cpu_per_step(rec, stats, statuses),
     )
+
+
+def _cpu_per_step(rec: Recording, stats: schemas.PlantStats | None,
+                  statuses: list[schemas.AgentStatus]) -> dict[str, float] | None:
+    """Each process's CPU per plant step (ms), from what each measured of itself: plant stats, agents' last status,
+    the recorder's metadata."""
+    if stats is None or stats.cpu_s is None or not stats.steps:
+        return None
+    cpu = {"plant": stats.cpu_s}
+    meta = rec.metadata.get("recorder", {})
+    for key, name in (("cpu_s", "recorder"), ("views_cpu_s", "recorder_views")):
+        try:
+            cpu[name] = float(meta[key])
+        except (KeyError, ValueError):  # not measured (an older recorder, or it missed the run's start)
+            pass
+    agents = {}
+    for m in statuses:  # in log-time order: the last one of each agent counts
+        if m.cpu_s is not None:
+            agents[f"agent/{m.id}"] = m.cpu_s
+    cpu.update(sorted(agents.items()))
+    out = {k: round(v / stats.steps * 1e3, 4) for k, v in cpu.items()}
+    out["total"] = round(sum(v for k, v in out.items() if k != "recorder_views"), 4)
+    return out
 
 
 def _faults_injected(stats: schemas.PlantStats | None, topics: set[str],
