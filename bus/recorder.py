@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
+from collections import deque
 import socket
 import threading
 import time
@@ -92,7 +92,7 @@ class RecorderOptions:
 def _ns(ts: zenoh.Timestamp | None, fallback: int) -> int:
     if ts is None:
         return fallback
-    return int(ts.get_time().timestamp() * 1e9)
+    return ts.get_time_as_ntp64().as_nanos()  # not get_time(): a datetime per message, and microseconds only
 
 
 class RecorderNode:
@@ -101,7 +101,7 @@ class RecorderNode:
     def __init__(self, opts: RecorderOptions) -> None:
         self.opts = opts
         self.keys = Keys(opts.run)
-        self._q: queue.Queue = queue.Queue()  # the processes' descriptions, from the threads that ask for them
+        self._q: deque[tuple] = deque()  # the processes' descriptions, from the threads that ask for them
         self.finished = False  # the plant reported the run finished or stopped (only the writer sets and reads it)
         self.counts: dict[str, int] = {}
         self.rejections = Rejections(log, "recorder: messages")
@@ -147,7 +147,7 @@ class RecorderNode:
         def ask_it() -> None:
             info = ask(session, self.keys.info(role, name))
             if info is not None:
-                self._q.put(("meta", f"{role}/{name}", info, time.time_ns(), None))
+                self._q.append(("meta", f"{role}/{name}", info, time.time_ns(), None))
 
         threading.Thread(target=ask_it, name=f"ask-{role}-{name}", daemon=True).start()
 
@@ -178,13 +178,11 @@ class RecorderNode:
             self._can_span = (self._can_span[0] or now, now)
             self._take(rec, ("can", channel, frame, now, None))
             n += 1
-        while True:
-            try:
-                item = self._q.get_nowait()
-            except queue.Empty:
-                return n
-            self._take(rec, item)
+        q = self._q
+        while q:
+            self._take(rec, q.popleft())
             n += 1
+        return n
 
     def run(self) -> int:
         """Record until the run ends; return a process exit code."""
@@ -211,7 +209,7 @@ class RecorderNode:
             alive = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True)
             bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session, polled=True)
             info.update(can=transport)
-            self._q.put(("meta", "recorder/recorder", info.info, time.time_ns(), None))
+            self._q.append(("meta", "recorder/recorder", info.info, time.time_ns(), None))
             channel = str(getattr(bus, "channel", None) or "can")
             self._can_bus, self._can_channel = bus, channel
             sock = getattr(bus, "socket", None)

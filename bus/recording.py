@@ -49,6 +49,7 @@ SOURCE_ATTACHMENT = "scenario.toml"
 DBC_ATTACHMENT = "formation.dbc"
 CONFIG_ATTACHMENT = "config.json"
 FLUSH_INTERVAL = 0.5  # s: a recorder killed with SIGKILL loses at most this much (plus the chunk in progress)
+FLUSH_CHECK_EVERY = 64  # messages between two looks at the flush clock (the recorder also looks when idle)
 METADATA_NAME = "formation"
 
 TRUTH_TOPIC = "plant/truth"
@@ -152,6 +153,7 @@ class Recorder(ChannelWriter):
         self.path = Path(path)
         self.flush_interval = flush_interval
         self._last_flush = time.monotonic()
+        self._unchecked = 0  # messages appended since the flush clock was last looked at
         self._file: IO[bytes] = open(self.path, "wb")
         super().__init__(Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD))
         self._writer.start(profile="", library=f"formation {project_version()}")
@@ -169,7 +171,9 @@ class Recorder(ChannelWriter):
     def _append(self, topic: str, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int | None,
                 sequence: int | None) -> None:
         super()._append(topic, channel, data, log_time_ns, publish_time_ns, sequence)
-        self.maybe_flush()
+        self._unchecked += 1
+        if self._unchecked >= FLUSH_CHECK_EVERY:  # the clock once per so many messages, not for each
+            self.maybe_flush()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Append a metadata record (e.g. one process's description)."""
@@ -186,6 +190,7 @@ class Recorder(ChannelWriter):
         Then a SIGKILL loses at most that interval: ``formation recover`` reads back every
         complete chunk of a file that was never finished.
         """
+        self._unchecked = 0
         if self.flush_interval is not None and time.monotonic() - self._last_flush >= self.flush_interval:
             self.flush()
 
