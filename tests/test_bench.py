@@ -206,3 +206,11 @@ def test_bench_scale_quick_writes_figures_with_baselines(tmp_path: Path) -> None
     rates = [f for f in figures if f["name"].startswith("sim steps/s")]
     assert [f["detail"]["edges"] > 0 for f in rates] == [True, True]
     assert main(["bench", "--only", "scale,warp", "-o", str(out)]) == 2
+
+
+def test_the_dbc_codec_is_measured_against_cantools() -> None:
+    """formation bench --only can has the codec's frames/s beside cantools' for the same signals."""
+    from formation.tools.bench import codec_rate
+
+    rates = codec_rate(2000)
+    assert rates["codec"] > 0 and rates["cantools"] > 0

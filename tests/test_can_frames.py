@@ -1,4 +1,4 @@
-"""The CAN layer: DBC derived from its declaration, codec through cantools, checks, quantization, bus load."""
+"""The CAN layer: DBC derived from its declaration, codec derived from it (cantools' values), checks, quantization, bus load."""
 
 from __future__ import annotations
 
@@ -185,6 +185,44 @@ def test_frames_decode_with_a_plain_cantools_database() -> None:
     values = cantools.database.load_file(cf.DBC_PATH).decode_message(msg.arbitration_id, msg.data)
     assert values["F1"] == 1.234 and values["Enable"] == "Enabled" and values["Step"] == 1000
     assert msg.data[6] >> 5 == 0  # reserved bits
+
+
+def _signal_values(draw, message) -> dict[str, float | int]:
+    """Any in-range value of every signal of a DBC message (forces as cantools accepts them)."""
+    out: dict[str, float | int] = {}
+    for sig in message.signals:
+        lo = -(1 << (sig.length - 1)) + 1 if sig.is_signed else 0
+        hi = (1 << (sig.length - 1 if sig.is_signed else sig.length)) - 1
+        if sig.scale == 1 and sig.offset == 0:
+            out[sig.name] = draw(st.integers(lo, hi))
+        else:
+            out[sig.name] = draw(st.floats(lo * sig.scale, hi * sig.scale, allow_nan=False))
+    return out
+
+
+@settings(max_examples=600, deadline=None)
+@given(st.data(), st.sampled_from(["command", "status"]), st.integers(1, cf.NODES))
+def test_the_codec_encodes_and_decodes_as_cantools(data, kind: cf.FrameKind, node: int) -> None:
+    """The codec derived from the DBC gives cantools' bytes and values, bit for bit, for any in-range signals."""
+    message = cf.database().get_message_by_frame_id(cf._BASES[kind] + node)
+    values = data.draw(st.composite(lambda draw: _signal_values(draw, message))())
+    codec = cf.codec(kind)
+    raw = codec.encode(values)
+    assert raw == message.encode(values, padding=False, strict=False)
+    got, want = codec.decode(raw), message.decode(raw, decode_choices=False)
+    assert got.keys() == want.keys()
+    for name, v in want.items():
+        assert type(got[name]) is type(v) and bits(np.float64(got[name])) == bits(np.float64(v)), name
+    noise = data.draw(st.binary(min_size=8, max_size=8))  # any 8 bytes decode as cantools decodes them
+    assert {k: float(v) for k, v in codec.decode(noise).items()} == \
+        {k: float(v) for k, v in message.decode(noise, decode_choices=False).items()}
+
+
+def test_a_layout_the_codec_cannot_carry_is_refused() -> None:
+    db = cantools.database.load_string(
+        'VERSION ""\nBU_: A\nBO_ 100 M: 8 A\n SG_ S : 7|16@0+ (1,0) [0|65535] "" A\n', database_format="dbc")
+    with pytest.raises(ValueError, match="little-endian"):
+        cf.Codec(db.get_message_by_name("M"))
 
 
 def test_encode_rejects_bad_node_and_nan() -> None:

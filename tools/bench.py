@@ -527,6 +527,31 @@ def can_rate(kind: str, frames: int) -> dict:
             "dropped": getattr(rx, "dropped", 0)}
 
 
+def codec_rate(frames: int) -> dict:
+    """Encode + decode of WheelCommand and DriverStatus signal values per second: the DBC-derived codec and cantools."""
+    from ..bus.can_frames import COMMAND_BASE, STATUS_BASE, codec, database
+
+    db = database()
+    cases = []
+    for kind, fid in (("command", COMMAND_BASE + 1), ("status", STATUS_BASE + 1)):
+        message = db.get_message_by_frame_id(fid)
+        values = {s.name: (0.0 if s.scale != 1 else 0) for s in message.signals}
+        values.update({"F1": 1.234, "F2": -0.5} if kind == "command" else {"F1Applied": 1.234, "F2Applied": -0.5})
+        cases.append((codec(kind), message, values))
+    out = {}
+    for name in ("codec", "cantools"):
+        t0 = time.perf_counter()
+        for _ in range(frames // 2):
+            for c, message, values in cases:
+                if name == "codec":
+                    c.decode(c.encode(values))
+                else:
+                    message.decode(message.encode(values, padding=False, strict=False), decode_choices=False)
+        wall = time.perf_counter() - t0
+        out[name] = (frames // 2) * 2 / wall
+    return out
+
+
 # -- in-process scale ---------------------------------------------------------------------------
 
 def lattice_scenario(robots: int, steps: int, kind: str = "square"):
@@ -954,6 +979,14 @@ class Bench:
             detail={"received": rates["zenoh"]["received"], "dropped": rates["zenoh"]["dropped"],
                     **{f"bus_load_{b // 1000}k": bus_load(rates["zenoh"]["frames_per_s"], b)
                        for b in (500_000, 1_000_000)}}))
+        self.progress("can", f"{frames} frames encoded and decoded through the DBC codec and through cantools")
+        proc = subprocess.run(_python("_codec", str(frames)), capture_output=True, text=True, timeout=600)
+        if proc.returncode != 0:
+            raise RuntimeError(f"codec: {proc.stderr[-800:]}")
+        codecs = _json_line(proc.stdout)
+        self.figures.append(Figure(
+            "can", "CAN codec, encode + decode frames/s (WheelCommand and DriverStatus)", codecs["codec"], "frames/s",
+            "cantools encode + decode of the same signals, same process", codecs["cantools"]))
         want_vcan = self.opts.vcan if self.opts.vcan is not None else not self.opts.quick
         if want_vcan:
             from . import uml
@@ -1162,6 +1195,8 @@ def _helper(argv: list[str]) -> int:
         out = scale_run(*(int(a) for a in args))
     elif name == "_can":
         out = can_rate(args[0], int(args[1]))
+    elif name == "_codec":
+        out = codec_rate(int(args[0]))
     elif name == "_can-pair":  # inside UML: the kind asked for and the virtual baseline
         out = {args[0]: can_rate(args[0], int(args[1])), "virtual": can_rate("virtual", int(args[1]))}
     elif name == "_echo":
