@@ -18,6 +18,7 @@ import pytest
 from formation.bus import schemas
 from formation.bus.recording import Recording
 from formation.tools.cli import main
+from formation.tools.report import OVERRUN_NOTE
 from formation.tools.timeseries import load_series
 
 from conftest import SCENARIOS, leftover_children
@@ -125,8 +126,9 @@ def test_realtime_reaches_the_sim_outcome(name: str, paper_sims: dict[str, Path]
     # cannot keep it (the plant itself late at most steps) runs the loop with several steps
     # of delay, and then the outcome can honestly differ: seen in CI on a slow machine,
     # flocking `not_settled` with 61 % of the plant's steps overrun and the agents 7 ms
-    # behind. There the outcome is reported, not compared; everything else still is.
-    if stats.overruns <= 0.1 * steps:
+    # behind. There the outcome is reported, not compared (and the report says the machine
+    # did not keep up: tools.report.OVERRUN_NOTE); everything else still is.
+    if stats.overruns <= OVERRUN_NOTE * steps:
         assert report["outcome"] == expected["outcome"]
     else:
         warnings.warn(f"{name}: the plant overran {stats.overruns} of {steps} steps (the machine "

@@ -247,3 +247,21 @@ def test_export_and_info_of_a_distributed_run(tmp_path: Path) -> None:
     assert by_topic["can/can0"]["messages"] == len(frames) and by_topic[TRUTH_TOPIC]["messages"] == 61
     assert all(c["missing"] == 0 for c in info["channels"])
     assert info["truth"]["missing_steps"] == 0 and info["metadata"]["mode"] == "distributed"
+
+
+def test_a_realtime_run_that_overran_says_so_and_one_that_kept_up_does_not(tmp_path: Path) -> None:
+    """The overload path of the realtime tests is for machines that cannot keep up: the report then says so."""
+    import msgspec
+
+    from formation.bus import schemas
+    from formation.tools.report import OVERRUN_NOTE, analyse, notes
+
+    run_sim(make_scenario("formation", duration=0.5), tmp_path / "run.mcap")
+    report = analyse(tmp_path).report
+    stats = schemas.PlantStats(mode="realtime", steps=100, wall_s=0.5, overruns=0, robots=[], rejected={}, can=[])
+    kept = msgspec.structs.replace(report, runtime=stats)
+    late = msgspec.structs.replace(report, runtime=msgspec.structs.replace(stats, overruns=int(OVERRUN_NOTE * 100) + 1))
+    assert not any("overran" in n for n in notes(kept))
+    assert [n for n in notes(late) if "overran" in n] == [
+        "realtime: the plant overran 11 of 100 steps (more than 10%): this machine did not keep the 5 ms period, "
+        "so the loop ran steps behind and the outcome may differ from formation sim's"]

@@ -112,6 +112,9 @@ def runtime_table(stats: PlantStats, cpu: dict[str, float] | None = None) -> Tab
     return table
 
 
+OVERRUN_NOTE = 0.1  # share of realtime steps overrun beyond which a report says the machine did not keep up
+
+
 def notes(report: Report) -> list[str]:
     """Sentences a reader must not miss: local minima, unfinished runs, an overloaded CAN bus."""
     out = []
@@ -131,6 +134,11 @@ def notes(report: Report) -> list[str]:
     if rejected:
         out.append("rejected input: " + "; ".join(
             f"{who} " + ", ".join(f"{k} {n}" for k, n in sorted(kinds.items())) for who, kinds in rejected.items()))
+    rt = report.runtime
+    if rt is not None and rt.mode == "realtime" and rt.steps and rt.overruns > OVERRUN_NOTE * rt.steps:
+        out.append(f"realtime: the plant overran {rt.overruns} of {rt.steps} steps (more than "
+                   f"{OVERRUN_NOTE:.0%}): this machine did not keep the {report.duration / max(rt.steps, 1) * 1e3:.3g} ms "
+                   "period, so the loop ran steps behind and the outcome may differ from formation sim's")
     for ch in report.runtime.can if report.runtime is not None else []:
         if (note := ch.overload()) is not None:
             out.append(note)
