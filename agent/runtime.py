@@ -73,7 +73,7 @@ class Agent:
         self.commands = 0
         self.rejections = Rejections(log, f"robot {opts.robot_id} perception")
         self.alive = 0
-        self._inbox: queue.Queue[tuple[bytes, float]] = queue.Queue(INBOX)
+        self._inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()  # C-level: a Queue's locks cost 10 us a step
         self._limits: checks.Limits | None = None
         self._topic = self.keys.topic(self.keys.perception(opts.robot_id))  # its perceptions' topic, for the checks
         self._last_cmd: tuple[float, float] | None = None  # the forces sent for self.step, to answer it again
@@ -120,11 +120,13 @@ class Agent:
         assert lim is not None  # subscribed once the scenario is known
         try:  # before copying or decoding anything: a payload's cost is bounded by its size limit
             checks.check_size(len(sample.payload), schemas.Perception, lim)
-            self._inbox.put_nowait((sample.payload.to_bytes(), time.monotonic()))
         except schemas.MessageError as err:
             self._reject(err.kind, err.detail)
-        except queue.Full:
+            return
+        if self._inbox.qsize() >= INBOX:
             self._reject("inbox_full", f"{INBOX} perceptions wait already")
+            return
+        self._inbox.put(sample.payload.to_bytes())
 
     def _on_plant_status(self, sample: zenoh.Sample) -> None:
         lim = self._limits
@@ -208,12 +210,12 @@ class Agent:
                     if self._watch(bus, now, last_seen, sc):
                         break
                 try:
-                    payload, _ = self._inbox.get(timeout=o.safe_stop_period)
+                    payload = self._inbox.get(timeout=o.safe_stop_period)
                 except queue.Empty:
                     continue
                 payloads = [payload]
                 while len(payloads) < BATCH and not self._inbox.empty():
-                    payloads.append(self._inbox.get_nowait()[0])
+                    payloads.append(self._inbox.get_nowait())
                 if self._plant_back.is_set():  # a plant that comes back may go on from any step
                     self._plant_back.clear()
                     back_from, self.step = self.step, -1
