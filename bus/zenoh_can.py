@@ -336,9 +336,9 @@ class ZenohCanBus(can.BusABC):
         """Samples on the key that were not valid frames (ignored)."""
         self.sent = 0
         """Frames :meth:`send` published."""
-        self._lag = 0.0  # how far behind its sender the frame the callback read last was, s
+        self._lag = 0.0  # how far behind its sender the callback got the frame taken in last, s
         self.lag_max = 0.0
-        """Longest a frame took from its sender's send to this bus's callback, s (up to RX_LAG)."""
+        """Longest a frame waited from its sender's send until this bus took it in, s (up to RX_LAG)."""
         self.send_failed = 0
         """Frames :meth:`send` refused: the wire stayed busy past its timeout, or Zenoh refused the put."""
         self._rejections = Rejections(log, self.channel_info)
@@ -347,7 +347,8 @@ class ZenohCanBus(can.BusABC):
         self._sender = secrets.randbits(64)
         self._times = frame_times(self.bitrate)
         self._wire = Wire(rx_backlog)
-        self._inbox: deque[bytes] = deque()  # payloads as the callback got them, not yet through the wire
+        # (payload, when the callback got it; None when polled) not yet through the wire
+        self._inbox: deque[tuple[bytes, float | None]] = deque()
         self._rx: deque[tuple[float, tuple]] = deque()  # frames that won the wire, for recv
         self._rx_size = rx_queue_size
         self._take_at = min(TAKE_AT, rx_queue_size)
@@ -420,7 +421,7 @@ class ZenohCanBus(can.BusABC):
         and a lock per frame (82 us of CPU per frame received, against 17 us for this).
         """
         inbox = self._inbox
-        inbox.append(sample.payload.to_bytes())
+        inbox.append((sample.payload.to_bytes(), time.time()))
         if len(inbox) >= self._take_at:  # nobody reads: the wire goes on here, as a controller's does without software
             with self._lock:
                 self._take()
@@ -442,7 +443,7 @@ class ZenohCanBus(can.BusABC):
         wall = time.time()
         lag = self._lag
         while inbox:
-            payload = inbox.popleft()
+            payload, got = inbox.popleft()
             try:
                 version, flags, dlc, can_id, sent, sender = _unpack_header(payload)
             except struct.error:
@@ -459,12 +460,14 @@ class ZenohCanBus(can.BusABC):
                 key = arbitration_key(can_id, True, bool(remote))
             else:
                 key = can_id << 21 | bool(remote) << 20
-            lag = wall - sent
-            if not 0.0 <= lag <= RX_LAG:  # NaN, ahead of this clock or too far back
-                lag = RX_LAG if lag > RX_LAG else 0.0
-            if lag > self.lag_max:
-                self.lag_max = lag
-            wire.offer(key, times[flags & FLAG_EXTENDED, 0 if remote else dlc], now - lag,
+            age = wall - sent  # how long ago it was sent: its arrival on the wire's clock is now - age
+            if not 0.0 <= age <= RX_LAG:  # NaN, ahead of this clock or too far back
+                age = RX_LAG if age > RX_LAG else 0.0
+            if age > self.lag_max:
+                self.lag_max = age
+            # How far behind its sender the callback got it (a polled reader takes all there is: none)
+            lag = 0.0 if got is None else min(max(got - sent, 0.0), RX_LAG)
+            wire.offer(key, times[flags & FLAG_EXTENDED, 0 if remote else dlc], now - age,
                        (flags, dlc, can_id, payload, sent, own), rx, sender)
         self._lag = lag
         # The wire's clock is the send time of what was read last: a reader that lags gets
@@ -478,9 +481,9 @@ class ZenohCanBus(can.BusABC):
         subs = self._subscribers
         for sub in subs:
             while (sample := sub.try_recv()) is not None:
-                inbox.append(sample.payload.to_bytes())
+                inbox.append((sample.payload.to_bytes(), None))
         if len(subs) > 1 and len(inbox) > 1:
-            ordered = sorted(inbox, key=_send_time)
+            ordered = sorted(inbox, key=lambda item: _send_time(item[0]))
             inbox.clear()
             inbox.extend(ordered)
 

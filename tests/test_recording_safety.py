@@ -183,7 +183,7 @@ def test_a_failing_can_bus_does_not_stop_the_recording(endpoint: str, tmp_path: 
                                      rejected={})
         for _ in range(3):
             pub.put(schemas.encode(status))
-        node._q.put(("meta", "agent/1", {"role": "agent"}, time.time_ns(), None))
+        node._q.append(("meta", "agent/1", {"role": "agent"}, time.time_ns(), None))
         with Recorder(tmp_path / "run.mcap", sc) as rec:
             deadline = time.monotonic() + 10
             while node.counts.get("robot/1/status", 0) < 3:
