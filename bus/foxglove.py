@@ -63,6 +63,7 @@ DEFAULT_STATIC_RATE = 1.0    # Hz: bodies, sensing circles, obstacles, target re
 LINK_ERROR_RED = 0.5         # m: |q_ij| drawn fully red (green at zero)
 LINK_COLOR_LEVELS = 32       # link colours are quantized to this many steps (shared dicts, cheap to build)
 CIRCLE_POINTS = 48
+VIEW_BATCH = 1000            # truths whose views one numpy pass makes, after a run (bounded memory)
 
 # matplotlib's tab10, the robot colours of the figures (tools.plots) for up to 10 robots
 _TAB10 = ["1f77b4", "ff7f0e", "2ca02c", "d62728", "9467bd", "8c564b", "e377c2", "7f7f7f", "bcbd22", "17becf"]
@@ -308,24 +309,40 @@ class FoxgloveViz:
 
     def on_truth(self, ws: schemas.WorldState, log_time_ns: int) -> None:
         """Write what the plant truth ``ws`` (logged at ``log_time_ns``) shows: scalars always, the scene when due."""
-        sc, rec, n = self.scenario, self.recorder, len(ws.x)
-        if n != sc.n:
-            return  # a truth of another scenario: nothing of it can be drawn
-        pos = np.array([ws.x, ws.y]).T
-        W = float(self.energy(pos[None], np.array([ws.v]))[0])
-        q = link_errors(pos[None], *self.pairs, self.link_d)[0]
-        q_robot = np.full(n, -np.inf)
-        np.maximum.at(q_robot, self.pairs[0], q)
-        np.maximum.at(q_robot, self.pairs[1], q)
+        self.on_truths([ws], [log_time_ns])
+
+    def on_truths(self, truths: list[schemas.WorldState], log_times_ns: list[int]) -> None:
+        """:meth:`on_truth` of consecutive truths, the energy and link errors of all of them in one numpy pass."""
+        sc, n = self.scenario, self.scenario.n
+        keep = [k for k, ws in enumerate(truths) if len(ws.x) == n]  # a truth of another scenario: nothing to draw
+        if not keep:
+            return
+        truths = [truths[k] for k in keep]
+        log_times_ns = [log_times_ns[k] for k in keep]
+        pos = np.stack([np.array([ws.x, ws.y]).T for ws in truths])
+        W = self.energy(pos, np.array([ws.v for ws in truths])).tolist()
+        q = link_errors(pos, *self.pairs, self.link_d)
+        q_robot = np.full((len(truths), n), -np.inf)
+        np.maximum.at(q_robot, (slice(None), self.pairs[0]), q)
+        np.maximum.at(q_robot, (slice(None), self.pairs[1]), q)
+        for ws, ns, w, q_ws, qr in zip(truths, log_times_ns, W, q, q_robot.tolist()):
+            self._scalars(ws, ns, w, qr)
+            self._scene(ws, ns, q_ws)
+
+    def _scalars(self, ws: schemas.WorldState, log_time_ns: int, W: float, q_robot: list[float]) -> None:
+        rec = self.recorder
         step, t = ws.step, ws.t
         robot_schema = viz_schema(VizRobot)
         robot_name = schemas.schema_name(VizRobot)
-        for k, (x, y, th, v, om, qk, has) in enumerate(zip(ws.x, ws.y, ws.theta, ws.v, ws.omega, q_robot.tolist(),
+        for k, (x, y, th, v, om, qk, has) in enumerate(zip(ws.x, ws.y, ws.theta, ws.v, ws.omega, q_robot,
                                                            self.linked.tolist())):
             msg = VizRobot(step=step, t=t, x=x, y=y, theta=th, v=v, omega=om, q_max=qk if has else None)
             rec.write_json(self._state_topics[k], robot_name, robot_schema, msg, log_time_ns)
         rec.write_json(LYAPUNOV_TOPIC, schemas.schema_name(VizLyapunov), viz_schema(VizLyapunov),
                        VizLyapunov(step=step, t=t, W=W), log_time_ns)
+
+    def _scene(self, ws: schemas.WorldState, log_time_ns: int, q: np.ndarray) -> None:
+        sc, step = self.scenario, ws.step
         if step % self.scene_every == 0:
             self._write(TRANSFORMS_TOPIC, FRAME_TRANSFORMS, frame_transforms(ws, log_time_ns), log_time_ns)
             if len(q):
@@ -376,13 +393,22 @@ class TruthSpool:
             yield ns, schemas.decode(f.read(size), schemas.WorldState)
 
     def write_views(self, viz: "FoxgloveViz", progress: Callable[[int], None] | None = None) -> int:
-        """Write the views of every truth kept through ``viz``; return how many truths."""
+        """Write the views of every truth kept through ``viz``, VIEW_BATCH at a time; return how many truths."""
         n = 0
+        batch: list[schemas.WorldState] = []
+        times: list[int] = []
         for ns, ws in self.truths():
-            viz.on_truth(ws, ns)
-            n += 1
-            if progress is not None and n % 1000 == 0:
-                progress(n)
+            batch.append(ws)
+            times.append(ns)
+            if len(batch) == VIEW_BATCH:
+                viz.on_truths(batch, times)
+                n += len(batch)
+                batch, times = [], []
+                if progress is not None:
+                    progress(n)
+        if batch:
+            viz.on_truths(batch, times)
+            n += len(batch)
         return n
 
     def close(self) -> None:

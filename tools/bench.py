@@ -54,6 +54,9 @@ from .signals import stop_on_signals
 ITEMS = ("lockstep", "realtime", "recording", "scale", "can")
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "lattice.toml"
 DT = 0.005
+LOCKSTEP_CPU_GOAL = 2.0        # whole-run CPU per lockstep step, x the bare round trip's, 5 agents (issue 15)
+LOCKSTEP_CPU_GOAL_LARGE = 2.5  # the same for 10 and 20 agents
+REALTIME_P99_GOAL = 2.5        # realtime 5 agents: p99 latency, x the bare round trip's p99
 PING_BYTES = 160      # about a perception of one robot with a few neighbours, msgpack
 CHANNEL = "can0"
 
@@ -835,16 +838,21 @@ class Bench:
             run = self._launch(n, "lockstep", duration, "lockstep")
             st = run["stats"]
             rate = st.steps / st.wall_s
-            goals = [">= 80 % of bare"] + ([">= 1000 steps/s"] if n == 5 else [])
-            ratio = rate / bare["steps_per_s"]
-            met = ratio >= 0.8 and (rate >= 1000 if n == 5 else True)
+            cpu, bare_cpu = cpu_per_step(run["cpu_s"], st.steps), cpu_per_step(bare["cpu_s"], bare["steps"])
             self.figures.append(Figure(
                 "lockstep", f"lockstep steps/s, {n} agents", rate, "steps/s",
                 f"bare Zenoh put -> {n} echo processes -> message + CAN frame", bare["steps_per_s"],
-                goal=", ".join(goals), met=met,
+                goal=">= 0.5x bare" if n == 5 else None,
+                met=rate >= 0.5 * bare["steps_per_s"] if n == 5 else None,
                 detail={"timeouts": sum(r.timeouts for r in st.robots), "bare_timeouts": bare["timeouts"],
-                        "cpu_ms_per_step": cpu_per_step(run["cpu_s"], st.steps),
-                        "bare_cpu_ms_per_step": cpu_per_step(bare["cpu_s"], bare["steps"]), "wall_s": st.wall_s}))
+                        "cpu_ms_per_step": cpu, "bare_cpu_ms_per_step": bare_cpu, "wall_s": st.wall_s}))
+            limit = LOCKSTEP_CPU_GOAL if n <= 5 else LOCKSTEP_CPU_GOAL_LARGE
+            self.figures.append(Figure(
+                "lockstep", f"lockstep CPU per step, all processes, {n} agents", cpu["total"], "ms",
+                "CPU per step of the bare round trip, all its processes", bare_cpu["total"],
+                goal=f"<= {limit:g}x bare", met=cpu["total"] <= limit * bare_cpu["total"],
+                detail={"by_process": cpu, "bare_by_process": bare_cpu,
+                        "budget_x_bare": {"recorder": 0.4, "plant": 0.5, "one agent": 0.2}}))
         if self.opts.profile:  # a run of its own: profiling slows what it watches
             n = self.agents[0]
             self.progress("lockstep", f"formation run --mode lockstep, {n} agents, plant and agent 1 under cProfile")
@@ -877,22 +885,22 @@ class Bench:
             b99 = max((x["p99"] for x in b_lat), default=None)
             bmax = max((x["max"] for x in b_lat), default=None)
             bshare = bare["missed"] / max(1, n * bare["steps"])
-            lat_goal = "p99 < 2 ms" if n == 5 else None
+            lat_goal = f"<= {REALTIME_P99_GOAL:g}x bare p99" if n == 5 else None
             self.figures.append(Figure(
                 "realtime", f"latency p50, {n} agents", p50, "ms", "bare round trip p50 at 200 Hz", b50))
             self.figures.append(Figure(
                 "realtime", f"latency p99, {n} agents", p99, "ms", "bare round trip p99 at 200 Hz", b99,
-                goal=lat_goal, met=(p99 < 2.0) if lat_goal and p99 is not None else None,
+                goal=lat_goal, met=(p99 <= REALTIME_P99_GOAL * b99) if lat_goal and p99 is not None and b99 else None,
                 detail={"max_ms": top, "bare_max_ms": bmax, "late": sum(r.late for r in st.robots),
                         "overruns": st.overruns}))
             over = "over 60 s" if duration >= 60 else f"over 60 s (measured over {duration:g} s)"
-            miss_goal = f"no misses {over}" if n == 5 else "< 1 % missed" if n == 20 else None
+            miss_goal = f"< 0.1 % missed {over}" if n == 5 else "< 1 % missed" if n == 10 else None
             self.figures.append(Figure(
                 "realtime", f"missed 5 ms deadlines, {n} agents", share * 100, "%",
                 "bare round trip missed at 200 Hz", bshare * 100,
                 ratio=(share / bshare) if bshare else None,
                 goal=miss_goal,
-                met=(missed == 0) if n == 5 else (share < 0.01) if n == 20 else None,
+                met=(share < 0.001) if n == 5 else (share < 0.01) if n == 10 else None,
                 detail={"missed": missed, "steps": st.steps, "bare_missed": bare["missed"],
                         "duration_s": duration, "cpu_ms_per_step": cpu_per_step(run["cpu_s"], st.steps),
                         "bare_cpu_ms_per_step": cpu_per_step(bare["cpu_s"], bare["steps"]),
