@@ -258,18 +258,8 @@ class Codec:
     """
 
     def __init__(self, message: cantools.database.can.Message) -> None:
-        fields = []
-        for sig in message.signals:
-            if sig.byte_order != "little_endian" or sig.is_float or sig.is_multiplexer or sig.multiplexer_ids:
-                raise ValueError(f"{message.name}.{sig.name}: only little-endian integer signals, no multiplexing")
-            if sig.start + sig.length > 8 * message.length:
-                raise ValueError(f"{message.name}.{sig.name}: bits {sig.start}+{sig.length} beyond the DLC")
-            identity = sig.scale == 1 and sig.offset == 0
-            fields.append(_Field(sig.name, sig.start, (1 << sig.length) - 1,
-                                 1 << (sig.length - 1) if sig.is_signed else 0,
-                                 None if identity else sig.scale, sig.offset))
         self.length: int = message.length
-        self.fields: tuple[_Field, ...] = tuple(fields)
+        self.fields: tuple[_Field, ...] = _fields(message)
         self.encode, self.decode = self._compile()
 
     def _compile(self) -> tuple[Callable[[dict[str, float | int]], bytes], Callable[[bytes], dict[str, float | int]]]:
@@ -297,13 +287,28 @@ class Codec:
         return env["encode"], env["decode"]  # type: ignore[return-value]
 
 
+def _fields(message: cantools.database.can.Message) -> tuple[_Field, ...]:
+    """A message's signals as fields; ValueError for what a Codec cannot carry."""
+    fields = []
+    for sig in message.signals:
+        if sig.byte_order != "little_endian" or sig.is_float or sig.is_multiplexer or sig.multiplexer_ids:
+            raise ValueError(f"{message.name}.{sig.name}: only little-endian integer signals, no multiplexing")
+        if sig.start + sig.length > 8 * message.length:
+            raise ValueError(f"{message.name}.{sig.name}: bits {sig.start}+{sig.length} beyond the DLC")
+        identity = sig.scale == 1 and sig.offset == 0
+        fields.append(_Field(sig.name, sig.start, (1 << sig.length) - 1, 1 << (sig.length - 1) if sig.is_signed else 0,
+                             None if identity else sig.scale, sig.offset))
+    return tuple(fields)
+
+
 @functools.cache
 def codec(kind: FrameKind) -> Codec:
     """The codec of a frame kind, derived from the DBC; every node's message must have the same layout."""
     db = database()
     first = Codec(db.get_message_by_frame_id(_BASES[kind] + 1))
     for node in range(2, NODES + 1):
-        if Codec(db.get_message_by_frame_id(_BASES[kind] + node)).fields != first.fields:
+        message = db.get_message_by_frame_id(_BASES[kind] + node)
+        if message.length != first.length or _fields(message) != first.fields:
             raise ValueError(f"{_MESSAGES[kind]}_{node}: its signals differ from {_MESSAGES[kind]}_1's")
     return first
 
