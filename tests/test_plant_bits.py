@@ -217,7 +217,8 @@ def run_case(name: str) -> tuple[np.ndarray, set[str]]:
 def _odd_states(n: int) -> np.ndarray:
     """States with NaN, inf, -0.0, huge and tiny values among ordinary ones."""
     base = np.array([[0.3, -1.2, 2.9, 0.7, -0.4], [-0.0, 0.0, -0.0, -0.0, 0.0], [np.nan, 1.0, np.inf, 2.0, -np.inf],
-                     [1e300, -1e-300, 1e6, -1e-6, 5e-324], [4.0, 4.0, -3.1, np.nan, 0.25]])
+                     [1e300, -1e-300, 1e6, -1e-6, 5e-324], [4.0, 4.0, -3.1, np.nan, 0.25],
+                     [-np.nan, 0.5, -np.nan, np.nan, -np.nan], [2.0, -np.nan, 1.0, -np.inf, np.nan]])
     reps = -(-n // len(base))
     return (np.tile(base, (reps, 1))[:n] * (1.0 + 0.01 * np.arange(n))[:, None]).copy()
 
@@ -226,7 +227,7 @@ def edge_cases() -> np.ndarray:
     """Digests of the batch functions on odd inputs: NaN, inf, -0.0, coincident robots, 0 and 1 robots."""
     out = []
     with np.errstate(all="ignore"):
-        for n in (0, 1, 2, 5, 64, 65, 300):
+        for n in (0, 1, 2, 5, 9, 17, 20, 64, 65, 300):
             out += _edge_case(n)
     return np.array(out, dtype=np.uint32)
 
@@ -236,9 +237,9 @@ def _edge_case(n: int) -> list[int]:
     out = []
     s = _odd_states(n)
     m, J, L = np.full(n, 1.5), np.full(n, 0.25), np.full(n, 0.5)
-    f1 = np.resize(np.array([0.0, -0.0, np.nan, np.inf, 30.0, -25.0, 1.234]), n)
-    f2 = np.resize(np.array([-0.0, 1.0, -np.inf, 2.0, np.nan, 19.999, -20.0]), n)
-    lim = np.resize(np.array([20.0, 10.0, np.inf, 0.0]), n)
+    f1 = np.resize(np.array([0.0, -0.0, np.nan, np.inf, 30.0, -25.0, 1.234, -np.nan, np.nan]), n)
+    f2 = np.resize(np.array([-0.0, 1.0, -np.inf, 2.0, np.nan, 19.999, -20.0, np.nan, -np.nan]), n)
+    lim = np.resize(np.array([20.0, 10.0, np.inf, 0.0, np.nan]), n)
     out.append(_digest(dynamics.step(s, f1, f2, 0.005, m, J, L), dynamics.step(s, f1, f2, 0.1, m, J, L),
                        *dynamics.body_forces(f1, f2, L), *motor.apply(f1, f2, lim)))
     # positions: a grid with coincident and touching robots, some at an obstacle's centre
@@ -269,7 +270,7 @@ def _edge_case(n: int) -> list[int]:
     out.append(_digest(truth_message(3, 0.015, finite, np.nan_to_num(f1), np.nan_to_num(f2), c)))
     if n:  # drivers at the watchdog's edge, disabled, clipped
         nodes = min(n, NODES)
-        bank = DriverBank(nodes, lim[:nodes].clip(0, 30), watchdog=0.05)
+        bank = DriverBank(nodes, np.nan_to_num(lim[:nodes], nan=5.0).clip(0, 30), watchdog=0.05)
         for i in range(nodes):
             bank.accept(encode_command(WheelCommand(i + 1, float(np.nan_to_num(f1[i], posinf=40.0)), -7.5, i,
                                                     i % 16, i % 4 != 1)), 0.001 * i)
