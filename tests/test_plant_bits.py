@@ -52,11 +52,17 @@ FIELDS = ("sense_state", "sense_nb", "sense_nb_pos", "sense_ob", "sense_subset",
           "bank", "apply_commands", "advance", "unsearched")
 
 
+_CANON_NAN = False  # while True, every NaN of an array counts as one (edge cases with NaNs of both signs)
+DEFAULT_NAN = np.float64(np.inf) - np.inf  # the NaN arithmetic makes (sign bit set on x86)
+
+
 def _bytes(x: object) -> bytes:
     """Every bit of an output: arrays with dtype and shape, messages as their msgpack, frames as on the wire."""
     if x is None:
         return b"None"
     if isinstance(x, np.ndarray):
+        if _CANON_NAN and x.dtype.kind == "f":
+            x = np.where(np.isnan(x), np.nan, x)
         return f"{x.dtype.str}{x.shape}".encode() + np.ascontiguousarray(x).tobytes()
     if isinstance(x, schemas.Message):
         return schemas.encode(x)
@@ -214,32 +220,44 @@ def run_case(name: str) -> tuple[np.ndarray, set[str]]:
     return out, seen
 
 
-def _odd_states(n: int) -> np.ndarray:
+def _odd_states(n: int, nan: float, other: float) -> np.ndarray:
     """States with NaN, inf, -0.0, huge and tiny values among ordinary ones."""
-    base = np.array([[0.3, -1.2, 2.9, 0.7, -0.4], [-0.0, 0.0, -0.0, -0.0, 0.0], [np.nan, 1.0, np.inf, 2.0, -np.inf],
-                     [1e300, -1e-300, 1e6, -1e-6, 5e-324], [4.0, 4.0, -3.1, np.nan, 0.25],
-                     [-np.nan, 0.5, -np.nan, np.nan, -np.nan], [2.0, -np.nan, 1.0, -np.inf, np.nan]])
+    base = np.array([[0.3, -1.2, 2.9, 0.7, -0.4], [-0.0, 0.0, -0.0, -0.0, 0.0], [nan, 1.0, np.inf, 2.0, -np.inf],
+                     [1e300, -1e-300, 1e6, -1e-6, 5e-324], [4.0, 4.0, -3.1, nan, 0.25],
+                     [other, 0.5, other, nan, other], [2.0, other, 1.0, -np.inf, nan]])
     reps = -(-n // len(base))
     return (np.tile(base, (reps, 1))[:n] * (1.0 + 0.01 * np.arange(n))[:, None]).copy()
 
 
 def edge_cases() -> np.ndarray:
-    """Digests of the batch functions on odd inputs: NaN, inf, -0.0, coincident robots, 0 and 1 robots."""
+    """Digests of the batch functions on odd inputs: NaN, inf, -0.0, coincident robots, 0 and 1 robots.
+
+    First with the one NaN that arithmetic makes, bit for bit; then with NaNs of both signs,
+    every NaN counted as one: where two different NaNs meet in one operation, which one numpy
+    returns depends on its loop (array length, the element's place, in place or not), so
+    their sign bit is no result of the plant's (its inputs are finite, so it never has two).
+    """
+    global _CANON_NAN
     out = []
     with np.errstate(all="ignore"):
-        for n in (0, 1, 2, 5, 9, 17, 20, 64, 65, 300):
-            out += _edge_case(n)
+        for nan, other, canon in ((DEFAULT_NAN, DEFAULT_NAN, False), (np.nan, -np.nan, True)):
+            _CANON_NAN = canon
+            try:
+                for n in (0, 1, 2, 5, 9, 17, 20, 64, 65, 300):
+                    out += _edge_case(n, nan, other)
+            finally:
+                _CANON_NAN = False
     return np.array(out, dtype=np.uint32)
 
 
-def _edge_case(n: int) -> list[int]:
+def _edge_case(n: int, nan: float, other: float) -> list[int]:
     """Digests of the batch functions on odd inputs for n robots."""
     out = []
-    s = _odd_states(n)
+    s = _odd_states(n, nan, other)
     m, J, L = np.full(n, 1.5), np.full(n, 0.25), np.full(n, 0.5)
-    f1 = np.resize(np.array([0.0, -0.0, np.nan, np.inf, 30.0, -25.0, 1.234, -np.nan, np.nan]), n)
-    f2 = np.resize(np.array([-0.0, 1.0, -np.inf, 2.0, np.nan, 19.999, -20.0, np.nan, -np.nan]), n)
-    lim = np.resize(np.array([20.0, 10.0, np.inf, 0.0, np.nan]), n)
+    f1 = np.resize(np.array([0.0, -0.0, nan, np.inf, 30.0, -25.0, 1.234, other, nan]), n)
+    f2 = np.resize(np.array([-0.0, 1.0, -np.inf, 2.0, nan, 19.999, -20.0, nan, other]), n)
+    lim = np.resize(np.array([20.0, 10.0, np.inf, 0.0, nan]), n)
     out.append(_digest(dynamics.step(s, f1, f2, 0.005, m, J, L), dynamics.step(s, f1, f2, 0.1, m, J, L),
                        *dynamics.body_forces(f1, f2, L), *motor.apply(f1, f2, lim)))
     # positions: a grid with coincident and touching robots, some at an obstacle's centre
