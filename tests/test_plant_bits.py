@@ -53,7 +53,7 @@ FIELDS = ("sense_state", "sense_nb", "sense_nb_pos", "sense_ob", "sense_subset",
 
 
 _CANON_NAN = False  # while True, every NaN of an array counts as one (edge cases with NaNs of both signs)
-DEFAULT_NAN = np.float64(np.inf) - np.inf  # the NaN arithmetic makes (sign bit set on x86)
+DEFAULT_NAN = -np.nan  # 0xFFF8000000000000: the NaN that x86 arithmetic makes (inf - inf, sin(inf))
 
 
 def _bytes(x: object) -> bytes:
