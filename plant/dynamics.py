@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ..agent.potential import FloatArray
@@ -32,28 +34,47 @@ def step(state: FloatArray, f1: FloatArray, f2: FloatArray, dt: float, mass: Flo
     v, omega and theta are polynomial in time under held forces, so RK4 is exact for them;
     only the position integral carries (fourth-order) error.
 
-    The stages are those of ``k_s = derivative(state + c_s k_{s-1})``, written per column:
-    only theta, v and omega of a stage state enter Eq. 1, and dv/dt, domega/dt are the
-    same in every stage, so x and y of the stage states and the repeated columns are never
-    formed (the same operations on the same numbers: the same bits as the (N, 5) form).
+    The stages are those of ``k_s = derivative(state + c_s k_{s-1})``: only theta, v and
+    omega of a stage state enter Eq. 1, and dv/dt, domega/dt are the same in every stage,
+    so x and y of the stage states are never formed. Each stage's numbers are rows of one
+    array, so that one numpy call does a step of every stage, column or both wheels at
+    once: the same operations on the same numbers in the same order (the same bits as the
+    (N, 5) form) in about 25 calls instead of 70, with no temporary bigger than 7 N.
     """
     u, tau = body_forces(f1, f2, wheel_base)
-    theta, v, omega = state[:, 2], state[:, 3], state[:, 4]
-    a, alpha = u / mass, tau / inertia          # k[:, 3] and k[:, 4] of every stage
-    h = 0.5 * dt
-    omega2 = omega + h * alpha                  # omega of stages 2 and 3
-    v2 = v + h * a                              # v of stages 2 and 3
-    theta2, theta3 = theta + h * omega, theta + h * omega2
-    theta4, v4, omega4 = theta + dt * omega2, v + dt * a, omega + dt * alpha
-    c = dt / 6.0
+    n = len(state)
+    half, full, two, sixth = _constants(dt)
+    # b[s], stage s: theta, v, omega of its state, then its d/dt of theta (omega), v (a), omega (alpha), x, y
+    b = np.empty((4, 7, n))
+    y1 = b[0, :3]
+    y1[...] = state[:, 2:].T
+    np.divide(u, mass, out=b[0, 3])
+    np.divide(tau, inertia, out=b[0, 4])
+    b[1:, 3:5] = b[0, 3:5]
+    for s, c in ((1, half), (2, half), (3, full)):
+        y = b[s, :3]
+        np.multiply(c, b[s - 1, 2:5], out=y)  # c_s k_{s-1} ...
+        np.add(y1, y, out=y)                  # ... + the state: the stage state
+    np.cos(b[:, 0], out=b[:, 5])
+    np.sin(b[:, 0], out=b[:, 6])
+    np.multiply(b[:, 1:2], b[:, 5:7], out=b[:, 5:7])  # v_s cos(theta_s), v_s sin(theta_s)
+    k = b[:, 2:]                              # k[s]: d/dt of theta, v, omega, x, y in stage s
+    sums = np.empty((7, n))                   # rows 2-6: k1 + 2 k2 + 2 k3 + k4 left to right, then x, y again
+    acc = sums[2:]
+    np.add(k[0], two * k[1], out=acc)
+    acc += two * k[2]
+    acc += k[3]
+    acc *= sixth
+    sums[:2] = sums[5:]                       # rows 0-4: x, y, theta, v, omega
     out = np.empty_like(state)
-    for col, trig in ((0, np.cos), (1, np.sin)):  # x, y: k = v trig(theta) of each stage
-        acc = v * trig(theta)
-        acc += 2.0 * (v2 * trig(theta2))
-        acc += 2.0 * (v2 * trig(theta3))
-        acc += v4 * trig(theta4)
-        np.add(state[:, col], c * acc, out=out[:, col])
-    np.add(theta, c * (omega + 2.0 * omega2 + 2.0 * omega2 + omega4), out=out[:, 2])
-    np.add(v, c * (a + 2.0 * a + 2.0 * a + a), out=out[:, 3])
-    np.add(omega, c * (alpha + 2.0 * alpha + 2.0 * alpha + alpha), out=out[:, 4])
+    np.add(state.T, sums[:5], out=out.T)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _constants(dt: float) -> tuple[FloatArray, ...]:
+    """dt / 2, dt, 2 and dt / 6 as read-only 0-d arrays (a Python float costs numpy a conversion per call)."""
+    out = tuple(np.array(x) for x in (0.5 * dt, dt, 2.0, dt / 6.0))
+    for x in out:
+        x.flags.writeable = False
     return out
