@@ -31,18 +31,33 @@ def detect(pos: FloatArray, robot_radius: FloatArray, centers: FloatArray, radii
 
     ``pairs``: the ordered pairs within twice the largest radius, if already known.
     """
-    reach = 2.0 * float(robot_radius.max()) if len(robot_radius) else 0.0
-    i, j = close_pairs(pos, reach) if pairs is None else pairs
+    if pairs is None:
+        reach = 2.0 * float(robot_radius.max()) if len(robot_radius) else 0.0
+        pairs = close_pairs(pos, reach)
+    i, j = pairs
     keep = i < j
     i, j = i[keep], j[keep]
-    depth = robot_radius[i] + robot_radius[j] - np.hypot(*(pos[j] - pos[i]).T)
-    hit = depth > 0
-    rp = np.stack([i[hit], j[hit]], axis=1)
+    if len(i):
+        d = pos.take(j, axis=0) - pos.take(i, axis=0)  # = pos[j] - pos[i]
+        depth = robot_radius.take(i) + robot_radius.take(j) - np.hypot(d[:, 0], d[:, 1])
+        hit = depth > 0
+        i, j, depth = i[hit], j[hit], depth[hit]
+    else:  # no robots within reach (most steps): none of the arithmetic on empty arrays
+        depth = np.zeros(0, dtype=np.result_type(robot_radius, pos))
+    rp = _pairs(i, j)
     if len(centers):
-        rel = pos[:, None, :] - centers[None, :, :]
-        od = radii[None, :] + robot_radius[:, None] - np.hypot(rel[..., 0], rel[..., 1])
-        oi, oj = np.nonzero(od > 0)
-        op, odep = np.stack([oi, oj], axis=1), od[oi, oj]
+        rel = pos.T[:, :, None] - centers.T[:, None, :]  # rel[c, i, k] = pos[i, c] - centers[k, c]
+        od = radii[None, :] + robot_radius[:, None] - np.hypot(rel[0], rel[1])
+        flat = (od > 0).ravel().nonzero()[0]
+        op, odep = _pairs(*np.divmod(flat, od.shape[1])), od.ravel().take(flat)
     else:
         op, odep = np.zeros((0, 2), dtype=np.intp), np.zeros(0)
-    return Contacts(rp, depth[hit], op, odep)
+    return Contacts(rp, depth, op, odep)
+
+
+def _pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The (len(a), 2) array of the columns a and b: np.stack([a, b], axis=1) without its checks."""
+    out = np.empty((len(a), 2), dtype=np.promote_types(a.dtype, b.dtype))
+    out[:, 0] = a
+    out[:, 1] = b
+    return out

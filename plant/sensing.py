@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,13 +24,12 @@ def close_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     if n < 2:
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty
-    if n <= DENSE_LIMIT or not np.isfinite(radius):
-        diff = pos[None, :, :] - pos[:, None, :]
-        dist = np.hypot(diff[..., 0], diff[..., 1])
-        mask = dist <= radius
-        np.fill_diagonal(mask, False)
-        i, j = np.nonzero(mask)
-        return i.astype(np.intp), j.astype(np.intp)
+    if n <= DENSE_LIMIT or not math.isfinite(radius):
+        xy = pos.T
+        diff = xy[:, None, :] - xy[:, :, None]  # diff[c, i, j] = pos[j, c] - pos[i, c]
+        mask = np.hypot(diff[0], diff[1]) <= radius
+        mask.ravel()[:: n + 1] = False  # the diagonal (np.fill_diagonal's own way, without its checks)
+        return mask.nonzero()
     return _tree_pairs(pos, radius)
 
 
@@ -163,14 +163,14 @@ class NeighbourSearch:
 
     def pairs(self, pos: FloatArray) -> tuple[IntArray, IntArray]:
         """What :func:`close_pairs` (pos, radius) gives, sorted by (i, j)."""
-        if len(pos) <= DENSE_LIMIT or not np.isfinite(self.radius):
+        if len(pos) <= DENSE_LIMIT or not math.isfinite(self.radius):
             return close_pairs(pos, self.radius)
         self.update(pos)
         return self.within(pos, self.radius)
 
     def covers(self, n: int, reach: float) -> bool:
         """Whether :meth:`within` can answer ``reach`` for n robots (after :meth:`pairs`)."""
-        return n > DENSE_LIMIT and np.isfinite(self.radius) and reach <= self.radius
+        return n > DENSE_LIMIT and math.isfinite(self.radius) and reach <= self.radius
 
 
 def obstacle_projections(pos: FloatArray, centers: FloatArray,
@@ -179,11 +179,13 @@ def obstacle_projections(pos: FloatArray, centers: FloatArray,
 
     p = O + R (r - O)/|r - O| (NOTES.md reading of Eq. 24); the distance is |p - r|.
     """
-    rel = pos[:, None, :] - centers[None, :, :]
-    dist = np.hypot(rel[..., 0], rel[..., 1])
-    unit = rel / np.where(dist > 0, dist, 1.0)[..., None]
-    proj = centers[None, :, :] + radii[None, :, None] * unit
-    return proj, np.abs(dist - radii[None, :])
+    # By coordinate first, (2, N, M), so that the broadcasts are over whole (N, M) blocks.
+    rel = pos.T[:, :, None] - centers.T[:, None, :]  # rel[c, i, k] = pos[i, c] - centers[k, c]
+    dist = np.hypot(rel[0], rel[1])
+    unit = rel / np.where(dist > 0, dist, 1.0)
+    proj = np.empty((len(pos), len(centers), 2))
+    np.add(centers.T[:, None, :], radii * unit, out=proj.transpose(2, 0, 1))
+    return proj, np.abs(dist - radii)
 
 
 def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArray,
@@ -194,23 +196,27 @@ def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArr
     """
     pos = state[:, :2]
     n = len(state)
-    owner, nb = close_pairs(pos, radius) if search is None else search.pairs(pos)
-    subset = search.subset(radius) if search is not None and search.covers(n, radius) else None
+    if search is None:
+        owner, nb = close_pairs(pos, radius)
+        subset = None
+    else:
+        owner, nb = search.pairs(pos)
+        subset = search.subset(radius) if search.covers(n, radius) else None
     if len(centers):
         proj, gap = obstacle_projections(pos, centers, radii)
-        ob_owner, ob_id = np.nonzero(gap <= radius)
+        ob_owner, ob_id = (gap <= radius).nonzero()  # intp, fresh
         ob_pos = proj[ob_owner, ob_id]
     else:
-        ob_owner = ob_id = np.zeros(0, dtype=np.intp)
+        ob_owner, ob_id = np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
         ob_pos = np.zeros((0, 2))
     return PerceptionBatch(
         robots=np.arange(n, dtype=np.intp),
         state=state.copy(),
         nb_owner=owner,
         nb_robot=nb,
-        nb_pos=np.take(pos, nb, axis=0),  # = pos[nb], three times faster for (N, 2)
-        ob_owner=ob_owner.astype(np.intp),
-        ob_obstacle=ob_id.astype(np.intp),
+        nb_pos=pos.take(nb, axis=0),  # = pos[nb], three times faster for (N, 2)
+        ob_owner=ob_owner,
+        ob_obstacle=ob_id,
         ob_pos=ob_pos,
         nb_subset=subset,
     )

@@ -20,6 +20,7 @@ class World:
         self.inertia = sc.robot_param("inertia")
         self.wheel_base = sc.robot_param("wheel_base")
         self.radius = sc.robot_param("radius")
+        self.contact_reach = 2.0 * float(self.radius.max()) if len(self.radius) else 0.0  # robots closer may touch
         self.force_limit = sc.robot_param("force_limit")
         self.sensing_radius = float(sc.sensing.radius)
         self.search = sensing.NeighbourSearch(self.sensing_radius)
@@ -42,11 +43,12 @@ class World:
     def contacts(self) -> contacts.Contacts:
         """Overlaps in the current state (robot pairs from the sensing candidates where they cover the reach)."""
         pos = self.state[:, :2]
-        reach = 2.0 * float(self.radius.max()) if len(self.radius) else 0.0
-        pairs = None
+        reach = self.contact_reach
         if self.search.covers(len(pos), reach):
             self.search.update(pos)
             pairs = self.search.within(pos, reach)
+        else:
+            pairs = sensing.close_pairs(pos, reach)  # what contacts.detect finds without pairs
         return contacts.detect(pos, self.radius, self.obstacle_centers, self.obstacle_radii, pairs)
 
     def apply_commands(self, f1: FloatArray, f2: FloatArray) -> tuple[FloatArray, FloatArray]:
