@@ -30,9 +30,16 @@ from ..bus.can_frames import Fault, FrameError, WheelCommand, decode_frame, node
 from ..bus.rejections import Rejections
 
 
+try:  # the ufunc np.clip ends in, without its three Python layers (2 us a call)
+    from numpy._core.umath import clip as _clip
+except ImportError:  # numpy < 2
+    from numpy.core.umath import clip as _clip
+
+
 def apply(f1: FloatArray, f2: FloatArray, limit: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Applied wheel forces: the received ones, clipped to the driver's limit."""
-    return np.clip(f1, -limit, limit), np.clip(f2, -limit, limit)
+    low = -limit
+    return _clip(f1, low, limit), _clip(f2, low, limit)
 
 
 _FAULT_OF_REJECTION: dict[str, Fault] = {
@@ -43,6 +50,20 @@ _FAULT_OF_REJECTION: dict[str, Fault] = {
     "alive_skip": Fault.ALIVE_SKIP,
     "stale": Fault.STALE_COMMAND,
 }
+
+
+def _fault_codes() -> NDArray[np.int64]:
+    """The output Fault bits by a code: bit 0 fresh (within the watchdog), bit 1 enabled, bit 2 beyond the limit."""
+    codes = np.zeros(8, dtype=np.int64)
+    for code in range(8):
+        fresh, enabled, beyond = code & 1, code & 2, code & 4
+        codes[code] = (Fault.WATCHDOG if not fresh else Fault.DISABLED if not enabled
+                       else Fault.CLIPPED if beyond else 0)
+    codes.flags.writeable = False
+    return codes
+
+
+_FAULT_CODES = _fault_codes()
 
 
 class Applied(NamedTuple):
@@ -63,8 +84,8 @@ class DriverBank:
         self.rejections = rejections
         self.force_limit = np.broadcast_to(np.asarray(force_limit, dtype=np.float64), (n,)).copy()
         self.watchdog = watchdog
-        self.f1 = np.zeros(n)
-        self.f2 = np.zeros(n)
+        self._forces = np.zeros((2, n))  # f1 and f2 below are its rows: one numpy call for both in `applied`
+        self.f1, self.f2 = self._forces
         self.enable = np.zeros(n, dtype=bool)
         self.received = np.full(n, -np.inf)  # receive time of the latest valid command, -inf before the first
         self.step = np.zeros(n, dtype=np.int64)  # its Step
@@ -107,17 +128,17 @@ class DriverBank:
             self._count("node", None, f"node {cmd.node} (robots 1..{self.n})")
             return None
         i = cmd.node - 1
-        if now - self.received[i] <= self.watchdog:
-            delta, self.alive[i] = (cmd.alive - self.alive[i]) % 16, cmd.alive
+        if now - self.received.item(i) <= self.watchdog:  # .item: Python numbers, the same arithmetic
+            delta, self.alive[i] = (cmd.alive - self.alive.item(i)) % 16, cmd.alive
             problem = "alive_repeat" if delta == 0 else "alive_jump" if delta > 3 else None
-            if problem is None and (cmd.step - self.step[i]) % 65536 >= 32768:
+            if problem is None and (cmd.step - self.step.item(i)) % 65536 >= 32768:
                 problem = "stale"
             if problem is not None:
                 self._count(problem, i, f"alive {cmd.alive}, step {cmd.step}")
                 return None
             if delta > 1:
                 self._count("alive_skip", i)
-            if i in self.held and cmd.step == self.step[i]:
+            if i in self.held and cmd.step == self.step.item(i):
                 self.alive[i] = cmd.alive
                 return None
         self.alive[i], self.step[i], self.received[i] = cmd.alive, cmd.step, now
@@ -134,17 +155,15 @@ class DriverBank:
 
     def applied(self, now: float) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
         """Forces the drivers apply at `now` and each robot's Fault bits (DriverStatus layout)."""
-        fresh = now - self.received <= self.watchdog
+        code = np.empty((3, self.n), dtype=bool)  # per robot the bits of a _FAULT_CODES index
+        fresh = np.less_equal(now - self.received, self.watchdog, out=code[0])
+        code[1] = self.enable
         on = fresh & self.enable
-        f1, f2 = apply(np.where(on, self.f1, 0.0), np.where(on, self.f2, 0.0), self.force_limit)
-        clipped = on & ((np.abs(self.f1) > self.force_limit) | (np.abs(self.f2) > self.force_limit))
-        faults = (
-            self.events
-            | np.where(fresh, 0, int(Fault.WATCHDOG))
-            | np.where(fresh & ~self.enable, int(Fault.DISABLED), 0)
-            | np.where(clipped, int(Fault.CLIPPED), 0)
-        )
-        return f1, f2, faults.astype(np.int64)
+        f1, f2 = apply(*np.where(on, self._forces, 0.0), self.force_limit)
+        beyond = np.abs(self._forces) > self.force_limit
+        np.logical_or(beyond[0], beyond[1], out=code[2])
+        faults = self.events | _FAULT_CODES.take(np.packbits(code, axis=0, bitorder="little")[0])
+        return f1, f2, faults
 
     def snapshot(self, now: float) -> Applied:
         """What `applied` gives at `now`, with each robot's command Step, kept for the status frames of that step."""
