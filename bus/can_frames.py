@@ -272,15 +272,19 @@ class Codec:
         self.fields: tuple[_Field, ...] = tuple(fields)
         self.encode, self.decode = self._compile()
 
+    @staticmethod
+    def _packed(f: _Field, i: int, value: str, env: dict[str, object]) -> str:
+        """The expression of field f's bits in the frame integer for the value expression ``value``."""
+        env[f"s{i}"], env[f"o{i}"] = f.scale, f.offset
+        raw = f"round({value})" if f.scale is None else f"round(({value} - o{i}) / s{i})"
+        return f"(({raw}) & {f.mask}) << {f.shift}"
+
     def _compile(self) -> tuple[Callable[[dict[str, float | int]], bytes], Callable[[bytes], dict[str, float | int]]]:
         """encode and decode as one Python expression each, generated from the fields (a loop costs 6x more)."""
         env: dict[str, object] = {}
         packed, unpacked, steps = [], [], []
         for i, f in enumerate(self.fields):
-            env[f"s{i}"], env[f"o{i}"] = f.scale, f.offset
-            value = f"v[{f.name!r}]"
-            raw = f"round({value})" if f.scale is None else f"round(({value} - o{i}) / s{i})"
-            packed.append(f"(({raw}) & {f.mask}) << {f.shift}")
+            packed.append(self._packed(f, i, f"v[{f.name!r}]", env))
             steps.append(f"    r{i} = (w >> {f.shift}) & {f.mask}")
             if f.sign:
                 steps.append(f"    if r{i} & {f.sign}: r{i} -= {f.mask + 1}")
@@ -295,6 +299,20 @@ class Codec:
         ])
         exec(compile(source, f"<codec of {self.length}-byte frames>", "exec"), env)  # noqa: S102 - our own text
         return env["encode"], env["decode"]  # type: ignore[return-value]
+
+    def packer(self, names: tuple[str, ...]) -> Callable[..., int]:
+        """The bits of the signals ``names`` (the others 0) as one integer, from their values in that order.
+
+        encode's own arithmetic for a part of the frame: the frame integer is the OR of its
+        signals' bits, so ORing packers of disjoint signals gives encode's integer.
+        """
+        by_name = {f.name: f for f in self.fields}
+        env: dict[str, object] = {}
+        args = [f"a{i}" for i in range(len(names))]
+        packed = [self._packed(by_name[name], i, args[i], env) for i, name in enumerate(names)]
+        source = f"def pack({', '.join(args)}):\n    return {' | '.join(packed) or '0'}"
+        exec(compile(source, f"<packer of {', '.join(names)}>", "exec"), env)  # noqa: S102 - our own text
+        return env["pack"]  # type: ignore[return-value]
 
 
 @functools.cache
@@ -348,16 +366,26 @@ def _crc8_table(poly: int) -> tuple[int, ...]:
 _CRC8_J1850 = _crc8_table(0x1D)
 
 
-def crc8_j1850(data: bytes) -> int:
-    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF, not reflected): the frames' checksum."""
-    crc = 0xFF
+def _crc8_update(crc: int, data: bytes) -> int:
     for byte in data:
         crc = _CRC8_J1850[crc ^ byte]
-    return crc ^ 0xFF
+    return crc
+
+
+def crc8_j1850(data: bytes) -> int:
+    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF, not reflected): the frames' checksum."""
+    return _crc8_update(0xFF, data) ^ 0xFF
+
+
+@functools.cache
+def _id_crc(fid: int) -> int:
+    """The CRC state after a frame ID's two bytes (every frame of that ID starts with them)."""
+    return _crc8_update(0xFF, fid.to_bytes(2, "little"))
 
 
 def _checksum(fid: int, data: bytes) -> int:
-    return crc8_j1850(fid.to_bytes(2, "little") + data[:7])
+    """crc8_j1850 of the ID (2 bytes, little-endian) and data bytes 0-6."""
+    return _crc8_update(_id_crc(fid), data[:7]) ^ 0xFF
 
 
 class FrameError(ValueError):
@@ -403,23 +431,41 @@ def status_filter(node: int) -> dict:
     return {"can_id": STATUS_BASE + node, "can_mask": 0x7FF, "extended": False}
 
 
+def _ids() -> dict[int, tuple[FrameKind, int]]:
+    """Kind and node of every standard ID of this bus: function code << 7 | node id."""
+    ids: dict[int, tuple[FrameKind, int]] = {}
+    for arbitration_id in range(0x800):
+        function, node = arbitration_id >> 7, arbitration_id & 0x7F
+        for kind, base in _BASES.items():
+            if function == base >> 7 and 1 <= node <= NODES:
+                ids[arbitration_id] = kind, node
+    return ids
+
+
+_IDS = _ids()
+
+
 def node_of(arbitration_id: int) -> tuple[FrameKind, int]:
     """Kind and node of a standard ID of this bus (function code << 7 | node id), else FrameError unknown_id."""
-    function, node = arbitration_id >> 7, arbitration_id & 0x7F
-    for kind, base in _BASES.items():
-        if 0 <= arbitration_id <= 0x7FF and function == base >> 7 and 1 <= node <= NODES:
-            return kind, node
-    raise FrameError("unknown_id", f"0x{arbitration_id:X} is no WheelCommand or DriverStatus ID")
+    found = _IDS.get(arbitration_id)
+    if found is None:
+        raise FrameError("unknown_id", f"0x{arbitration_id:X} is no WheelCommand or DriverStatus ID")
+    return found
 
 
-def _encode(kind: FrameKind, node: int, values: dict[str, float | int]) -> can.Message:
+def _frame(kind: FrameKind, node: int, data: bytes) -> can.Message:
+    """The frame of node's ``kind`` with the data bytes ``data`` and their checksum."""
     if not 1 <= node <= NODES:
         raise ValueError(f"node: {node} is not in 1..{NODES}")
     fid = _BASES[kind] + node
+    frame = bytearray(data)
+    frame[CHECKSUM_BYTE] = _checksum(fid, frame)
+    return can.Message(arbitration_id=fid, data=frame, is_extended_id=False, dlc=DLC)
+
+
+def _encode(kind: FrameKind, node: int, values: dict[str, float | int]) -> can.Message:
     # Callers have clipped and wrapped every value into its signal's range.
-    data = bytearray(codec(kind).encode({**values, "Checksum": 0}))
-    data[CHECKSUM_BYTE] = _checksum(fid, data)
-    return can.Message(arbitration_id=fid, data=data, is_extended_id=False, dlc=DLC)
+    return _frame(kind, node, codec(kind).encode({**values, "Checksum": 0}))
 
 
 def _forces(f1: float, f2: float) -> tuple[float, float]:
@@ -446,11 +492,27 @@ def _fault_flags(bits: int) -> dict[str, int]:
     return {name: int(bits & bit != 0) for bit, name in _FAULT_SIGNALS}
 
 
+@functools.cache
+def _status_packers() -> tuple[Callable[[float, float, int, int], int], Callable[..., int]]:
+    """DriverStatus's codec for its forces, Step and Alive, and for its fault signals."""
+    status = codec("status")
+    return status.packer(("F1Applied", "F2Applied", "Step", "Alive")), status.packer(tuple(_fault_flags(0)))
+
+
+@functools.cache
+def _status_fault_bits(bits: int) -> int:
+    """The fault signals' bits of a DriverStatus frame for Fault bits ``bits``."""
+    return _status_packers()[1](*_fault_flags(bits).values())
+
+
 def status_frame(node: int, f1: float, f2: float, step: int, alive: int, faults: int) -> can.Message:
-    """:func:`encode_status` of the fields, without building a DriverStatus (the plant sends one per robot and step)."""
+    """:func:`encode_status` of the fields, without building a DriverStatus (the plant sends one per robot and step).
+
+    The same bytes as encoding the dict of its signals: the fault signals' bits are kept per value.
+    """
     f1, f2 = _forces(f1, f2)
-    values = {"F1Applied": f1, "F2Applied": f2, "Step": step % 4096, "Alive": alive % 16, **_fault_flags(faults & 0xFF)}
-    return _encode("status", node, values)
+    word = _status_packers()[0](f1, f2, step % 4096, alive % 16) | _status_fault_bits(faults & 0xFF)
+    return _frame("status", node, word.to_bytes(DLC, "little"))
 
 
 def _signals(msg: can.Message) -> tuple[FrameKind, int, dict[str, float | int]]:
