@@ -279,16 +279,24 @@ class Codec:
         raw = f"round({value})" if f.scale is None else f"round(({value} - o{i}) / s{i})"
         return f"(({raw}) & {f.mask}) << {f.shift}"
 
+    @staticmethod
+    def _unpacked(f: _Field, i: int, env: dict[str, object]) -> tuple[list[str], str]:
+        """The statements that take field f's raw value ``r{i}`` out of the frame integer ``w``, and its value."""
+        env[f"s{i}"], env[f"o{i}"] = f.scale, f.offset
+        steps = [f"    r{i} = (w >> {f.shift}) & {f.mask}"]
+        if f.sign:
+            steps.append(f"    if r{i} & {f.sign}: r{i} -= {f.mask + 1}")
+        return steps, f"r{i}" if f.scale is None else f"r{i} * s{i} + o{i}"
+
     def _compile(self) -> tuple[Callable[[dict[str, float | int]], bytes], Callable[[bytes], dict[str, float | int]]]:
         """encode and decode as one Python expression each, generated from the fields (a loop costs 6x more)."""
         env: dict[str, object] = {}
         packed, unpacked, steps = [], [], []
         for i, f in enumerate(self.fields):
             packed.append(self._packed(f, i, f"v[{f.name!r}]", env))
-            steps.append(f"    r{i} = (w >> {f.shift}) & {f.mask}")
-            if f.sign:
-                steps.append(f"    if r{i} & {f.sign}: r{i} -= {f.mask + 1}")
-            unpacked.append(f"{f.name!r}: " + (f"r{i}" if f.scale is None else f"r{i} * s{i} + o{i}"))
+            field_steps, value = self._unpacked(f, i, env)
+            steps += field_steps
+            unpacked.append(f"{f.name!r}: {value}")
         source = "\n".join([
             "def encode(v):",
             f"    return ({' | '.join(packed) or '0'}).to_bytes({self.length}, 'little')",
@@ -313,6 +321,20 @@ class Codec:
         source = f"def pack({', '.join(args)}):\n    return {' | '.join(packed) or '0'}"
         exec(compile(source, f"<packer of {', '.join(names)}>", "exec"), env)  # noqa: S102 - our own text
         return env["pack"]  # type: ignore[return-value]
+
+    def unpacker(self, names: tuple[str, ...]) -> Callable[[bytes], tuple[float | int, ...]]:
+        """The values of the signals ``names``, in that order, from a frame's data: decode's own arithmetic."""
+        by_name = {f.name: f for f in self.fields}
+        env: dict[str, object] = {}
+        steps, values = [], []
+        for i, name in enumerate(names):
+            field_steps, value = self._unpacked(by_name[name], i, env)
+            steps += field_steps
+            values.append(value)
+        source = "\n".join(["def unpack(data):", "    w = int.from_bytes(data, 'little')", *steps,
+                            f"    return ({', '.join(values)},)"])
+        exec(compile(source, f"<unpacker of {', '.join(names)}>", "exec"), env)  # noqa: S102 - our own text
+        return env["unpack"]  # type: ignore[return-value]
 
 
 @functools.cache
@@ -515,24 +537,43 @@ def status_frame(node: int, f1: float, f2: float, step: int, alive: int, faults:
     return _frame("status", node, word.to_bytes(DLC, "little"))
 
 
-def _signals(msg: can.Message) -> tuple[FrameKind, int, dict[str, float | int]]:
-    """Kind, node and signal values of a frame of this bus, its checksum not yet checked."""
+def _frame_data(msg: can.Message) -> tuple[FrameKind, int, bytes]:
+    """Kind, node and data bytes of a frame of this bus, its checksum not yet checked."""
     if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
         raise FrameError("frame_type", f"0x{msg.arbitration_id:X}: not a classic standard data frame")
     kind, node = node_of(msg.arbitration_id)
     data = bytes(msg.data or b"")
     if msg.dlc != DLC or len(data) != DLC:
         raise FrameError("dlc", f"0x{msg.arbitration_id:X}: DLC {msg.dlc} with {len(data)} data bytes, expected {DLC}")
+    return kind, node, data
+
+
+def _signals(msg: can.Message) -> tuple[FrameKind, int, dict[str, float | int]]:
+    """Kind, node and signal values of a frame of this bus, its checksum not yet checked."""
+    kind, node, data = _frame_data(msg)
     return kind, node, codec(kind).decode(data)
+
+
+@functools.cache
+def _command_unpacker() -> Callable[[bytes], tuple[float | int, ...]]:
+    """WheelCommand's codec for F1, F2, Step, Alive, Enable and Checksum, in that order."""
+    return codec("command").unpacker(("F1", "F2", "Step", "Alive", "Enable", "Checksum"))
+
+
+def _check(msg: can.Message, checksum: float | int, data: bytes) -> None:
+    if checksum != _checksum(msg.arbitration_id, data):
+        raise FrameError("checksum", f"0x{msg.arbitration_id:X}: checksum 0x{int(checksum):02X} does not match")
 
 
 def decode_frame(msg: can.Message) -> WheelCommand | DriverStatus:
     """The command or status a frame carries; FrameError (unknown_id, dlc, checksum, frame_type) for anything else."""
-    kind, node, v = _signals(msg)
-    if v["Checksum"] != _checksum(msg.arbitration_id, bytes(msg.data)):
-        raise FrameError("checksum", f"0x{msg.arbitration_id:X}: checksum 0x{int(v['Checksum']):02X} does not match")
-    if kind == "command":
-        return WheelCommand(node, v["F1"], v["F2"], int(v["Step"]), int(v["Alive"]), bool(v["Enable"]))
+    kind, node, data = _frame_data(msg)
+    if kind == "command":  # the plant's drivers decode one per robot and step: its fields without a dict
+        f1, f2, step, alive, enable, checksum = _command_unpacker()(data)
+        _check(msg, checksum, data)
+        return WheelCommand(node, f1, f2, int(step), int(alive), bool(enable))
+    v = codec(kind).decode(data)
+    _check(msg, v["Checksum"], data)
     faults = Fault(sum(bit for bit, name in _FAULT_SIGNALS if v[name]))
     return DriverStatus(node, v["F1Applied"], v["F2Applied"], int(v["Step"]), int(v["Alive"]), faults)
 

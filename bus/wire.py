@@ -17,17 +17,16 @@ from . import schemas
 
 def perception_messages(step: int, t: float, p: PerceptionBatch) -> list[schemas.Perception]:
     """Wire messages of a perception batch, one per robot (ids 1-based)."""
-    state = p.state.tolist()
+    Point, RobotState, Perception = schemas.Point, schemas.RobotState, schemas.Perception
     nb = [[] for _ in range(p.size)]
     for owner, robot, (x, y) in zip(p.nb_owner.tolist(), p.nb_robot.tolist(), p.nb_pos.tolist()):
-        nb[owner].append(schemas.Point(robot + 1, x, y))
+        nb[owner].append(Point(robot + 1, x, y))
     ob = [[] for _ in range(p.size)]
     for owner, obstacle, (x, y) in zip(p.ob_owner.tolist(), p.ob_obstacle.tolist(), p.ob_pos.tolist()):
-        ob[owner].append(schemas.Point(obstacle + 1, x, y))
+        ob[owner].append(Point(obstacle + 1, x, y))
     return [
-        schemas.Perception(step=step, t=t, id=rid + 1, state=schemas.RobotState(*state[row]),
-                           neighbours=nb[row], obstacles=ob[row])
-        for row, rid in enumerate(p.robots.tolist())
+        Perception(step=step, t=t, id=rid + 1, state=RobotState(*s), neighbours=n, obstacles=o)
+        for rid, s, n, o in zip(p.robots.tolist(), p.state.tolist(), nb, ob)
     ]
 
 
@@ -46,12 +45,13 @@ def control_messages(step: int, t: float, robots: np.ndarray, c: ControlOutput) 
 def truth_message(step: int, t: float, state: np.ndarray, f1: np.ndarray, f2: np.ndarray,
                   contacts: Contacts) -> schemas.WorldState:
     """Plant truth message for one step."""
-    hits = [schemas.Contact(int(a) + 1, int(b) + 1, "robot", float(dp))
-            for (a, b), dp in zip(contacts.robot_pairs, contacts.robot_depth)]
-    hits += [schemas.Contact(int(a) + 1, int(b) + 1, "obstacle", float(dp))
-             for (a, b), dp in zip(contacts.obstacle_pairs, contacts.obstacle_depth)]
-    return schemas.WorldState(step=step, t=t, x=state[:, 0].tolist(), y=state[:, 1].tolist(),
-                              theta=state[:, 2].tolist(), v=state[:, 3].tolist(), omega=state[:, 4].tolist(),
+    Contact = schemas.Contact
+    hits = [Contact(a + 1, b + 1, "robot", dp)
+            for (a, b), dp in zip(contacts.robot_pairs.tolist(), contacts.robot_depth.tolist())]
+    hits += [Contact(a + 1, b + 1, "obstacle", dp)
+             for (a, b), dp in zip(contacts.obstacle_pairs.tolist(), contacts.obstacle_depth.tolist())]
+    x, y, theta, v, omega = state.T.tolist()
+    return schemas.WorldState(step=step, t=t, x=x, y=y, theta=theta, v=v, omega=omega,
                               f1=f1.tolist(), f2=f2.tolist(), contacts=hits)
 
 

@@ -41,10 +41,10 @@ def detect(pos: FloatArray, robot_radius: FloatArray, centers: FloatArray, radii
         d = pos.take(j, axis=0) - pos.take(i, axis=0)  # = pos[j] - pos[i]
         depth = robot_radius.take(i) + robot_radius.take(j) - np.hypot(d[:, 0], d[:, 1])
         hit = depth > 0
-        i, j, depth = i[hit], j[hit], depth[hit]
+        rp, depth = _pairs(i[hit], j[hit]), depth[hit]
     else:  # no robots within reach (most steps): none of the arithmetic on empty arrays
+        rp = np.zeros((0, 2), dtype=np.promote_types(i.dtype, j.dtype))
         depth = np.zeros(0, dtype=np.result_type(robot_radius, pos))
-    rp = _pairs(i, j)
     if len(centers):
         rel = pos.T[:, :, None] - centers.T[:, None, :]  # rel[c, i, k] = pos[i, c] - centers[k, c]
         od = radii[None, :] + robot_radius[:, None] - np.hypot(rel[0], rel[1])

@@ -159,8 +159,9 @@ class DriverBank:
         fresh = np.less_equal(now - self.received, self.watchdog, out=code[0])
         code[1] = self.enable
         on = fresh & self.enable
-        f1, f2 = apply(*np.where(on, self._forces, 0.0), self.force_limit)
-        beyond = np.abs(self._forces) > self.force_limit
+        limit = self.force_limit
+        f1, f2 = _clip(np.where(on, self._forces, 0.0), -limit, limit)  # apply, to both wheels in one call
+        beyond = np.abs(self._forces) > limit
         np.logical_or(beyond[0], beyond[1], out=code[2])
         faults = self.events | _FAULT_CODES.take(np.packbits(code, axis=0, bitorder="little")[0])
         return f1, f2, faults
