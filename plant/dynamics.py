@@ -39,7 +39,7 @@ def step(state: FloatArray, f1: FloatArray, f2: FloatArray, dt: float, mass: Flo
     so x and y of the stage states are never formed. Each stage's numbers are rows of one
     array, so that one numpy call does a step of every stage, column or both wheels at
     once: the same operations on the same numbers in the same order (the same bits as the
-    (N, 5) form) in about 25 calls instead of 70, with no temporary bigger than 7 N.
+    (N, 5) form) in about 25 calls instead of 70, in one (4, 7, N) array and the result.
     """
     u, tau = body_forces(f1, f2, wheel_base)
     n = len(state)
@@ -59,15 +59,15 @@ def step(state: FloatArray, f1: FloatArray, f2: FloatArray, dt: float, mass: Flo
     np.sin(b[:, 0], out=b[:, 6])
     np.multiply(b[:, 1:2], b[:, 5:7], out=b[:, 5:7])  # v_s cos(theta_s), v_s sin(theta_s)
     k = b[:, 2:]                              # k[s]: d/dt of theta, v, omega, x, y in stage s
-    sums = np.empty((7, n))                   # rows 2-6: k1 + 2 k2 + 2 k3 + k4 left to right, then x, y again
-    acc = sums[2:]
-    np.add(k[0], two * k[1], out=acc)
-    acc += two * k[2]
+    k[1:3] *= two
+    acc = k[0]                                # k1 + 2 k2 + 2 k3 + k4, left to right, in stage 1's rows
+    acc += k[1]
+    acc += k[2]
     acc += k[3]
     acc *= sixth
-    sums[:2] = sums[5:]                       # rows 0-4: x, y, theta, v, omega
+    b[0, :2] = b[0, 5:]                       # b[0, :5]: the increments of x, y, theta, v, omega
     out = np.empty_like(state)
-    np.add(state.T, sums[:5], out=out.T)
+    np.add(state.T, b[0, :5], out=out.T)
     return out
 
 
