@@ -399,15 +399,15 @@ def crc8_j1850(data: bytes) -> int:
     return _crc8_update(0xFF, data) ^ 0xFF
 
 
-@functools.cache
-def _id_crc(fid: int) -> int:
-    """The CRC state after a frame ID's two bytes (every frame of that ID starts with them)."""
-    return _crc8_update(0xFF, fid.to_bytes(2, "little"))
+_ID_CRC: dict[int, int] = {}  # per frame ID, the CRC state after its two bytes (every frame of that ID starts with them)
 
 
 def _checksum(fid: int, data: bytes) -> int:
     """crc8_j1850 of the ID (2 bytes, little-endian) and data bytes 0-6."""
-    return _crc8_update(_id_crc(fid), data[:7]) ^ 0xFF
+    crc = _ID_CRC.get(fid)
+    if crc is None:
+        crc = _ID_CRC[fid] = _crc8_update(0xFF, fid.to_bytes(2, "little"))
+    return _crc8_update(crc, data[:7]) ^ 0xFF
 
 
 class FrameError(ValueError):
@@ -491,10 +491,12 @@ def _encode(kind: FrameKind, node: int, values: dict[str, float | int]) -> can.M
 
 
 def _forces(f1: float, f2: float) -> tuple[float, float]:
+    """Both forces clipped to +-FORCE_MAX, as Python floats (min(max(f, -top), top), its comparisons written out)."""
     if math.isnan(f1) or math.isnan(f2):
         raise ValueError(f"forces must not be NaN: f1={f1}, f2={f2}")
     top = _force_range()[1]
-    return min(max(float(f1), -top), top), min(max(float(f2), -top), top)
+    low = -top
+    return (low if f1 < low else top if f1 > top else float(f1)), (low if f2 < low else top if f2 > top else float(f2))
 
 
 def encode_command(cmd: WheelCommand) -> can.Message:
