@@ -25,12 +25,22 @@ def close_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty
     if n <= DENSE_LIMIT or not math.isfinite(radius):
-        xy = pos.T
-        diff = xy[:, None, :] - xy[:, :, None]  # diff[c, i, j] = pos[j, c] - pos[i, c]
-        mask = np.hypot(diff[0], diff[1]) <= radius
-        mask.ravel()[:: n + 1] = False  # the diagonal (np.fill_diagonal's own way, without its checks)
-        return mask.nonzero()
+        return _pairs_within(_distances(pos), radius)
     return _tree_pairs(pos, radius)
+
+
+def _distances(pos: FloatArray) -> FloatArray:
+    """(N, N) distances of all pairs, [i, j] = |r_j - r_i|: close_pairs' all-pairs path."""
+    xy = pos.T
+    diff = xy[:, None, :] - xy[:, :, None]  # diff[c, i, j] = pos[j, c] - pos[i, c]
+    return np.hypot(diff[0], diff[1])
+
+
+def _pairs_within(dist: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
+    """The pairs (i, j), i != j, of an (N, N) distance array within ``radius``, sorted by (i, j)."""
+    mask = dist <= radius
+    mask.ravel()[:: len(mask) + 1] = False  # the diagonal (np.fill_diagonal's own way, without its checks)
+    return mask.nonzero()
 
 
 def _tree_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
@@ -116,6 +126,7 @@ class NeighbourSearch:
         self._ref_d2 = np.zeros(0)
         self._bands: dict[float, _Bands] = {}  # per reach, since the rebuild
         self._kept: dict[float, tuple[np.ndarray, IntArray, IntArray, EdgeSubset]] = {}  # per reach: the last answer
+        self._dense: tuple[bytes, FloatArray] | None = None  # a small fleet's positions (bytes) and distances
 
     def update(self, pos: FloatArray) -> bool:
         """Make the candidates valid for ``pos``; True if the tree was (re)built."""
@@ -164,9 +175,20 @@ class NeighbourSearch:
     def pairs(self, pos: FloatArray) -> tuple[IntArray, IntArray]:
         """What :func:`close_pairs` (pos, radius) gives, sorted by (i, j)."""
         if len(pos) <= DENSE_LIMIT or not math.isfinite(self.radius):
-            return close_pairs(pos, self.radius)
+            return self.near(pos, self.radius)
         self.update(pos)
         return self.within(pos, self.radius)
+
+    def near(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
+        """What :func:`close_pairs` (pos, reach) gives; up to DENSE_LIMIT robots from the distances of the
+        last call while the positions are the same bits (a step's sensing, then its contacts)."""
+        n = len(pos)
+        if n < 2 or n > DENSE_LIMIT:
+            return close_pairs(pos, reach)
+        key = pos.tobytes()
+        if self._dense is None or self._dense[0] != key:
+            self._dense = key, _distances(pos)
+        return _pairs_within(self._dense[1], reach)
 
     def covers(self, n: int, reach: float) -> bool:
         """Whether :meth:`within` can answer ``reach`` for n robots (after :meth:`pairs`)."""

@@ -48,7 +48,7 @@ class World:
             self.search.update(pos)
             pairs = self.search.within(pos, reach)
         else:
-            pairs = sensing.close_pairs(pos, reach)  # what contacts.detect finds without pairs
+            pairs = self.search.near(pos, reach)  # what contacts.detect finds without pairs
         return contacts.detect(pos, self.radius, self.obstacle_centers, self.obstacle_radii, pairs)
 
     def apply_commands(self, f1: FloatArray, f2: FloatArray) -> tuple[FloatArray, FloatArray]:
