@@ -30,17 +30,18 @@ def close_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
 
 
 def _distances(pos: FloatArray) -> FloatArray:
-    """(N, N) distances of all pairs, [i, j] = |r_j - r_i|: close_pairs' all-pairs path."""
+    """(N, N) distances of all pairs, [i, j] = |r_j - r_i|, NaN on the diagonal (within no radius): close_pairs'
+    all-pairs path."""
     xy = pos.T
     diff = xy[:, None, :] - xy[:, :, None]  # diff[c, i, j] = pos[j, c] - pos[i, c]
-    return np.hypot(diff[0], diff[1])
+    dist = np.hypot(diff[0], diff[1])
+    dist.ravel()[:: len(pos) + 1] = np.nan  # np.fill_diagonal's own way, without its checks
+    return dist
 
 
 def _pairs_within(dist: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
-    """The pairs (i, j), i != j, of an (N, N) distance array within ``radius``, sorted by (i, j)."""
-    mask = dist <= radius
-    mask.ravel()[:: len(mask) + 1] = False  # the diagonal (np.fill_diagonal's own way, without its checks)
-    return mask.nonzero()
+    """The pairs (i, j), i != j, of a :func:`_distances` array within ``radius``, sorted by (i, j)."""
+    return (dist <= radius).nonzero()
 
 
 def _tree_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
