@@ -177,8 +177,8 @@ class DriverBank:
         The frames report exactly the forces, Steps and faults of the `snapshot` `a` (the one
         the step's truth was made from).
         """
-        frames = [status_frame(i + 1, f1, f2, s, step, faults)
-                  for i, (f1, f2, s, faults) in enumerate(zip(a.f1.tolist(), a.f2.tolist(), a.step.tolist(),
-                                                              a.faults.tolist()))]
+        frames = [status_frame(node, f1, f2, s, step, faults)
+                  for node, f1, f2, s, faults in zip(range(1, len(a.f1) + 1), a.f1.tolist(), a.f2.tolist(),
+                                                     a.step.tolist(), a.faults.tolist())]
         self.events &= ~a.faults  # the errors reported; any seen since the snapshot wait for the next status
         return frames
