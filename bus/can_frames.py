@@ -389,6 +389,7 @@ _CRC8_J1850 = _crc8_table(0x1D)
 
 
 def _crc8_update(crc: int, data: bytes) -> int:
+    """The CRC-8 SAE J1850 state ``crc`` after ``data`` (no final xor)."""
     for byte in data:
         crc = _CRC8_J1850[crc ^ byte]
     return crc
@@ -563,6 +564,7 @@ def _command_unpacker() -> Callable[[bytes], tuple[float | int, ...]]:
 
 
 def _check(msg: can.Message, checksum: float | int, data: bytes) -> None:
+    """FrameError checksum unless the frame's Checksum signal is the CRC of its ID and data."""
     if checksum != _checksum(msg.arbitration_id, data):
         raise FrameError("checksum", f"0x{msg.arbitration_id:X}: checksum 0x{int(checksum):02X} does not match")
 

@@ -202,13 +202,11 @@ def obstacle_projections(pos: FloatArray, centers: FloatArray,
 
     p = O + R (r - O)/|r - O| (NOTES.md reading of Eq. 24); the distance is |p - r|.
     """
-    # By coordinate first, (2, N, M), so that the broadcasts are over whole (N, M) blocks.
-    rel = pos.T[:, :, None] - centers.T[:, None, :]  # rel[c, i, k] = pos[i, c] - centers[k, c]
-    dist = np.hypot(rel[0], rel[1])
-    unit = rel / np.where(dist > 0, dist, 1.0)
-    proj = np.empty((len(pos), len(centers), 2))
-    np.add(centers.T[:, None, :], radii * unit, out=proj.transpose(2, 0, 1))
-    return proj, np.abs(dist - radii)
+    rel = pos[:, None, :] - centers[None, :, :]
+    dist = np.hypot(rel[..., 0], rel[..., 1])
+    unit = rel / np.where(dist > 0, dist, 1.0)[..., None]
+    proj = centers[None, :, :] + radii[None, :, None] * unit
+    return proj, np.abs(dist - radii[None, :])
 
 
 def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArray,
