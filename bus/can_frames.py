@@ -262,19 +262,31 @@ class Codec:
         self.fields: tuple[_Field, ...] = _fields(message)
         self.encode, self.decode = self._compile()
 
+    @staticmethod
+    def _packed(f: _Field, i: int, value: str, env: dict[str, object]) -> str:
+        """The expression of field f's bits in the frame integer for the value expression ``value``."""
+        env[f"s{i}"], env[f"o{i}"] = f.scale, f.offset
+        raw = f"round({value})" if f.scale is None else f"round(({value} - o{i}) / s{i})"
+        return f"(({raw}) & {f.mask}) << {f.shift}"
+
+    @staticmethod
+    def _unpacked(f: _Field, i: int, env: dict[str, object]) -> tuple[list[str], str]:
+        """The statements that take field f's raw value ``r{i}`` out of the frame integer ``w``, and its value."""
+        env[f"s{i}"], env[f"o{i}"] = f.scale, f.offset
+        steps = [f"    r{i} = (w >> {f.shift}) & {f.mask}"]
+        if f.sign:
+            steps.append(f"    if r{i} & {f.sign}: r{i} -= {f.mask + 1}")
+        return steps, f"r{i}" if f.scale is None else f"r{i} * s{i} + o{i}"
+
     def _compile(self) -> tuple[Callable[[dict[str, float | int]], bytes], Callable[[bytes], dict[str, float | int]]]:
         """encode and decode as one Python expression each, generated from the fields (a loop costs 6x more)."""
         env: dict[str, object] = {}
         packed, unpacked, steps = [], [], []
         for i, f in enumerate(self.fields):
-            env[f"s{i}"], env[f"o{i}"] = f.scale, f.offset
-            value = f"v[{f.name!r}]"
-            raw = f"round({value})" if f.scale is None else f"round(({value} - o{i}) / s{i})"
-            packed.append(f"(({raw}) & {f.mask}) << {f.shift}")
-            steps.append(f"    r{i} = (w >> {f.shift}) & {f.mask}")
-            if f.sign:
-                steps.append(f"    if r{i} & {f.sign}: r{i} -= {f.mask + 1}")
-            unpacked.append(f"{f.name!r}: " + (f"r{i}" if f.scale is None else f"r{i} * s{i} + o{i}"))
+            packed.append(self._packed(f, i, f"v[{f.name!r}]", env))
+            field_steps, value = self._unpacked(f, i, env)
+            steps += field_steps
+            unpacked.append(f"{f.name!r}: {value}")
         source = "\n".join([
             "def encode(v):",
             f"    return ({' | '.join(packed) or '0'}).to_bytes({self.length}, 'little')",
@@ -285,6 +297,34 @@ class Codec:
         ])
         exec(compile(source, f"<codec of {self.length}-byte frames>", "exec"), env)  # noqa: S102 - our own text
         return env["encode"], env["decode"]  # type: ignore[return-value]
+
+    def packer(self, names: tuple[str, ...]) -> Callable[..., int]:
+        """The bits of the signals ``names`` (the others 0) as one integer, from their values in that order.
+
+        encode's own arithmetic for a part of the frame: the frame integer is the OR of its
+        signals' bits, so ORing packers of disjoint signals gives encode's integer.
+        """
+        by_name = {f.name: f for f in self.fields}
+        env: dict[str, object] = {}
+        args = [f"a{i}" for i in range(len(names))]
+        packed = [self._packed(by_name[name], i, args[i], env) for i, name in enumerate(names)]
+        source = f"def pack({', '.join(args)}):\n    return {' | '.join(packed) or '0'}"
+        exec(compile(source, f"<packer of {', '.join(names)}>", "exec"), env)  # noqa: S102 - our own text
+        return env["pack"]  # type: ignore[return-value]
+
+    def unpacker(self, names: tuple[str, ...]) -> Callable[[bytes], tuple[float | int, ...]]:
+        """The values of the signals ``names``, in that order, from a frame's data: decode's own arithmetic."""
+        by_name = {f.name: f for f in self.fields}
+        env: dict[str, object] = {}
+        steps, values = [], []
+        for i, name in enumerate(names):
+            field_steps, value = self._unpacked(by_name[name], i, env)
+            steps += field_steps
+            values.append(value)
+        source = "\n".join(["def unpack(data):", "    w = int.from_bytes(data, 'little')", *steps,
+                            f"    return ({', '.join(values)},)"])
+        exec(compile(source, f"<unpacker of {', '.join(names)}>", "exec"), env)  # noqa: S102 - our own text
+        return env["unpack"]  # type: ignore[return-value]
 
 
 def _fields(message: cantools.database.can.Message) -> tuple[_Field, ...]:
@@ -353,16 +393,27 @@ def _crc8_table(poly: int) -> tuple[int, ...]:
 _CRC8_J1850 = _crc8_table(0x1D)
 
 
-def crc8_j1850(data: bytes) -> int:
-    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF, not reflected): the frames' checksum."""
-    crc = 0xFF
+def _crc8_update(crc: int, data: bytes) -> int:
+    """The CRC-8 SAE J1850 state ``crc`` after ``data`` (no final xor)."""
     for byte in data:
         crc = _CRC8_J1850[crc ^ byte]
-    return crc ^ 0xFF
+    return crc
+
+
+def crc8_j1850(data: bytes) -> int:
+    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF, not reflected): the frames' checksum."""
+    return _crc8_update(0xFF, data) ^ 0xFF
+
+
+_ID_CRC: dict[int, int] = {}  # per frame ID, the CRC state after its two bytes (every frame of that ID starts with them)
 
 
 def _checksum(fid: int, data: bytes) -> int:
-    return crc8_j1850(fid.to_bytes(2, "little") + data[:7])
+    """crc8_j1850 of the ID (2 bytes, little-endian) and data bytes 0-6."""
+    crc = _ID_CRC.get(fid)
+    if crc is None:
+        crc = _ID_CRC[fid] = _crc8_update(0xFF, fid.to_bytes(2, "little"))
+    return _crc8_update(crc, data[:7]) ^ 0xFF
 
 
 class FrameError(ValueError):
@@ -408,30 +459,50 @@ def status_filter(node: int) -> dict:
     return {"can_id": STATUS_BASE + node, "can_mask": 0x7FF, "extended": False}
 
 
+def _ids() -> dict[int, tuple[FrameKind, int]]:
+    """Kind and node of every standard ID of this bus: function code << 7 | node id."""
+    ids: dict[int, tuple[FrameKind, int]] = {}
+    for arbitration_id in range(0x800):
+        function, node = arbitration_id >> 7, arbitration_id & 0x7F
+        for kind, base in _BASES.items():
+            if function == base >> 7 and 1 <= node <= NODES:
+                ids[arbitration_id] = kind, node
+    return ids
+
+
+_IDS = _ids()
+
+
 def node_of(arbitration_id: int) -> tuple[FrameKind, int]:
     """Kind and node of a standard ID of this bus (function code << 7 | node id), else FrameError unknown_id."""
-    function, node = arbitration_id >> 7, arbitration_id & 0x7F
-    for kind, base in _BASES.items():
-        if 0 <= arbitration_id <= 0x7FF and function == base >> 7 and 1 <= node <= NODES:
-            return kind, node
-    raise FrameError("unknown_id", f"0x{arbitration_id:X} is no WheelCommand or DriverStatus ID")
+    found = _IDS.get(arbitration_id)
+    if found is None:
+        raise FrameError("unknown_id", f"0x{arbitration_id:X} is no WheelCommand or DriverStatus ID")
+    return found
 
 
-def _encode(kind: FrameKind, node: int, values: dict[str, float | int]) -> can.Message:
+def _frame(kind: FrameKind, node: int, data: bytes) -> can.Message:
+    """The frame of node's ``kind`` with the data bytes ``data`` and their checksum."""
     if not 1 <= node <= NODES:
         raise ValueError(f"node: {node} is not in 1..{NODES}")
     fid = _BASES[kind] + node
+    frame = bytearray(data)
+    frame[CHECKSUM_BYTE] = _checksum(fid, frame)
+    return can.Message(arbitration_id=fid, data=frame, is_extended_id=False, dlc=DLC)
+
+
+def _encode(kind: FrameKind, node: int, values: dict[str, float | int]) -> can.Message:
     # Callers have clipped and wrapped every value into its signal's range.
-    data = bytearray(codec(kind).encode({**values, "Checksum": 0}))
-    data[CHECKSUM_BYTE] = _checksum(fid, data)
-    return can.Message(arbitration_id=fid, data=data, is_extended_id=False, dlc=DLC)
+    return _frame(kind, node, codec(kind).encode({**values, "Checksum": 0}))
 
 
 def _forces(f1: float, f2: float) -> tuple[float, float]:
+    """Both forces clipped to +-FORCE_MAX, as Python floats (min(max(f, -top), top), its comparisons written out)."""
     if math.isnan(f1) or math.isnan(f2):
         raise ValueError(f"forces must not be NaN: f1={f1}, f2={f2}")
     top = _force_range()[1]
-    return min(max(float(f1), -top), top), min(max(float(f2), -top), top)
+    low = -top
+    return (low if f1 < low else top if f1 > top else float(f1)), (low if f2 < low else top if f2 > top else float(f2))
 
 
 def encode_command(cmd: WheelCommand) -> can.Message:
@@ -451,31 +522,67 @@ def _fault_flags(bits: int) -> dict[str, int]:
     return {name: int(bits & bit != 0) for bit, name in _FAULT_SIGNALS}
 
 
+@functools.cache
+def _status_packers() -> tuple[Callable[[float, float, int, int], int], Callable[..., int]]:
+    """DriverStatus's codec for its forces, Step and Alive, and for its fault signals."""
+    status = codec("status")
+    return status.packer(("F1Applied", "F2Applied", "Step", "Alive")), status.packer(tuple(_fault_flags(0)))
+
+
+@functools.cache
+def _status_fault_bits(bits: int) -> int:
+    """The fault signals' bits of a DriverStatus frame for Fault bits ``bits``."""
+    return _status_packers()[1](*_fault_flags(bits).values())
+
+
 def status_frame(node: int, f1: float, f2: float, step: int, alive: int, faults: int) -> can.Message:
-    """:func:`encode_status` of the fields, without building a DriverStatus (the plant sends one per robot and step)."""
+    """:func:`encode_status` of the fields, without building a DriverStatus (the plant sends one per robot and step).
+
+    The same bytes as encoding the dict of its signals: the fault signals' bits are kept per value.
+    """
     f1, f2 = _forces(f1, f2)
-    values = {"F1Applied": f1, "F2Applied": f2, "Step": step % 4096, "Alive": alive % 16, **_fault_flags(faults & 0xFF)}
-    return _encode("status", node, values)
+    word = _status_packers()[0](f1, f2, step % 4096, alive % 16) | _status_fault_bits(faults & 0xFF)
+    return _frame("status", node, word.to_bytes(DLC, "little"))
 
 
-def _signals(msg: can.Message) -> tuple[FrameKind, int, dict[str, float | int]]:
-    """Kind, node and signal values of a frame of this bus, its checksum not yet checked."""
+def _frame_data(msg: can.Message) -> tuple[FrameKind, int, bytes]:
+    """Kind, node and data bytes of a frame of this bus, its checksum not yet checked."""
     if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
         raise FrameError("frame_type", f"0x{msg.arbitration_id:X}: not a classic standard data frame")
     kind, node = node_of(msg.arbitration_id)
     data = bytes(msg.data or b"")
     if msg.dlc != DLC or len(data) != DLC:
         raise FrameError("dlc", f"0x{msg.arbitration_id:X}: DLC {msg.dlc} with {len(data)} data bytes, expected {DLC}")
+    return kind, node, data
+
+
+def _signals(msg: can.Message) -> tuple[FrameKind, int, dict[str, float | int]]:
+    """Kind, node and signal values of a frame of this bus, its checksum not yet checked."""
+    kind, node, data = _frame_data(msg)
     return kind, node, codec(kind).decode(data)
+
+
+@functools.cache
+def _command_unpacker() -> Callable[[bytes], tuple[float | int, ...]]:
+    """WheelCommand's codec for F1, F2, Step, Alive, Enable and Checksum, in that order."""
+    return codec("command").unpacker(("F1", "F2", "Step", "Alive", "Enable", "Checksum"))
+
+
+def _check(msg: can.Message, checksum: float | int, data: bytes) -> None:
+    """FrameError checksum unless the frame's Checksum signal is the CRC of its ID and data."""
+    if checksum != _checksum(msg.arbitration_id, data):
+        raise FrameError("checksum", f"0x{msg.arbitration_id:X}: checksum 0x{int(checksum):02X} does not match")
 
 
 def decode_frame(msg: can.Message) -> WheelCommand | DriverStatus:
     """The command or status a frame carries; FrameError (unknown_id, dlc, checksum, frame_type) for anything else."""
-    kind, node, v = _signals(msg)
-    if v["Checksum"] != _checksum(msg.arbitration_id, bytes(msg.data)):
-        raise FrameError("checksum", f"0x{msg.arbitration_id:X}: checksum 0x{int(v['Checksum']):02X} does not match")
-    if kind == "command":
-        return WheelCommand(node, v["F1"], v["F2"], int(v["Step"]), int(v["Alive"]), bool(v["Enable"]))
+    kind, node, data = _frame_data(msg)
+    if kind == "command":  # the plant's drivers decode one per robot and step: its fields without a dict
+        f1, f2, step, alive, enable, checksum = _command_unpacker()(data)
+        _check(msg, checksum, data)
+        return WheelCommand(node, f1, f2, int(step), int(alive), bool(enable))
+    v = codec(kind).decode(data)
+    _check(msg, v["Checksum"], data)
     faults = Fault(sum(bit for bit, name in _FAULT_SIGNALS if v[name]))
     return DriverStatus(node, v["F1Applied"], v["F2Applied"], int(v["Step"]), int(v["Alive"]), faults)
 

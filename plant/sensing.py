@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,14 +24,24 @@ def close_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     if n < 2:
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty
-    if n <= DENSE_LIMIT or not np.isfinite(radius):
-        diff = pos[None, :, :] - pos[:, None, :]
-        dist = np.hypot(diff[..., 0], diff[..., 1])
-        mask = dist <= radius
-        np.fill_diagonal(mask, False)
-        i, j = np.nonzero(mask)
-        return i.astype(np.intp), j.astype(np.intp)
+    if n <= DENSE_LIMIT or not math.isfinite(radius):
+        return _pairs_within(_distances(pos), radius)
     return _tree_pairs(pos, radius)
+
+
+def _distances(pos: FloatArray) -> FloatArray:
+    """(N, N) distances of all pairs, [i, j] = |r_j - r_i|, NaN on the diagonal (within no radius): close_pairs'
+    all-pairs path."""
+    xy = pos.T
+    diff = xy[:, None, :] - xy[:, :, None]  # diff[c, i, j] = pos[j, c] - pos[i, c]
+    dist = np.hypot(diff[0], diff[1])
+    dist.ravel()[:: len(pos) + 1] = np.nan  # np.fill_diagonal's own way, without its checks
+    return dist
+
+
+def _pairs_within(dist: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
+    """The pairs (i, j), i != j, of a :func:`_distances` array within ``radius``, sorted by (i, j)."""
+    return (dist <= radius).nonzero()
 
 
 def _tree_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
@@ -116,6 +127,7 @@ class NeighbourSearch:
         self._ref_d2 = np.zeros(0)
         self._bands: dict[float, _Bands] = {}  # per reach, since the rebuild
         self._kept: dict[float, tuple[np.ndarray, IntArray, IntArray, EdgeSubset]] = {}  # per reach: the last answer
+        self._dense: tuple[bytes, FloatArray] | None = None  # a small fleet's positions (bytes) and distances
 
     def update(self, pos: FloatArray) -> bool:
         """Make the candidates valid for ``pos``; True if the tree was (re)built."""
@@ -163,14 +175,25 @@ class NeighbourSearch:
 
     def pairs(self, pos: FloatArray) -> tuple[IntArray, IntArray]:
         """What :func:`close_pairs` (pos, radius) gives, sorted by (i, j)."""
-        if len(pos) <= DENSE_LIMIT or not np.isfinite(self.radius):
-            return close_pairs(pos, self.radius)
+        if len(pos) <= DENSE_LIMIT or not math.isfinite(self.radius):
+            return self.near(pos, self.radius)
         self.update(pos)
         return self.within(pos, self.radius)
 
+    def near(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
+        """What :func:`close_pairs` (pos, reach) gives; up to DENSE_LIMIT robots from the distances of the
+        last call while the positions are the same bits (a step's sensing, then its contacts)."""
+        n = len(pos)
+        if n < 2 or n > DENSE_LIMIT:
+            return close_pairs(pos, reach)
+        key = pos.tobytes()
+        if self._dense is None or self._dense[0] != key:
+            self._dense = key, _distances(pos)
+        return _pairs_within(self._dense[1], reach)
+
     def covers(self, n: int, reach: float) -> bool:
         """Whether :meth:`within` can answer ``reach`` for n robots (after :meth:`pairs`)."""
-        return n > DENSE_LIMIT and np.isfinite(self.radius) and reach <= self.radius
+        return n > DENSE_LIMIT and math.isfinite(self.radius) and reach <= self.radius
 
 
 def obstacle_projections(pos: FloatArray, centers: FloatArray,
@@ -194,23 +217,27 @@ def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArr
     """
     pos = state[:, :2]
     n = len(state)
-    owner, nb = close_pairs(pos, radius) if search is None else search.pairs(pos)
-    subset = search.subset(radius) if search is not None and search.covers(n, radius) else None
+    if search is None:
+        owner, nb = close_pairs(pos, radius)
+        subset = None
+    else:
+        owner, nb = search.pairs(pos)
+        subset = search.subset(radius) if search.covers(n, radius) else None
     if len(centers):
         proj, gap = obstacle_projections(pos, centers, radii)
-        ob_owner, ob_id = np.nonzero(gap <= radius)
+        ob_owner, ob_id = (gap <= radius).nonzero()  # intp, fresh
         ob_pos = proj[ob_owner, ob_id]
     else:
-        ob_owner = ob_id = np.zeros(0, dtype=np.intp)
+        ob_owner, ob_id = np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
         ob_pos = np.zeros((0, 2))
     return PerceptionBatch(
         robots=np.arange(n, dtype=np.intp),
         state=state.copy(),
         nb_owner=owner,
         nb_robot=nb,
-        nb_pos=np.take(pos, nb, axis=0),  # = pos[nb], three times faster for (N, 2)
-        ob_owner=ob_owner.astype(np.intp),
-        ob_obstacle=ob_id.astype(np.intp),
+        nb_pos=pos.take(nb, axis=0),  # = pos[nb], three times faster for (N, 2)
+        ob_owner=ob_owner,
+        ob_obstacle=ob_id,
         ob_pos=ob_pos,
         nb_subset=subset,
     )
