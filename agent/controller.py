@@ -19,13 +19,56 @@ import numpy as np
 
 from ..bus.scenario import LatticeLinks, Scenario
 from .perception import OMEGA, THETA, V, X, Y, EdgeSubset, PerceptionBatch
-from .potential import FloatArray, IntArray, accumulated_forces, edge_forces, norm
+from .potential import EdgeGroup, FloatArray, IntArray, grouped_forces, norm
 from . import wheels
+
+# 0-d array operands: no conversion of a Python float at every call (one of the costs of a batch of one)
+_PI = np.array(np.pi)
+_TWO_PI = np.array(2.0 * np.pi)
+_ZERO = np.array(0.0)
 
 
 def wrap_angle(a: FloatArray) -> FloatArray:
     """Wrap angles into (-pi, pi]."""
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    return np.subtract(_PI, np.mod(np.subtract(_PI, a), _TWO_PI))
+
+
+@dataclass(frozen=True, slots=True)
+class _Derived:
+    """What a ControllerConfig implies, computed once: the leader rows and their target edges, negated gains
+    and limits, the wheel bounds."""
+
+    lead: IntArray            # rows with K_target != 0 (the others' target force is +-0: no bit of F changes)
+    lead_target: FloatArray   # (L, 2) their targets
+    lead_d: FloatArray        # (L,) 0: a target edge wants distance 0
+    lead_K: FloatArray
+    neg_k_p: FloatArray
+    neg_dphi_limit: FloatArray
+    neg_ddphi_limit: FloatArray
+    dt: FloatArray            # 0-d
+    wheels: wheels.WheelLimits
+
+    @classmethod
+    def of(cls, cfg: "ControllerConfig") -> "_Derived":
+        lead = np.flatnonzero(cfg.K_target)
+        return cls(lead, cfg.target[lead], np.zeros(len(lead)), cfg.K_target[lead], -cfg.k_p, -cfg.dphi_limit,
+                   -cfg.ddphi_limit, np.array(float(cfg.dt)), wheels.WheelLimits.of(cfg.wheel_base, cfg.force_limit))
+
+
+@dataclass(frozen=True, slots=True)
+class _Edges:
+    """The edges of a perception in the order they are summed: neighbours, the leader's target, obstacle points.
+
+    Kept while the perception's index arrays are the same arrays (see ControllerConfig.edges).
+    """
+
+    nb_owner: IntArray        # the arrays it was built for
+    nb_robot: IntArray
+    ob_owner: IntArray
+    owner: IntArray           # per edge, the row of its sum: the owner's row; size + row for obstacle edges
+    groups: tuple[EdgeGroup, ...]
+    n_lead: int
+    n_bins: int               # size, or 2 size with obstacle edges (their sum is added after the others)
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,8 +99,12 @@ class ControllerConfig:
     lattice: LatticeLinks | None = None  # a lattice formation: d_ij, K_ij looked up per perceived pair
     lattice_rows: LatticeLinks | None = None  # the lattice slots of this batch's robots, row by row
     # The last neighbour list and its d_ij, K_ij (see neighbour_terms), kept while it is the same arrays,
-    # and the same for the last candidate list of an EdgeSubset.
-    _last: list = field(default_factory=lambda: [None, None], repr=False, compare=False)
+    # the same for the last candidate list of an EdgeSubset, and the last _Edges (see edges).
+    _last: list = field(default_factory=lambda: [None, None, None], repr=False, compare=False)
+    derived: _Derived = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "derived", _Derived.of(self))
 
     def pair_terms(self, rows: IntArray, robots: IntArray) -> tuple[FloatArray, FloatArray]:
         """d_ij and K_ij of edges from batch rows to 0-based robots, O(edges) for a lattice."""
@@ -89,6 +136,29 @@ class ControllerConfig:
             terms = (cand[2][0].take(subset.keep), cand[2][1].take(subset.keep))
         self._last[0] = (owner, robot, terms)
         return terms
+
+    def edges(self, p: PerceptionBatch) -> _Edges:
+        """The edges of ``p`` with their bins and constants, kept while ``p``'s index arrays are the same arrays."""
+        last = self._last[2]
+        if (last is not None and last.nb_owner is p.nb_owner and last.nb_robot is p.nb_robot
+                and last.ob_owner is p.ob_owner):
+            return last
+        d, K = self.neighbour_terms(p.nb_owner, p.nb_robot, p.nb_subset)
+        groups: list[EdgeGroup] = [(len(d), d, K, False)]
+        owners = [p.nb_owner]
+        lead = self.derived.lead
+        if len(lead):
+            groups.append((len(lead), self.derived.lead_d, self.derived.lead_K, False))
+            owners.append(lead)
+        ob = p.ob_owner
+        b = p.size
+        if len(ob):  # without obstacle edges their sum is +0 everywhere, which changes no bit of F
+            groups.append((len(ob), self.d_safe.take(ob), self.K_obstacle.take(ob), True))
+            owners.append(ob + b)
+        owner = owners[0] if len(owners) == 1 else np.concatenate(owners)
+        edges = _Edges(p.nb_owner, p.nb_robot, ob, owner, tuple(groups), len(lead), 2 * b if len(ob) else b)
+        self._last[2] = edges
+        return edges
 
     @classmethod
     def from_scenario(cls, sc: Scenario, robots: IntArray | None = None) -> "ControllerConfig":
@@ -167,19 +237,28 @@ class ControlOutput:
 
 
 def synthesized_force(cfg: ControllerConfig, p: PerceptionBatch) -> FloatArray:
-    """F_i = -grad U_i over perceived neighbours, the leader's target and obstacle projections."""
+    """F_i = -grad U_i over perceived neighbours, the leader's target and obstacle projections.
+
+    All edges go through one force computation (potential.grouped_forces) and one sum,
+    neighbours then the target per robot, obstacle points in a sum of their own added after.
+    """
     b = p.size
     r = p.state[:, X : Y + 1]
-    own = np.take(r, p.nb_owner, axis=0)  # = r[p.nb_owner], three times faster for (B, 2)
-    diff = np.subtract(p.nb_pos, own, out=own)
-    F = accumulated_forces(p.nb_owner, diff, *cfg.neighbour_terms(p.nb_owner, p.nb_robot, p.nb_subset), b)
-    lead = np.flatnonzero(cfg.K_target)  # the others' target force is +-0, which changes no bit of F
-    if len(lead):
-        F[lead] += edge_forces(cfg.target[lead] - r[lead], np.zeros(len(lead)), cfg.K_target[lead])
-    if len(p.ob_owner):  # without obstacle edges their sum is +0 everywhere, which changes no bit of F
-        ob = p.ob_owner
-        F += accumulated_forces(ob, p.ob_pos - r[ob], cfg.d_safe[ob], cfg.K_obstacle[ob], b, one_sided=True)
-    return F
+    edges = cfg.edges(p)
+    if len(edges.groups) == 1:
+        diff = own = r.take(p.nb_owner, axis=0)  # = r[p.nb_owner], three times faster for (B, 2)
+    else:
+        diff = np.empty((len(edges.owner), 2))
+        n = len(p.nb_owner)
+        m = n + edges.n_lead
+        own = r.take(p.nb_owner, axis=0, out=diff[:n], mode="clip")  # rows of the batch; "raise" would buffer
+        if edges.n_lead:
+            np.subtract(cfg.derived.lead_target, r.take(cfg.derived.lead, axis=0), diff[n:m])
+        if m < len(diff):
+            np.subtract(p.ob_pos, r.take(p.ob_owner, axis=0), diff[m:])
+    np.subtract(p.nb_pos, own, out=own)
+    F = grouped_forces(edges.owner, diff, edges.groups, edges.n_bins)
+    return F if edges.n_bins == b else np.add(F[:b], F[b:])
 
 
 def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatArray,
@@ -191,33 +270,43 @@ def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatAr
     difference; ddphi a low-passed, clipped difference of dphi (or zero), both restarted
     whenever tracking restarts, so that jumps of phi do not become torque spikes.
     """
+    derived = cfg.derived
     held = norm(force) < cfg.phi_hold_force
-    raw = np.arctan2(force[:, 1], force[:, 0])
-    fallback = np.where(np.isnan(mem.phi), theta, mem.phi)
-    phi = np.where(held, fallback, raw)
+    phi = np.arctan2(force[:, 1], force[:, 0])
+    fallback = mem.phi.copy()
+    np.copyto(fallback, theta, where=np.isnan(mem.phi))  # = np.where, without its wrapper (as below)
+    np.copyto(phi, fallback, where=held)
     tracking = ~held
     continuing = tracking & mem.tracking
-    rate = wrap_angle(phi - fallback) / cfg.dt
-    dphi = np.where(continuing, mem.dphi + cfg.dphi_alpha * (rate - mem.dphi), 0.0)
-    dphi = np.minimum(np.maximum(dphi, -cfg.dphi_limit), cfg.dphi_limit)  # = np.clip, without its wrapper
+    rate = wrap_angle(phi - fallback) / derived.dt
+    dphi = _low_pass(mem.dphi, rate, cfg.dphi_alpha, continuing)
+    dphi = np.minimum(np.maximum(dphi, derived.neg_dphi_limit), cfg.dphi_limit)  # = np.clip, without its wrapper
     if cfg.use_ddphi:
-        accel = (dphi - mem.dphi) / cfg.dt
-        ddphi = np.where(continuing, mem.ddphi + cfg.ddphi_alpha * (accel - mem.ddphi), 0.0)
-        ddphi = np.minimum(np.maximum(ddphi, -cfg.ddphi_limit), cfg.ddphi_limit)
+        accel = (dphi - mem.dphi) / derived.dt
+        ddphi = _low_pass(mem.ddphi, accel, cfg.ddphi_alpha, continuing)
+        ddphi = np.minimum(np.maximum(ddphi, derived.neg_ddphi_limit), cfg.ddphi_limit)
     else:
-        ddphi = np.zeros_like(dphi)
+        ddphi = np.zeros(len(dphi))
     return phi, held, dphi, ddphi, ControllerState(phi, dphi, ddphi, tracking)
+
+
+def _low_pass(last: FloatArray, x: FloatArray, alpha: FloatArray, continuing: np.ndarray) -> FloatArray:
+    """``last + alpha (x - last)`` where ``continuing``, 0 elsewhere."""
+    out = np.zeros(len(x))
+    np.copyto(out, last + alpha * (x - last), where=continuing)
+    return out
 
 
 def control_step(cfg: ControllerConfig, mem: ControllerState,
                  p: PerceptionBatch) -> tuple[ControlOutput, ControllerState]:
     """One control step for a batch of robots: perception in, wheel forces out."""
     force = synthesized_force(cfg, p)
-    theta, v, omega = p.state[:, THETA], p.state[:, V], p.state[:, OMEGA]
+    state = p.state
+    theta, v, omega = state[:, THETA], state[:, V], state[:, OMEGA]
     phi, held, dphi, ddphi, mem = estimate_heading(cfg, mem, force, theta)
     e = wrap_angle(theta - phi)
     u = force[:, 0] * np.cos(theta) + force[:, 1] * np.sin(theta) - cfg.k_v * v
-    tau = cfg.inertia * (-cfg.k_p * e - cfg.k_d * (omega - dphi) + ddphi)
-    f1, f2, saturated = wheels.command(u, tau, cfg.wheel_base, cfg.force_limit, cfg.saturation)
+    tau = cfg.inertia * (cfg.derived.neg_k_p * e - cfg.k_d * (omega - dphi) + ddphi)
+    f1, f2, saturated = wheels.command_within(u, tau, cfg.derived.wheels, cfg.saturation)
     out = ControlOutput(force, phi, held, dphi, ddphi, e, u, tau, f1, f2, saturated)
     return out, mem

@@ -14,6 +14,8 @@ robots and N batches of one robot sum in the same order and give the same bits.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -21,6 +23,8 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
 _LOG2 = float(np.log(2.0))
+_ZERO = np.array(0.0)  # a 0-d array operand: no conversion of a Python float at every call
+_ONE = np.array(1.0)
 
 
 def log_cosh(q: FloatArray) -> FloatArray:
@@ -41,25 +45,60 @@ def norm(v: FloatArray) -> FloatArray:
     return np.sqrt(out, out=out)
 
 
+EdgeGroup = tuple[int, FloatArray, FloatArray, bool]  # consecutive edges: their count, d, K and one-sidedness
+
+
+def _error(dist: FloatArray, d: FloatArray, one_sided: bool, out: FloatArray | None = None) -> FloatArray:
+    if not one_sided:
+        return np.subtract(dist, d, out)
+    return np.minimum(np.subtract(dist, d), _ZERO, out=out)
+
+
 def edge_error(diff: FloatArray, d: FloatArray, one_sided: bool = False) -> tuple[FloatArray, FloatArray]:
     """Distance ``|diff|`` and distance error ``q`` (clipped at 0 from above if one-sided)."""
     dist = norm(diff)
-    q = np.subtract(dist, d)
-    if one_sided:
-        np.minimum(q, 0.0, out=q)
-    return dist, q
+    return dist, _error(dist, d, one_sided)
 
 
 def force_scale(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: bool = False) -> FloatArray:
     """Per edge, the factor ``K tanh(q) / |diff|`` that makes ``diff`` its force; 0 for coincident points."""
-    dist, q = edge_error(diff, d, one_sided)
-    scale = np.tanh(q, out=q)
-    scale *= K
-    if len(dist) == 0 or dist.min() > 0.0:  # the common case, same bits: no masking passes over every edge
+    return grouped_force_scale(diff, ((len(diff), d, K, one_sided),))
+
+
+def grouped_force_scale(diff: FloatArray, groups: Sequence[EdgeGroup]) -> FloatArray:
+    """:func:`force_scale` of edges that come in consecutive groups, each with its own d, K and one-sidedness.
+
+    Every edge gets the arithmetic of force_scale; the steps that take no constant of a
+    group (the length, tanh, the division) are one call for all groups.
+    """
+    dist = norm(diff)
+    if len(groups) == 1:
+        _, d, K, one_sided = groups[0]
+        q = _error(dist, d, one_sided)
+        scale = np.tanh(q, q)
+        scale *= K
+        return _over_distance(scale, dist)
+    q = np.empty(len(dist))
+    start = 0
+    for count, d, _, one_sided in groups:
+        _error(dist[start : start + count], d, one_sided, q[start : start + count])
+        start += count
+    scale = np.tanh(q, q)
+    start = 0
+    for count, _, K, _ in groups:
+        part = scale[start : start + count]
+        part *= K
+        start += count
+    return _over_distance(scale, dist)
+
+
+def _over_distance(scale: FloatArray, dist: FloatArray) -> FloatArray:
+    """``scale / dist`` (in place where no distance is 0), 0 where it is 0 (or NaN)."""
+    nonzero = dist > _ZERO
+    if np.count_nonzero(nonzero) == len(dist):  # the common case, same bits: no masking passes over every edge
         scale /= dist
         return scale
-    nonzero = dist > 0.0
-    return np.where(nonzero, scale / np.where(nonzero, dist, 1.0), 0.0)
+    return np.where(nonzero, scale / np.where(nonzero, dist, _ONE), _ZERO)
 
 
 def edge_forces(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: bool = False) -> FloatArray:
@@ -75,8 +114,8 @@ def edge_potentials(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: b
 
 def _sum_xy(owner: IntArray, x: FloatArray, y: FloatArray, n_owners: int) -> FloatArray:
     out = np.empty((n_owners, 2))
-    out[:, 0] = np.bincount(owner, weights=x, minlength=n_owners)
-    out[:, 1] = np.bincount(owner, weights=y, minlength=n_owners)
+    out[:, 0] = np.bincount(owner, x, n_owners)
+    out[:, 1] = np.bincount(owner, y, n_owners)
     return out
 
 
@@ -88,7 +127,12 @@ def accumulate(owner: IntArray, values: FloatArray, n_owners: int) -> FloatArray
 def accumulated_forces(owner: IntArray, diff: FloatArray, d: FloatArray, K: FloatArray, n_owners: int,
                        one_sided: bool = False) -> FloatArray:
     """``accumulate(owner, edge_forces(diff, d, K, one_sided), n_owners)``, same bits, no (E, 2) temporary."""
-    scale = force_scale(diff, d, K, one_sided)
+    return grouped_forces(owner, diff, ((len(diff), d, K, one_sided),), n_owners)
+
+
+def grouped_forces(owner: IntArray, diff: FloatArray, groups: Sequence[EdgeGroup], n_owners: int) -> FloatArray:
+    """:func:`accumulated_forces` of edges in groups (:func:`grouped_force_scale`), summed in edge order."""
+    scale = grouped_force_scale(diff, groups)
     return _sum_xy(owner, diff[:, 0] * scale, diff[:, 1] * scale, n_owners)
 
 
