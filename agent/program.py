@@ -17,6 +17,7 @@ from ..bus.can_frames import WheelCommand, encode_command
 from ..bus.scenario import Scenario
 from ..bus.wire import control_messages, perception_batch
 from .controller import ControlOutput, ControllerConfig, ControllerState, control_step
+from .perception import PerceptionBatch
 
 
 def wheel_frame(node: int, f1: float, f2: float, step: int, alive: int, enable: bool) -> can.Message:
@@ -59,8 +60,10 @@ class RobotProgram:
         self.id = robot_id
         self.cfg = ControllerConfig.from_scenario(sc, [robot_id - 1])
         self.mem = ControllerState.initial(1)
+        self.batch: PerceptionBatch | None = None  # of the last perception (bus.wire.perception_batch)
 
     def step(self, msg: schemas.Perception) -> Command:
         """Act on one perception: run the control law on it and advance the memory."""
-        out, self.mem = control_step(self.cfg, self.mem, perception_batch(msg))
+        self.batch = perception_batch(msg, self.batch)
+        out, self.mem = control_step(self.cfg, self.mem, self.batch)
         return Command(msg.step, msg.t, self.cfg.robots, out)

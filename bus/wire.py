@@ -55,17 +55,36 @@ def truth_message(step: int, t: float, state: np.ndarray, f1: np.ndarray, f2: np
                               f1=f1.tolist(), f2=f2.tolist(), contacts=hits)
 
 
-def perception_batch(msg: schemas.Perception) -> PerceptionBatch:
-    """The batch of one robot that a Perception message describes (inverse of perception_messages)."""
+def perception_batch(msg: schemas.Perception, previous: PerceptionBatch | None = None) -> PerceptionBatch:
+    """The batch of one robot that a Perception message describes (inverse of perception_messages).
+
+    ``previous``: the batch of the same robot's previous message. Its index arrays are taken
+    over where this message lists the same robots (obstacles), so that what the controller
+    derived from them is kept (agent.controller); the numbers are the same either way.
+    """
     s = msg.state
     nb, ob = msg.neighbours, msg.obstacles
-    return PerceptionBatch(
-        robots=np.array([msg.id - 1], dtype=np.intp),
-        state=np.array([[s.x, s.y, s.theta, s.v, s.omega]]),
-        nb_owner=np.zeros(len(nb), dtype=np.intp),
-        nb_robot=np.array([p.id - 1 for p in nb], dtype=np.intp),
-        nb_pos=np.array([[p.x, p.y] for p in nb], dtype=float).reshape(-1, 2),
-        ob_owner=np.zeros(len(ob), dtype=np.intp),
-        ob_obstacle=np.array([p.id - 1 for p in ob], dtype=np.intp),
-        ob_pos=np.array([[p.x, p.y] for p in ob], dtype=float).reshape(-1, 2),
-    )
+    values = [s.x, s.y, s.theta, s.v, s.omega]
+    for point in nb:
+        values += (point.x, point.y)
+    for point in ob:
+        values += (point.x, point.y)
+    flat = np.array(values)  # one array for the state and all points: its rows are views
+    split = 5 + 2 * len(nb)
+    nb_robot = [point.id - 1 for point in nb]
+    ob_obstacle = [point.id - 1 for point in ob]
+    robot = msg.id - 1
+    if previous is not None and previous.robots.item() == robot:
+        robots = previous.robots
+    else:
+        robots = np.array([robot], dtype=np.intp)
+    if previous is not None and nb_robot == previous.nb_robot.tolist():
+        nb_index = previous.nb_owner, previous.nb_robot
+    else:
+        nb_index = np.zeros(len(nb), dtype=np.intp), np.array(nb_robot, dtype=np.intp)
+    if previous is not None and ob_obstacle == previous.ob_obstacle.tolist():
+        ob_index = previous.ob_owner, previous.ob_obstacle
+    else:
+        ob_index = np.zeros(len(ob), dtype=np.intp), np.array(ob_obstacle, dtype=np.intp)
+    return PerceptionBatch(robots, flat[:5].reshape(1, 5), *nb_index, flat[5:split].reshape(-1, 2), *ob_index,
+                           flat[split:].reshape(-1, 2))
