@@ -41,8 +41,9 @@ _FILTERED = {"ddphi": "filtered", "dphi_filter": 0.02, "ddphi_filter": 0.03}
 # name: (shipped scenario, tables to change, steps). Between them: dense d/K and lattice
 # links (square and hex, the dense sensing path and the Verlet list of > 64 robots), a
 # leader with a target (once at the leader's own position: a coincident edge), obstacle
-# edges that repel, coincident robots, phi held and restarted, ddphi filtered or zero,
-# both saturation modes with wheels clipped.
+# edges that repel, neighbours and obstacles coming into and going out of range,
+# coincident robots, phi held and restarted, ddphi filtered or zero, both saturation
+# modes with wheels clipped.
 CASES: dict[str, tuple[str, dict, int]] = {
     "formation": ("formation", {}, 400),
     "formation_variant": ("formation", {
@@ -62,6 +63,11 @@ CASES: dict[str, tuple[str, dict, int]] = {
         "robots": [{"pose": [x + 2.0, y + 3.2, th]} for x, y, th in _STAR],
         "obstacles": [{"center": [6.2, 6.2], "radius": 0.8}, {"center": [4.4, 6.6], "radius": 0.5}],
     }, 400),
+    "obstacle_in_and_out_of_range": ("obstacle", {
+        "robots": [{"pose": [x + 1.6, y + 2.8, th]} for x, y, th in _STAR],
+        "sensing": {"radius": 0.9},
+        "gains": {"K": 2.0, "K_target": 6.0, "K_obstacle": 2.0, "d_safe": 0.7, "k_v": 0.5, "k_p": 4.0, "k_d": 4.0},
+    }, 600),
     "lattice5": ("lattice", {"formation": {"lattice": {"spacing": 1.0, "kind": "square", "count": 5}}}, 300),
     "lattice_hex9": ("lattice", {
         "formation": {"lattice": {"spacing": 1.0, "kind": "hex", "count": 9}, "leader": 1},
