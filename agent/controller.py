@@ -270,6 +270,13 @@ def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatAr
     difference; ddphi a low-passed, clipped difference of dphi (or zero), both restarted
     whenever tracking restarts, so that jumps of phi do not become torque spikes.
     """
+    phi, held, dphi, ddphi, _, mem = _heading(cfg, mem, force, theta)
+    return phi, held, dphi, ddphi, mem
+
+
+def _heading(cfg: ControllerConfig, mem: ControllerState, force: FloatArray, theta: FloatArray
+             ) -> tuple[FloatArray, np.ndarray, FloatArray, FloatArray, FloatArray, ControllerState]:
+    """:func:`estimate_heading` and the heading error ``e = wrap(theta - phi)`` (Eq. 14), wrapped with phi's step."""
     derived = cfg.derived
     held = norm(force) < cfg.phi_hold_force
     phi = np.arctan2(force[:, 1], force[:, 0])
@@ -278,7 +285,11 @@ def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatAr
     np.copyto(phi, fallback, where=held)
     tracking = ~held
     continuing = tracking & mem.tracking
-    rate = wrap_angle(phi - fallback) / derived.dt
+    turns = np.empty((2, len(phi)))  # both angles through one wrap_angle
+    np.subtract(phi, fallback, out=turns[0])
+    np.subtract(theta, phi, out=turns[1])
+    turns = wrap_angle(turns)
+    rate = turns[0] / derived.dt
     dphi = _low_pass(mem.dphi, rate, cfg.dphi_alpha, continuing)
     dphi = np.minimum(np.maximum(dphi, derived.neg_dphi_limit), cfg.dphi_limit)  # = np.clip, without its wrapper
     if cfg.use_ddphi:
@@ -287,7 +298,7 @@ def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatAr
         ddphi = np.minimum(np.maximum(ddphi, derived.neg_ddphi_limit), cfg.ddphi_limit)
     else:
         ddphi = np.zeros(len(dphi))
-    return phi, held, dphi, ddphi, ControllerState(phi, dphi, ddphi, tracking)
+    return phi, held, dphi, ddphi, turns[1], ControllerState(phi, dphi, ddphi, tracking)
 
 
 def _low_pass(last: FloatArray, x: FloatArray, alpha: FloatArray, continuing: np.ndarray) -> FloatArray:
@@ -303,8 +314,7 @@ def control_step(cfg: ControllerConfig, mem: ControllerState,
     force = synthesized_force(cfg, p)
     state = p.state
     theta, v, omega = state[:, THETA], state[:, V], state[:, OMEGA]
-    phi, held, dphi, ddphi, mem = estimate_heading(cfg, mem, force, theta)
-    e = wrap_angle(theta - phi)
+    phi, held, dphi, ddphi, e, mem = _heading(cfg, mem, force, theta)
     u = force[:, 0] * np.cos(theta) + force[:, 1] * np.sin(theta) - cfg.k_v * v
     tau = cfg.inertia * (cfg.derived.neg_k_p * e - cfg.k_d * (omega - dphi) + ddphi)
     f1, f2, saturated = wheels.command_within(u, tau, cfg.derived.wheels, cfg.saturation)

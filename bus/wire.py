@@ -14,6 +14,9 @@ from ..agent.perception import PerceptionBatch
 from ..plant.contacts import Contacts
 from . import schemas
 
+_NO_POINTS = np.zeros((0, 2))
+_NO_POINTS.flags.writeable = False
+
 
 def perception_messages(step: int, t: float, p: PerceptionBatch) -> list[schemas.Perception]:
     """Wire messages of a perception batch, one per robot (ids 1-based)."""
@@ -66,10 +69,12 @@ def perception_batch(msg: schemas.Perception, previous: PerceptionBatch | None =
     nb, ob = msg.neighbours, msg.obstacles
     values = [s.x, s.y, s.theta, s.v, s.omega]
     for point in nb:
-        values += (point.x, point.y)
+        values.append(point.x)
+        values.append(point.y)
     for point in ob:
-        values += (point.x, point.y)
-    flat = np.array(values)  # one array for the state and all points: its rows are views
+        values.append(point.x)
+        values.append(point.y)
+    flat = np.fromiter(values, float, len(values))  # one array for the state and all points: rows are views of it
     split = 5 + 2 * len(nb)
     nb_robot = [point.id - 1 for point in nb]
     ob_obstacle = [point.id - 1 for point in ob]
@@ -86,5 +91,5 @@ def perception_batch(msg: schemas.Perception, previous: PerceptionBatch | None =
         ob_index = previous.ob_owner, previous.ob_obstacle
     else:
         ob_index = np.zeros(len(ob), dtype=np.intp), np.array(ob_obstacle, dtype=np.intp)
-    return PerceptionBatch(robots, flat[:5].reshape(1, 5), *nb_index, flat[5:split].reshape(-1, 2), *ob_index,
-                           flat[split:].reshape(-1, 2))
+    ob_pos = flat[split:].reshape(-1, 2) if ob else _NO_POINTS
+    return PerceptionBatch(robots, flat[:5].reshape(1, 5), *nb_index, flat[5:split].reshape(-1, 2), *ob_index, ob_pos)
