@@ -204,7 +204,7 @@ class ControllerConfig:
         )
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: made every step, and frozen fields cost 0.2 us each to set
 class ControllerState:
     """Memory of the heading estimator, per robot: last phi, dphi, ddphi and validity."""
 
@@ -219,7 +219,7 @@ class ControllerState:
         return cls(np.full(size, np.nan), np.zeros(size), np.zeros(size), np.zeros(size, dtype=bool))
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: made every step, and frozen fields cost 0.2 us each to set
 class ControlOutput:
     """Everything the control law computed at one step, per robot."""
 

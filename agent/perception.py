@@ -30,7 +30,7 @@ class EdgeSubset:
     keep: IntArray
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: made every step, and frozen fields cost 0.2 us each to set
 class PerceptionBatch:
     """Own states of B robots plus the neighbour and obstacle points each one perceives.
 

@@ -25,7 +25,7 @@ def wheel_frame(node: int, f1: float, f2: float, step: int, alive: int, enable: 
     return encode_command(WheelCommand(node=node, f1=f1, f2=f2, step=step % 65536, alive=alive, enable=enable))
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: made every step, and frozen fields cost 0.2 us each to set
 class Command:
     """What the program decided for one perception: wheel forces and the control output behind them."""
 
