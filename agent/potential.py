@@ -40,9 +40,7 @@ def norm(v: FloatArray) -> FloatArray:
     0.25 ms); lengths in metres and newtons are far from where x*x overflows.
     """
     x, y = v[:, 0], v[:, 1]
-    out = x * x
-    out += y * y
-    return np.sqrt(out, out=out)
+    return np.sqrt(x * x + y * y)
 
 
 EdgeGroup = tuple[int, FloatArray, FloatArray, bool]  # consecutive edges: their count, d, K and one-sidedness
