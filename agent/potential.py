@@ -39,8 +39,8 @@ def norm(v: FloatArray) -> FloatArray:
     Not ``np.hypot``, which is six times slower here (over 100,000 edges: 1.6 ms against
     0.25 ms); lengths in metres and newtons are far from where x*x overflows.
     """
-    x, y = v[:, 0], v[:, 1]
-    return np.sqrt(x * x + y * y)
+    sq = v * v
+    return np.sqrt(sq[:, 0] + sq[:, 1])
 
 
 EdgeGroup = tuple[int, FloatArray, FloatArray, bool]  # consecutive edges: their count, d, K and one-sidedness

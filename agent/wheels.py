@@ -40,7 +40,7 @@ class WheelLimits:
 def _pair(u: FloatArray, tau: FloatArray, wheel_base: FloatArray) -> FloatArray:
     """Eq. 2-3 as one (2, B) array: f1 = (u + tau/L)/2, f2 = (u - tau/L)/2."""
     t = tau / wheel_base
-    f = np.empty((2,) + t.shape)
+    f = np.empty((2, len(t)))
     np.add(u, t, f[0])
     np.subtract(u, t, f[1])
     f *= _HALF
