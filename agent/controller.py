@@ -19,7 +19,7 @@ import numpy as np
 
 from ..bus.scenario import LatticeLinks, Scenario
 from .perception import OMEGA, THETA, V, X, Y, EdgeSubset, PerceptionBatch
-from .potential import EdgeGroup, FloatArray, IntArray, grouped_forces, norm
+from .potential import EdgeGroup, FloatArray, IntArray, accumulate, accumulated_forces, grouped_force_scale, norm
 from . import wheels
 
 # 0-d array operands: no conversion of a Python float at every call (one of the costs of a batch of one)
@@ -39,6 +39,7 @@ class _Derived:
     and limits, the wheel bounds."""
 
     lead: IntArray            # rows with K_target != 0 (the others' target force is +-0: no bit of F changes)
+    lead_rows: IntArray | slice  # the same rows, as a slice where they are one (a view to add to)
     lead_target: FloatArray   # (L, 2) their targets
     lead_d: FloatArray        # (L,) 0: a target edge wants distance 0
     lead_K: FloatArray
@@ -51,13 +52,14 @@ class _Derived:
     @classmethod
     def of(cls, cfg: "ControllerConfig") -> "_Derived":
         lead = np.flatnonzero(cfg.K_target)
-        return cls(lead, cfg.target[lead], np.zeros(len(lead)), cfg.K_target[lead], -cfg.k_p, -cfg.dphi_limit,
+        rows = slice(lead[0], lead[0] + 1) if len(lead) == 1 else lead
+        return cls(lead, rows, cfg.target[lead], np.zeros(len(lead)), cfg.K_target[lead], -cfg.k_p, -cfg.dphi_limit,
                    -cfg.ddphi_limit, np.array(float(cfg.dt)), wheels.WheelLimits.of(cfg.wheel_base, cfg.force_limit))
 
 
 @dataclass(frozen=True, slots=True)
 class _Edges:
-    """The edges of a perception in the order they are summed: neighbours, the leader's target, obstacle points.
+    """A perception's edge constants: d_ij, K_ij of its neighbours, and the target and obstacle edges as groups.
 
     Kept while the perception's index arrays are the same arrays (see ControllerConfig.edges).
     """
@@ -65,10 +67,11 @@ class _Edges:
     nb_owner: IntArray        # the arrays it was built for
     nb_robot: IntArray
     ob_owner: IntArray
-    owner: IntArray           # per edge, the row of its sum: the owner's row; size + row for obstacle edges
-    groups: tuple[EdgeGroup, ...]
+    d: FloatArray             # of the neighbour edges
+    K: FloatArray
+    extra: tuple[EdgeGroup, ...]  # the leader's target edges, then the obstacle edges (where there are any)
     n_lead: int
-    n_bins: int               # size, or 2 size with obstacle edges (their sum is added after the others)
+    n_extra: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,19 +147,14 @@ class ControllerConfig:
                 and last.ob_owner is p.ob_owner):
             return last
         d, K = self.neighbour_terms(p.nb_owner, p.nb_robot, p.nb_subset)
-        groups: list[EdgeGroup] = [(len(d), d, K, False)]
-        owners = [p.nb_owner]
+        extra: list[EdgeGroup] = []
         lead = self.derived.lead
         if len(lead):
-            groups.append((len(lead), self.derived.lead_d, self.derived.lead_K, False))
-            owners.append(lead)
+            extra.append((len(lead), self.derived.lead_d, self.derived.lead_K, False))
         ob = p.ob_owner
-        b = p.size
-        if len(ob):  # without obstacle edges their sum is +0 everywhere, which changes no bit of F
-            groups.append((len(ob), self.d_safe.take(ob), self.K_obstacle.take(ob), True))
-            owners.append(ob + b)
-        owner = owners[0] if len(owners) == 1 else np.concatenate(owners)
-        edges = _Edges(p.nb_owner, p.nb_robot, ob, owner, tuple(groups), len(lead), 2 * b if len(ob) else b)
+        if len(ob):
+            extra.append((len(ob), self.d_safe.take(ob), self.K_obstacle.take(ob), True))
+        edges = _Edges(p.nb_owner, p.nb_robot, ob, d, K, tuple(extra), len(lead), len(lead) + len(ob))
         self._last[2] = edges
         return edges
 
@@ -239,26 +237,29 @@ class ControlOutput:
 def synthesized_force(cfg: ControllerConfig, p: PerceptionBatch) -> FloatArray:
     """F_i = -grad U_i over perceived neighbours, the leader's target and obstacle projections.
 
-    All edges go through one force computation (potential.grouped_forces) and one sum,
-    neighbours then the target per robot, obstacle points in a sum of their own added after.
+    The target and obstacle edges go through one force computation (potential.grouped_force_scale);
+    the target force is added to the leader's sum, the obstacle points' sum to all.
     """
     b = p.size
     r = p.state[:, X : Y + 1]
     edges = cfg.edges(p)
-    if len(edges.groups) == 1:
-        diff = own = r.take(p.nb_owner, axis=0)  # = r[p.nb_owner], three times faster for (B, 2)
-    else:
-        diff = np.empty((len(edges.owner), 2))
-        n = len(p.nb_owner)
-        m = n + edges.n_lead
-        own = r.take(p.nb_owner, axis=0, out=diff[:n], mode="clip")  # rows of the batch; "raise" would buffer
-        if edges.n_lead:
-            np.subtract(cfg.derived.lead_target, r.take(cfg.derived.lead, axis=0), diff[n:m])
-        if m < len(diff):
-            np.subtract(p.ob_pos, r.take(p.ob_owner, axis=0), diff[m:])
-    np.subtract(p.nb_pos, own, out=own)
-    F = grouped_forces(edges.owner, diff, edges.groups, edges.n_bins)
-    return F if edges.n_bins == b else np.add(F[:b], F[b:])
+    own = r.take(p.nb_owner, axis=0)  # = r[p.nb_owner], three times faster for (B, 2)
+    diff = np.subtract(p.nb_pos, own, out=own)
+    F = accumulated_forces(p.nb_owner, diff, edges.d, edges.K, b)
+    if not edges.extra:
+        return F
+    n_lead = edges.n_lead
+    diff = np.empty((edges.n_extra, 2))
+    if n_lead:
+        np.subtract(cfg.derived.lead_target, r.take(cfg.derived.lead, axis=0), out=diff[:n_lead])
+    if n_lead < edges.n_extra:
+        np.subtract(p.ob_pos, r.take(p.ob_owner, axis=0), out=diff[n_lead:])
+    f = diff * grouped_force_scale(diff, edges.extra)[:, None]
+    if n_lead:
+        F[cfg.derived.lead_rows] += f[:n_lead]
+    if n_lead < edges.n_extra:  # without obstacle edges their sum is +0 everywhere, which changes no bit of F
+        F += accumulate(p.ob_owner, f[n_lead:], b)
+    return F
 
 
 def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatArray,

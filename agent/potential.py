@@ -39,8 +39,11 @@ def norm(v: FloatArray) -> FloatArray:
     Not ``np.hypot``, which is six times slower here (over 100,000 edges: 1.6 ms against
     0.25 ms); lengths in metres and newtons are far from where x*x overflows.
     """
-    sq = v * v
-    return np.sqrt(sq[:, 0] + sq[:, 1])
+    x, y = v[:, 0], v[:, 1]
+    out = x * x
+    yy = y * y
+    out += yy  # one step in place: over many edges a third array costs more than numpy's in-place overhead
+    return np.sqrt(out, out=yy)
 
 
 EdgeGroup = tuple[int, FloatArray, FloatArray, bool]  # consecutive edges: their count, d, K and one-sidedness
@@ -110,7 +113,8 @@ def edge_potentials(diff: FloatArray, d: FloatArray, K: FloatArray, one_sided: b
     return K * log_cosh(q)
 
 
-def _sum_xy(owner: IntArray, x: FloatArray, y: FloatArray, n_owners: int) -> FloatArray:
+def accumulate_xy(owner: IntArray, x: FloatArray, y: FloatArray, n_owners: int) -> FloatArray:
+    """Sum per-edge components ``x``, ``y`` into per-owner 2-vectors (n_owners, 2), in edge order."""
     out = np.empty((n_owners, 2))
     out[:, 0] = np.bincount(owner, x, n_owners)
     out[:, 1] = np.bincount(owner, y, n_owners)
@@ -119,19 +123,14 @@ def _sum_xy(owner: IntArray, x: FloatArray, y: FloatArray, n_owners: int) -> Flo
 
 def accumulate(owner: IntArray, values: FloatArray, n_owners: int) -> FloatArray:
     """Sum per-edge 2-vectors into per-owner 2-vectors, in edge order."""
-    return _sum_xy(owner, values[:, 0], values[:, 1], n_owners)
+    return accumulate_xy(owner, values[:, 0], values[:, 1], n_owners)
 
 
 def accumulated_forces(owner: IntArray, diff: FloatArray, d: FloatArray, K: FloatArray, n_owners: int,
                        one_sided: bool = False) -> FloatArray:
     """``accumulate(owner, edge_forces(diff, d, K, one_sided), n_owners)``, same bits, no (E, 2) temporary."""
-    return grouped_forces(owner, diff, ((len(diff), d, K, one_sided),), n_owners)
-
-
-def grouped_forces(owner: IntArray, diff: FloatArray, groups: Sequence[EdgeGroup], n_owners: int) -> FloatArray:
-    """:func:`accumulated_forces` of edges in groups (:func:`grouped_force_scale`), summed in edge order."""
-    scale = grouped_force_scale(diff, groups)
-    return _sum_xy(owner, diff[:, 0] * scale, diff[:, 1] * scale, n_owners)
+    scale = force_scale(diff, d, K, one_sided)
+    return accumulate_xy(owner, diff[:, 0] * scale, diff[:, 1] * scale, n_owners)
 
 
 def accumulate_scalar(owner: IntArray, values: FloatArray, n_owners: int) -> FloatArray:
