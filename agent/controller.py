@@ -25,7 +25,6 @@ from . import wheels
 # 0-d array operands: no conversion of a Python float at every call (one of the costs of a batch of one)
 _PI = np.array(np.pi)
 _TWO_PI = np.array(2.0 * np.pi)
-_ZERO = np.array(0.0)
 
 
 def wrap_angle(a: FloatArray) -> FloatArray:
@@ -35,8 +34,7 @@ def wrap_angle(a: FloatArray) -> FloatArray:
 
 @dataclass(frozen=True, slots=True)
 class _Derived:
-    """What a ControllerConfig implies, computed once: the leader rows and their target edges, negated gains
-    and limits, the wheel bounds."""
+    """What a ControllerConfig implies, computed once: leader rows, target edges, negated gains, wheel bounds."""
 
     lead: IntArray            # rows with K_target != 0 (the others' target force is +-0: no bit of F changes)
     lead_rows: IntArray | slice  # the same rows, as a slice where they are one (a view to add to)
@@ -141,7 +139,7 @@ class ControllerConfig:
         return terms
 
     def edges(self, p: PerceptionBatch) -> _Edges:
-        """The edges of ``p`` with their bins and constants, kept while ``p``'s index arrays are the same arrays."""
+        """The edge constants of ``p``, kept while ``p``'s index arrays are the same arrays."""
         last = self._last[2]
         if (last is not None and last.nb_owner is p.nb_owner and last.nb_robot is p.nb_robot
                 and last.ob_owner is p.ob_owner):
