@@ -17,6 +17,7 @@ from ..bus.can_frames import WheelCommand, encode_command
 from ..bus.scenario import Scenario
 from ..bus.wire import control_messages, perception_batch
 from .controller import ControlOutput, ControllerConfig, ControllerState, control_step
+from .perception import PerceptionBatch
 
 
 def wheel_frame(node: int, f1: float, f2: float, step: int, alive: int, enable: bool) -> can.Message:
@@ -24,7 +25,7 @@ def wheel_frame(node: int, f1: float, f2: float, step: int, alive: int, enable: 
     return encode_command(WheelCommand(node=node, f1=f1, f2=f2, step=step % 65536, alive=alive, enable=enable))
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: made every step, and frozen fields cost 0.2 us each to set
 class Command:
     """What the program decided for one perception: wheel forces and the control output behind them."""
 
@@ -59,8 +60,10 @@ class RobotProgram:
         self.id = robot_id
         self.cfg = ControllerConfig.from_scenario(sc, [robot_id - 1])
         self.mem = ControllerState.initial(1)
+        self.batch: PerceptionBatch | None = None  # of the last perception (bus.wire.perception_batch)
 
     def step(self, msg: schemas.Perception) -> Command:
         """Act on one perception: run the control law on it and advance the memory."""
-        out, self.mem = control_step(self.cfg, self.mem, perception_batch(msg))
+        self.batch = perception_batch(msg, self.batch)
+        out, self.mem = control_step(self.cfg, self.mem, self.batch)
         return Command(msg.step, msg.t, self.cfg.robots, out)
