@@ -18,7 +18,7 @@ import pytest
 from formation.bus import schemas
 from formation.bus.recording import Recording
 from formation.tools.cli import main
-from formation.tools.report import OVERRUN_NOTE
+from formation.tools.report import kept_up
 from formation.tools.timeseries import load_series
 
 from conftest import SCENARIOS, leftover_children
@@ -123,16 +123,17 @@ def test_realtime_reaches_the_sim_outcome(name: str, paper_sims: dict[str, Path]
     assert stats.mode == "realtime"
     steps = rec.scenario.steps
     # The paper's outcome needs the 5 ms loop that the gains are tuned for. A machine that
-    # cannot keep it (the plant itself late at most steps) runs the loop with several steps
-    # of delay, and then the outcome can honestly differ: seen in CI on a slow machine,
-    # flocking `not_settled` with 61 % of the plant's steps overrun and the agents 7 ms
-    # behind. There the outcome is reported, not compared (and the report says the machine
-    # did not keep up: tools.report.OVERRUN_NOTE); everything else still is.
-    if stats.overruns <= OVERRUN_NOTE * steps:
+    # cannot keep it (the plant late, or the agents' commands missing their step, at more than
+    # 10 % of the steps: tools.report.kept_up) runs the loop with steps of delay, and then the
+    # outcome can honestly differ: seen in CI on a slow machine, flocking `not_settled` with
+    # 61 % of the plant's steps overrun and the agents 7 ms behind. There the outcome is
+    # reported, not compared (and the report says so); everything else still is.
+    why = kept_up(stats)
+    if why is None:
         assert report["outcome"] == expected["outcome"]
     else:
-        warnings.warn(f"{name}: the plant overran {stats.overruns} of {steps} steps (the machine "
-                      f"could not keep real time): outcome {report['outcome']!r}, not compared with the sim's "
+        warnings.warn(f"{name}: {why} (the machine could not keep real time): outcome "
+                      f"{report['outcome']!r}, not compared with the sim's "
                       f"{expected['outcome']!r}")
     # For every robot the loop closed at most steps, and the statistics add up. How fast it
     # closed (latency, missed deadlines) is `formation bench`'s figure, against the bare

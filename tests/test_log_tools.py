@@ -265,3 +265,9 @@ def test_a_realtime_run_that_overran_says_so_and_one_that_kept_up_does_not(tmp_p
     assert [n for n in notes(late) if "overran" in n] == [
         "realtime: the plant overran 11 of 100 steps (more than 10%): this machine did not keep the 5 ms period, "
         "so the loop ran steps behind and the outcome may differ from formation sim's"]
+    timing = schemas.RobotTiming(id=1, commands=80, latency_p50_ms=4.0, latency_p99_ms=9.0, latency_max_ms=12.0,
+                                 late=30, missed=11, timeouts=0)
+    behind = msgspec.structs.replace(report, runtime=msgspec.structs.replace(stats, robots=[timing]))
+    assert [n for n in notes(behind) if "missed" in n] == [
+        "realtime: 11 of 100 commands missed their step (more than 10%): this machine did not keep the 5 ms "
+        "period, so the loop ran steps behind and the outcome may differ from formation sim's"]

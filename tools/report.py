@@ -115,6 +115,23 @@ def runtime_table(stats: PlantStats, cpu: dict[str, float] | None = None) -> Tab
 OVERRUN_NOTE = 0.1  # share of realtime steps overrun beyond which a report says the machine did not keep up
 
 
+def kept_up(rt: PlantStats) -> str | None:
+    """None if a realtime run kept its period, else how it did not: the plant overran, or the agents' commands came late.
+
+    Over OVERRUN_NOTE of the steps either way, the loop ran with steps of delay: what the
+    paper's gains are tuned for no longer holds (the realtime tests then do not compare the outcome).
+    """
+    if rt.mode != "realtime" or not rt.steps:
+        return None
+    missed = sum(r.missed for r in rt.robots)
+    if rt.overruns > OVERRUN_NOTE * rt.steps:
+        return f"the plant overran {rt.overruns} of {rt.steps} steps (more than {OVERRUN_NOTE:.0%})"
+    if rt.robots and missed > OVERRUN_NOTE * rt.steps * len(rt.robots):
+        return (f"{missed} of {rt.steps * len(rt.robots)} commands missed their step "
+                f"(more than {OVERRUN_NOTE:.0%})")
+    return None
+
+
 def notes(report: Report) -> list[str]:
     """Sentences a reader must not miss: local minima, unfinished runs, an overloaded CAN bus."""
     out = []
@@ -135,9 +152,8 @@ def notes(report: Report) -> list[str]:
         out.append("rejected input: " + "; ".join(
             f"{who} " + ", ".join(f"{k} {n}" for k, n in sorted(kinds.items())) for who, kinds in rejected.items()))
     rt = report.runtime
-    if rt is not None and rt.mode == "realtime" and rt.steps and rt.overruns > OVERRUN_NOTE * rt.steps:
-        out.append(f"realtime: the plant overran {rt.overruns} of {rt.steps} steps (more than "
-                   f"{OVERRUN_NOTE:.0%}): this machine did not keep the {report.duration / max(rt.steps, 1) * 1e3:.3g} ms "
+    if rt is not None and (why := kept_up(rt)) is not None:
+        out.append(f"realtime: {why}: this machine did not keep the {report.duration / max(rt.steps, 1) * 1e3:.3g} ms "
                    "period, so the loop ran steps behind and the outcome may differ from formation sim's")
     for ch in report.runtime.can if report.runtime is not None else []:
         if (note := ch.overload()) is not None:
