@@ -207,7 +207,7 @@ class RecorderNode:
                     for key in self.keys.recorded]
             self.processes[("recorder", "recorder")] = me
             alive = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True)
-            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session, polled=True)
+            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
             info.update(can=transport)
             self._q.append(("meta", "recorder/recorder", info.info, time.time_ns(), None))
             channel = str(getattr(bus, "channel", None) or "can")
