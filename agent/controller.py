@@ -8,7 +8,9 @@ dphi and ddphi, then
     tau = J (-k_p e - k_d (omega - dphi) + ddphi)           (Eq. 14)
 
 and wheel forces by Eq. 2-3, clipped to the motor limit. All functions work on a batch
-of robots (one in an agent, N in ``formation sim``) with identical arithmetic per robot.
+of robots (one in an agent, N in ``formation sim``) with identical arithmetic per robot:
+this module prepares a batch's arrays (edge constants, gains), agent.kernel does the
+arithmetic, compiled.
 """
 
 from __future__ import annotations
@@ -19,8 +21,24 @@ import numpy as np
 
 from ..bus.scenario import LatticeLinks, Scenario
 from .perception import OMEGA, THETA, V, X, Y, EdgeSubset, PerceptionBatch
-from .potential import EdgeGroup, FloatArray, IntArray, accumulate, accumulated_forces, grouped_force_scale, norm
-from . import wheels
+from .potential import FloatArray, IntArray
+
+# Rows of the (8, B) block a control step fills (its output; the first three are the next step's memory),
+# and of the (3, B) flags and the (13, B) gains it takes (agent.kernel).
+PHI, DPHI, DDPHI, E, U, TAU, F1, F2 = range(8)
+HELD, SATURATED, TRACKING = range(3)
+K_V, NEG_K_P, K_D, INERTIA, HOLD, DPHI_ALPHA, DPHI_LIMIT, NEG_DPHI_LIMIT = range(8)
+DDPHI_ALPHA, DDPHI_LIMIT, NEG_DDPHI_LIMIT, WHEEL_BASE, LIMIT = range(8, 13)
+_kernel = None  # agent.kernel compiled (agent.compiled), loaded by the first step, not by every import of this
+
+
+def load_kernel():
+    """The compiled law (agent.kernel's entry points): loaded, or built and cached, on first use."""
+    global _kernel
+    if _kernel is None:
+        from . import compiled
+        _kernel = compiled.load()
+    return _kernel
 
 # 0-d array operands: no conversion of a Python float at every call (one of the costs of a batch of one)
 _PI = np.array(np.pi)
@@ -34,25 +52,23 @@ def wrap_angle(a: FloatArray) -> FloatArray:
 
 @dataclass(frozen=True, slots=True)
 class _Derived:
-    """What a ControllerConfig implies, computed once: leader rows, target edges, negated gains, wheel bounds."""
+    """What a ControllerConfig implies, computed once: leader rows and target edges, the kernel's gain block."""
 
     lead: IntArray            # rows with K_target != 0 (the others' target force is +-0: no bit of F changes)
-    lead_rows: IntArray | slice  # the same rows, as a slice where they are one (a view to add to)
     lead_target: FloatArray   # (L, 2) their targets
     lead_d: FloatArray        # (L,) 0: a target edge wants distance 0
     lead_K: FloatArray
-    neg_k_p: FloatArray
-    neg_dphi_limit: FloatArray
-    neg_ddphi_limit: FloatArray
-    dt: FloatArray            # 0-d
-    wheels: wheels.WheelLimits
+    gains: FloatArray         # (13, B), rows K_V ... LIMIT
+    translation_first: bool
 
     @classmethod
     def of(cls, cfg: "ControllerConfig") -> "_Derived":
         lead = np.flatnonzero(cfg.K_target)
-        rows = slice(lead[0], lead[0] + 1) if len(lead) == 1 else lead
-        return cls(lead, rows, cfg.target[lead], np.zeros(len(lead)), cfg.K_target[lead], -cfg.k_p, -cfg.dphi_limit,
-                   -cfg.ddphi_limit, np.array(float(cfg.dt)), wheels.WheelLimits.of(cfg.wheel_base, cfg.force_limit))
+        gains = np.stack([cfg.k_v, -cfg.k_p, cfg.k_d, cfg.inertia, cfg.phi_hold_force, cfg.dphi_alpha, cfg.dphi_limit,
+                          -cfg.dphi_limit, cfg.ddphi_alpha, cfg.ddphi_limit, -cfg.ddphi_limit, cfg.wheel_base,
+                          cfg.force_limit]).astype(float)
+        return cls(lead, np.ascontiguousarray(cfg.target[lead], dtype=float), np.zeros(len(lead)),
+                   np.ascontiguousarray(cfg.K_target[lead], dtype=float), gains, cfg.saturation != "clip")
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,9 +83,10 @@ class _Edges:
     ob_owner: IntArray
     d: FloatArray             # of the neighbour edges
     K: FloatArray
-    extra: tuple[EdgeGroup, ...]  # the leader's target edges, then the obstacle edges (where there are any)
-    n_lead: int
+    n_lead: int               # edges after the neighbours': the leaders' targets, then the obstacles'
     n_extra: int
+    ob_d: FloatArray          # of the obstacle edges: d_safe and K_obstacle of their owners
+    ob_K: FloatArray
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,14 +162,9 @@ class ControllerConfig:
                 and last.ob_owner is p.ob_owner):
             return last
         d, K = self.neighbour_terms(p.nb_owner, p.nb_robot, p.nb_subset)
-        extra: list[EdgeGroup] = []
-        lead = self.derived.lead
-        if len(lead):
-            extra.append((len(lead), self.derived.lead_d, self.derived.lead_K, False))
-        ob = p.ob_owner
-        if len(ob):
-            extra.append((len(ob), self.d_safe.take(ob), self.K_obstacle.take(ob), True))
-        edges = _Edges(p.nb_owner, p.nb_robot, ob, d, K, tuple(extra), len(lead), len(lead) + len(ob))
+        n_lead, ob = len(self.derived.lead), p.ob_owner
+        edges = _Edges(p.nb_owner, p.nb_robot, ob, d, K, n_lead, n_lead + len(ob), self.d_safe.take(ob),
+                       self.K_obstacle.take(ob))
         self._last[2] = edges
         return edges
 
@@ -202,17 +214,29 @@ class ControllerConfig:
 
 @dataclass(slots=True)  # not frozen: made every step, and frozen fields cost 0.2 us each to set
 class ControllerState:
-    """Memory of the heading estimator, per robot: last phi, dphi, ddphi and validity."""
+    """Memory of the heading estimator, per robot: last phi, dphi, ddphi (rows of ``values``) and validity."""
 
-    phi: FloatArray
-    dphi: FloatArray
-    ddphi: FloatArray
+    values: FloatArray        # (>= 3, B): rows PHI, DPHI, DDPHI (the last step's output block)
     tracking: np.ndarray      # bool: phi was defined (not held) at the last step
+
+    @property
+    def phi(self) -> FloatArray:
+        return self.values[PHI]
+
+    @property
+    def dphi(self) -> FloatArray:
+        return self.values[DPHI]
+
+    @property
+    def ddphi(self) -> FloatArray:
+        return self.values[DDPHI]
 
     @classmethod
     def initial(cls, size: int) -> "ControllerState":
         """Fresh state: no previous phi known."""
-        return cls(np.full(size, np.nan), np.zeros(size), np.zeros(size), np.zeros(size, dtype=bool))
+        values = np.zeros((3, size))
+        values[PHI] = np.nan
+        return cls(values, np.zeros(size, dtype=bool))
 
 
 @dataclass(slots=True)  # not frozen: made every step, and frozen fields cost 0.2 us each to set
@@ -232,90 +256,54 @@ class ControlOutput:
     saturated: np.ndarray     # bool: a wheel force was clipped
 
 
-def synthesized_force(cfg: ControllerConfig, p: PerceptionBatch) -> FloatArray:
-    """F_i = -grad U_i over perceived neighbours, the leader's target and obstacle projections.
+def _output(force: FloatArray, out: FloatArray, flags: np.ndarray) -> tuple[ControlOutput, ControllerState]:
+    """The output and the next state of the kernels' blocks (their rows, no copies)."""
+    return (ControlOutput(force, out[PHI], flags[HELD], out[DPHI], out[DDPHI], out[E], out[U], out[TAU], out[F1],
+                          out[F2], flags[SATURATED]),
+            ControllerState(out, flags[TRACKING]))
 
-    The target and obstacle edges go through one force computation (potential.grouped_force_scale);
-    the target force is added to the leader's sum, the obstacle points' sum to all.
+
+def control_step(cfg: ControllerConfig, mem: ControllerState,
+                 p: PerceptionBatch) -> tuple[ControlOutput, ControllerState]:
+    """One control step for a batch of robots: perception in, wheel forces out (agent.kernel's arithmetic).
+
+    F_i = -grad U_i over the perceived neighbours, the leader's target and the obstacle
+    projections; then phi, its derivatives, u, tau (Eq. 13-14) and wheel forces (Eq. 2-3).
     """
-    b = p.size
-    r = p.state[:, X : Y + 1]
+    k = _kernel or load_kernel()
     edges = cfg.edges(p)
-    own = r.take(p.nb_owner, axis=0)  # = r[p.nb_owner], three times faster for (B, 2)
-    diff = np.subtract(p.nb_pos, own, out=own)
-    F = accumulated_forces(p.nb_owner, diff, edges.d, edges.K, b)
-    if not edges.extra:
-        return F
-    n_lead = edges.n_lead
-    diff = np.empty((edges.n_extra, 2))
-    if n_lead:
-        np.subtract(cfg.derived.lead_target, r.take(cfg.derived.lead, axis=0), out=diff[:n_lead])
-    if n_lead < edges.n_extra:
-        np.subtract(p.ob_pos, r.take(p.ob_owner, axis=0), out=diff[n_lead:])
-    f = diff * grouped_force_scale(diff, edges.extra)[:, None]
-    if n_lead:
-        F[cfg.derived.lead_rows] += f[:n_lead]
-    if n_lead < edges.n_extra:  # without obstacle edges their sum is +0 everywhere, which changes no bit of F
-        F += accumulate(p.ob_owner, f[n_lead:], b)
-    return F
+    dv = cfg.derived
+    b, n = p.size, len(p.nb_owner) + edges.n_extra
+    diff, dist, q = np.empty((n, 2)), np.empty(n), np.empty(n)
+    k.edge_errors(p.state, p.nb_owner, p.nb_pos, edges.d, dv.lead, dv.lead_target, dv.lead_d,
+                  p.ob_owner, p.ob_pos, edges.ob_d, diff, dist, q)
+    np.tanh(q, out=q)  # numpy's own, as the law always had it (see agent.kernel)
+    force, out, flags = np.empty((b, 2)), np.empty((8, b)), np.empty((3, b), dtype=bool)
+    k.control(p.state, p.nb_owner, edges.K, dv.lead, dv.lead_K, p.ob_owner, edges.ob_K, diff, dist, q,
+                   mem.values, mem.tracking, dv.gains, cfg.use_ddphi, dv.translation_first, cfg.dt, force, out, flags)
+    return _output(force, out, flags)
+
+
+def synthesized_force(cfg: ControllerConfig, p: PerceptionBatch) -> FloatArray:
+    """F_i of every robot of the batch (control_step's, which does not depend on the memory)."""
+    return control_step(cfg, ControllerState.initial(p.size), p)[0].force
 
 
 def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatArray,
                      theta: FloatArray) -> tuple[FloatArray, np.ndarray, FloatArray, FloatArray, ControllerState]:
-    """Desired heading phi and its derivatives, with gating of phi where |F| is near zero.
+    """Desired heading phi and its derivatives for given forces, with gating of phi where |F| is near zero.
 
     Below ``phi_hold_force`` the angle of F is noise: phi is held (or set to the heading if
     no phi was known yet) and its derivatives are zero. dphi is a low-passed, clipped finite
     difference; ddphi a low-passed, clipped difference of dphi (or zero), both restarted
     whenever tracking restarts, so that jumps of phi do not become torque spikes.
     """
-    phi, held, dphi, ddphi, _, mem = _heading(cfg, mem, force, theta)
-    return phi, held, dphi, ddphi, mem
-
-
-def _heading(cfg: ControllerConfig, mem: ControllerState, force: FloatArray, theta: FloatArray
-             ) -> tuple[FloatArray, np.ndarray, FloatArray, FloatArray, FloatArray, ControllerState]:
-    """:func:`estimate_heading` and the heading error ``e = wrap(theta - phi)`` (Eq. 14), wrapped with phi's step."""
-    derived = cfg.derived
-    held = norm(force) < cfg.phi_hold_force
-    phi = np.arctan2(force[:, 1], force[:, 0])
-    fallback = mem.phi.copy()
-    np.copyto(fallback, theta, where=np.isnan(mem.phi))  # = np.where, without its wrapper (as below)
-    np.copyto(phi, fallback, where=held)
-    tracking = ~held
-    continuing = tracking & mem.tracking
-    turns = np.empty((2, len(phi)))  # both angles through one wrap_angle
-    np.subtract(phi, fallback, out=turns[0])
-    np.subtract(theta, phi, out=turns[1])
-    turns = wrap_angle(turns)
-    rate = turns[0] / derived.dt
-    dphi = _low_pass(mem.dphi, rate, cfg.dphi_alpha, continuing)
-    dphi = np.minimum(np.maximum(dphi, derived.neg_dphi_limit), cfg.dphi_limit)  # = np.clip, without its wrapper
-    if cfg.use_ddphi:
-        accel = (dphi - mem.dphi) / derived.dt
-        ddphi = _low_pass(mem.ddphi, accel, cfg.ddphi_alpha, continuing)
-        ddphi = np.minimum(np.maximum(ddphi, derived.neg_ddphi_limit), cfg.ddphi_limit)
-    else:
-        ddphi = np.zeros(len(dphi))
-    return phi, held, dphi, ddphi, turns[1], ControllerState(phi, dphi, ddphi, tracking)
-
-
-def _low_pass(last: FloatArray, x: FloatArray, alpha: FloatArray, continuing: np.ndarray) -> FloatArray:
-    """``last + alpha (x - last)`` where ``continuing``, 0 elsewhere."""
-    out = np.zeros(len(x))
-    np.copyto(out, last + alpha * (x - last), where=continuing)
-    return out
-
-
-def control_step(cfg: ControllerConfig, mem: ControllerState,
-                 p: PerceptionBatch) -> tuple[ControlOutput, ControllerState]:
-    """One control step for a batch of robots: perception in, wheel forces out."""
-    force = synthesized_force(cfg, p)
-    state = p.state
-    theta, v, omega = state[:, THETA], state[:, V], state[:, OMEGA]
-    phi, held, dphi, ddphi, e, mem = _heading(cfg, mem, force, theta)
-    u = force[:, 0] * np.cos(theta) + force[:, 1] * np.sin(theta) - cfg.k_v * v
-    tau = cfg.inertia * (cfg.derived.neg_k_p * e - cfg.k_d * (omega - dphi) + ddphi)
-    f1, f2, saturated = wheels.command_within(u, tau, cfg.derived.wheels, cfg.saturation)
-    out = ControlOutput(force, phi, held, dphi, ddphi, e, u, tau, f1, f2, saturated)
-    return out, mem
+    b = len(theta)
+    state = np.zeros((b, 5))
+    state[:, THETA] = theta
+    out, flags = np.empty((8, b)), np.empty((3, b), dtype=bool)
+    dv = cfg.derived
+    load_kernel().law(state, np.ascontiguousarray(force, dtype=float), mem.values, mem.tracking, dv.gains, cfg.use_ddphi,
+               dv.translation_first, cfg.dt, out, flags)
+    o, mem = _output(np.asarray(force), out, flags)
+    return o.phi, o.phi_held, o.dphi, o.ddphi, mem

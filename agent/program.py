@@ -16,7 +16,7 @@ from ..bus import schemas
 from ..bus.can_frames import WheelCommand, encode_command
 from ..bus.scenario import Scenario
 from ..bus.wire import control_messages, perception_batch
-from .controller import ControlOutput, ControllerConfig, ControllerState, control_step
+from .controller import ControlOutput, ControllerConfig, ControllerState, control_step, load_kernel
 from .perception import PerceptionBatch
 
 
@@ -58,6 +58,7 @@ class RobotProgram:
 
     def __init__(self, sc: Scenario, robot_id: int) -> None:
         self.id = robot_id
+        load_kernel()  # now, not in the first step's deadline
         self.cfg = ControllerConfig.from_scenario(sc, [robot_id - 1])
         self.mem = ControllerState.initial(1)
         self.batch: PerceptionBatch | None = None  # of the last perception (bus.wire.perception_batch)

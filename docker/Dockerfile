@@ -11,6 +11,9 @@ ARG BASE=python:3.11-slim
 FROM ${BASE}
 
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
+# The compiled control law (agent.compiled), made here once for every container of the image: ahead of
+# time where the image has a C compiler, else numba's JIT cache.
+ENV FORMATION_CACHE_DIR=/opt/formation/cache NUMBA_CACHE_DIR=/opt/formation/cache/numba
 COPY . /src
 RUN python3 -m venv /opt/formation \
  && if ls /src/formation-*.whl >/dev/null 2>&1; then \
@@ -19,7 +22,8 @@ RUN python3 -m venv /opt/formation \
         /opt/formation/bin/pip install -q /src; \
     fi \
  && rm -rf /src \
- && /opt/formation/bin/formation --version
+ && /opt/formation/bin/formation --version \
+ && /opt/formation/bin/python -c "from formation.agent.compiled import prepare; prepare()"
 
 # HOME=/tmp so that any --user works (matplotlib and Zenoh want a writable home).
 ENV PATH=/opt/formation/bin:$PATH PYTHONUNBUFFERED=1 HOME=/tmp MPLBACKEND=Agg

@@ -9,7 +9,8 @@ of the law's arithmetic only, never to make a speed-up pass.
 The world advances with the batch's wheel forces, so every step's perception is the same as
 when the reference was written. Each agent runs its own RobotProgram on its wire Perception
 (bus.wire.perception_batch), as a distributed agent does; stacked in robot order their fields
-are the batch's bytes, so they hash to the same digests.
+are the batch's bytes, so they hash to the same digests. Both ways of running the compiled
+law (agent.compiled: the ahead-of-time module, numba's JIT) are checked.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from formation.agent import compiled, controller
 from formation.agent.controller import ControllerConfig, ControllerState, ControlOutput, control_step
 from formation.agent.program import RobotProgram
 from formation.bus.scenario import Scenario
@@ -158,8 +160,19 @@ def _check(name: str, k: int, got: list[np.ndarray], ref: dict[str, np.ndarray],
     assert np.array_equal(digest(got), ref[f"{name}/digests"][k]), f"{name} ({path}) step {k}: some field differs"
 
 
+@pytest.fixture(scope="module", params=["aot", "jit"])
+def kernel(request: pytest.FixtureRequest):
+    """The compiled law both ways agent.compiled can give it: the ahead-of-time module and numba's JIT."""
+    module = compiled._load_aot() if request.param == "aot" else compiled._load_jit()
+    saved = controller._kernel
+    controller._kernel = module
+    yield request.param
+    controller._kernel = saved
+
+
 @pytest.mark.parametrize("name", list(CASES))
-def test_control_law_reproduces_the_reference_bit_for_bit(name: str, reference: dict[str, np.ndarray]) -> None:
+def test_control_law_reproduces_the_reference_bit_for_bit(name: str, reference: dict[str, np.ndarray],
+                                                          kernel: str) -> None:
     steps = CASES[name][2]
     assert len(reference[f"{name}/digests"]) == steps
     for k, batch, singles in run_batch(name, agents=True):

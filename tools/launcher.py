@@ -31,6 +31,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..agent import compiled
 from ..bus import checks, schemas
 from ..bus.can_frames import NODES
 from ..bus.keys import Keys
@@ -290,6 +291,8 @@ class Launcher:
         except ValueError as err:
             raise ChildFailed(str(err)) from None
         self.spawner.prepare()
+        if isinstance(self.spawner, ProcessSpawn):  # containers bring their own (docker/Dockerfile)
+            compiled.prepare()  # the agents' control law, built here once for all of them if it is not yet
         sets = [a for s in self.overrides for a in ("--set", s)]
         common = ["--run", self.run_id, "--can", self.can]
         digest = ["--scenario-digest", self.digest]

@@ -16,7 +16,7 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import Literal
 
-from ..agent.controller import ControllerConfig, ControllerState, control_step
+from ..agent.controller import ControllerConfig, ControllerState, control_step, load_kernel
 from ..bus.can_frames import quantize_force
 from ..bus.foxglove import DEFAULT_SCENE_RATE, FoxgloveViz
 from ..bus.meta import METADATA_PREFIX, config_json, describe
@@ -47,6 +47,7 @@ def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = N
     world = World(sc)
     cfg = ControllerConfig.from_scenario(sc)
     mem = ControllerState.initial(sc.n)
+    load_kernel()  # before the clock starts: built on this machine's first run (agent.compiled)
     start_ns = time.time_ns()
     dt_ns = int(round(sc.dt * 1e9))
     meta = {"mode": "sim", "dt": repr(sc.dt), "robots": str(sc.n), "start_ns": str(start_ns)}

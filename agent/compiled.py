@@ -1,0 +1,156 @@
+"""The control kernel (agent.kernel) compiled ahead of time into an extension module, built once and cached.
+
+A process loads the module like any extension, in milliseconds and without importing
+numba (which alone takes 0.3 s, and its JIT another 0.5 s to load cached code: too much
+for each of a fleet's agents at start-up). The first process that finds no module for
+the kernel's source builds it with ``numba.pycc`` (about 10 s, said on stderr), under a
+file lock, so that agents started together build it once; the launcher and ``formation
+sim`` build it before anything starts. Where it cannot be built (no C compiler, a numba
+without pycc, a cache that cannot be written) the same functions run under numba's JIT
+instead, cached by numba, with a warning: the same source and the same arithmetic
+(tests/test_control_reference.py runs both).
+
+``FORMATION_KERNEL=jit`` chooses the JIT; ``FORMATION_CACHE_DIR`` the cache (default
+``$XDG_CACHE_HOME/formation`` or ``~/.cache/formation``).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import importlib.util
+import logging
+import os
+import platform
+import shutil
+import sys
+import sysconfig
+import tempfile
+import time
+import warnings
+from importlib.metadata import version
+from pathlib import Path
+from types import ModuleType, SimpleNamespace
+
+from . import controller
+
+log = logging.getLogger("formation.kernel")
+ENTRY_POINTS = ("edge_errors", "control", "law", "wheels", "translation_first")
+_SOURCE = Path(__file__).with_name("kernel.py")
+
+
+class KernelBuildError(RuntimeError):
+    """The ahead-of-time module could not be built or loaded; the message says why."""
+
+
+def cache_dir() -> Path:
+    """Where built modules are kept."""
+    env = os.environ.get("FORMATION_CACHE_DIR")
+    if env:
+        return Path(env) / "kernel"
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "formation" / "kernel"
+
+
+def module_name() -> str:
+    """The module's name: a digest of the kernel's source, its array layout and the toolchain that builds it."""
+    h = hashlib.sha256(_SOURCE.read_bytes())
+    layout = [getattr(controller, k) for k in sorted(dir(controller)) if k.isupper() and not k.startswith("_")]
+    h.update(repr(layout).encode())
+    h.update(f"{sys.version}|{platform.machine()}|numba {version('numba')}|numpy {version('numpy')}".encode())
+    return f"formation_kernel_{h.hexdigest()[:16]}"
+
+
+def module_path() -> Path:
+    """The built module's file (whether or not it exists yet)."""
+    return cache_dir() / (module_name() + sysconfig.get_config_var("EXT_SUFFIX"))
+
+
+def _build(path: Path) -> None:
+    """Compile every entry point of agent.kernel into the extension module ``path`` (atomically)."""
+    compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(compiler) is None:  # known before numba spends seconds on the machine code
+        raise KernelBuildError(f"no C compiler ({compiler}) to link the module")
+    from numba.pycc import CC
+
+    from . import kernel
+
+    name = path.name.split(".")[0]
+    with tempfile.TemporaryDirectory(dir=path.parent, prefix=".build-") as tmp:
+        cc = CC(name)
+        cc.output_dir = tmp
+        cc.verbose = False
+        for entry in ENTRY_POINTS:
+            cc.export(entry, kernel.SIGNATURES[entry])(getattr(kernel, entry))
+        with warnings.catch_warnings():  # setuptools' own, about sys.path: nothing a user can act on
+            warnings.simplefilter("ignore")
+            cc.compile()
+        os.replace(Path(tmp) / path.name, path)
+
+
+def build(path: Path | None = None) -> Path:
+    """The built module's path, building it first (once, under a lock) if it is not there."""
+    path = path or module_path()
+    if path.exists():
+        return path
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path.parent / ".lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be building it: wait, then take its module
+            if not path.exists():
+                t0 = time.monotonic()
+                print(f"formation: compiling the control kernel once (numba, about 10 s) into {path.parent}",
+                      file=sys.stderr, flush=True)
+                _build(path)
+                log.info("kernel: built %s in %.1f s", path.name, time.monotonic() - t0)
+    except Exception as err:  # noqa: BLE001 - no compiler, no pycc, a read-only cache: the JIT runs the same code
+        raise KernelBuildError(f"the control kernel could not be built into {path.parent}: "
+                               f"{type(err).__name__}: {err}") from err
+    return path
+
+
+def _load_aot() -> ModuleType:
+    path = build()
+    spec = importlib.util.spec_from_file_location(path.name.split(".")[0], path)
+    if spec is None or spec.loader is None:
+        raise KernelBuildError(f"{path} is not a loadable module")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _load_jit() -> SimpleNamespace:
+    from numba import njit
+
+    from . import kernel
+
+    return SimpleNamespace(**{entry: njit(kernel.SIGNATURES[entry], cache=True)(getattr(kernel, entry))
+                              for entry in ENTRY_POINTS})
+
+
+def _jit_marker() -> Path:
+    """Left by :func:`prepare` where the module cannot be built: later processes go to the JIT at once."""
+    return module_path().with_suffix(".jit")
+
+
+def prepare() -> None:
+    """Have the kernel ready before a run's processes start: built ahead of time, or else in the JIT's cache."""
+    try:
+        build()
+    except KernelBuildError as err:
+        log.warning("%s; warming numba's JIT cache instead", err)
+        _load_jit()
+        try:
+            _jit_marker().write_text(f"{err}\n")
+        except OSError:
+            pass
+
+
+def load() -> ModuleType | SimpleNamespace:
+    """The kernel's entry points: the ahead-of-time module, or the JIT's where that cannot be had."""
+    if os.environ.get("FORMATION_KERNEL", "aot") != "jit" and not _jit_marker().exists():
+        try:
+            return _load_aot()
+        except KernelBuildError as err:
+            log.warning("%s; running it under numba's JIT instead (slower to start)", err)
+    return _load_jit()

@@ -1,0 +1,202 @@
+"""The control law's arithmetic per robot and edge, compiled with numba: the one implementation of Eq. 2-3, 11-14.
+
+agent.controller prepares a batch's arrays (edge constants, gains) and calls these
+kernels; ``tanh`` runs between them as numpy's own (its SIMD code gives other bits than
+libm's), so every bit is what the numpy law gave: products and quotients, sums in edge
+order from +0 (as ``numpy.bincount``), libm's ``atan2``, ``cos``, ``sin``, ``sqrt`` and
+``fmod``, ``maximum``/``minimum`` with NaN propagated (tests/test_control_reference.py).
+A batch of one robot (an agent) and of N robots (``formation sim``) give the same bits per
+robot. The entry points are plain functions compiled for one set of argument types each
+(:data:`SIGNATURES`, any memory layout) by agent.compiled, ahead of time into an extension
+module that processes load without numba, or by numba's JIT where that cannot be built.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, types
+
+from .controller import (DDPHI, DDPHI_ALPHA, DDPHI_LIMIT, DPHI, DPHI_ALPHA, DPHI_LIMIT, E, F1, F2, HELD, HOLD, INERTIA,
+                         K_D, K_V, LIMIT, NEG_DDPHI_LIMIT, NEG_DPHI_LIMIT, NEG_K_P, PHI, SATURATED, TAU, TRACKING, U,
+                         WHEEL_BASE)
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
+
+# Argument types: inputs read-only (writable arrays pass too), any memory layout, so that one compiled
+# version serves every caller; outputs (the O types) writable.
+_F1, _F2 = types.Array(types.float64, 1, "A", readonly=True), types.Array(types.float64, 2, "A", readonly=True)
+_I1 = types.Array(types.intp, 1, "A", readonly=True)
+_B1 = types.Array(types.boolean, 1, "A", readonly=True)
+_OF1, _OF2 = types.Array(types.float64, 1, "A"), types.Array(types.float64, 2, "A")
+_OB1, _OB2 = types.Array(types.boolean, 1, "A"), types.Array(types.boolean, 2, "A")
+_BOOL, _FLOAT = types.boolean, types.float64
+
+
+def _sig(*args: types.Type) -> types.Type:
+    return types.void(*args)
+
+
+@njit(inline="always")
+def _maximum(a: float, b: float) -> float:
+    return a if (a >= b or a != a) else b  # numpy.maximum: NaN propagates, the first operand on a tie
+
+
+@njit(inline="always")
+def _minimum(a: float, b: float) -> float:
+    return a if (a <= b or a != a) else b
+
+
+@njit(inline="always")
+def _wrap(a: float) -> float:
+    """agent.controller.wrap_angle of one angle: pi - mod(pi - a, 2 pi), mod as numpy's (npy_divmod)."""
+    x = _PI - a
+    m = np.fmod(x, _TWO_PI)
+    if m != 0.0:
+        if m < 0.0:
+            m += _TWO_PI
+    else:
+        m = 0.0
+    return _PI - m
+
+
+@njit(inline="always")
+def _translation_first(u: float, tau: float, L: float, lim: float) -> tuple[float, float]:
+    """u kept whole while |u| <= 2 limit; tau limited to the authority that remains, L (2 limit - |u|)."""
+    twice = 2.0 * lim
+    u_c = _minimum(_maximum(u, -twice), twice)
+    room = L * (twice - abs(u_c))
+    return u_c, _minimum(_maximum(tau, -room), room)
+
+
+@njit(inline="always")
+def _wheels(u: float, tau: float, L: float, lim: float, translation_first: bool) -> tuple[float, float, bool]:
+    """Eq. 2-3, f1 = (u + tau/L)/2 and f2 = (u - tau/L)/2, within +-limit; and whether the limit changed them."""
+    t = tau / L
+    w1 = (u + t) * 0.5
+    w2 = (u - t) * 0.5
+    saturated = abs(w1) > lim or abs(w2) > lim
+    if translation_first:
+        u, tau = _translation_first(u, tau, L, lim)
+        t = tau / L
+        w1 = (u + t) * 0.5
+        w2 = (u - t) * 0.5
+    # In translation_first, rounding may leave a wheel an ulp above the limit: clipped as in "clip".
+    return _minimum(_maximum(w1, -lim), lim), _minimum(_maximum(w2, -lim), lim), saturated
+
+
+def edge_errors(state, nb_owner, nb_pos, nb_d, lead, lead_target, lead_d, ob_owner, ob_pos, ob_d,
+                diff, dist, q):
+    """Per edge (neighbours, the leaders' targets, obstacles, in that order): its vector, length and error q.
+
+    Obstacle edges are one-sided: q = min(|diff| - d, 0).
+    """
+    k = 0
+    for group in range(3):
+        owner, pos, d = (nb_owner, nb_pos, nb_d) if group == 0 else (
+            (lead, lead_target, lead_d) if group == 1 else (ob_owner, ob_pos, ob_d))
+        for i in range(len(owner)):
+            o = owner[i]
+            dx = pos[i, 0] - state[o, 0]
+            dy = pos[i, 1] - state[o, 1]
+            diff[k, 0] = dx
+            diff[k, 1] = dy
+            r = math.sqrt(dx * dx + dy * dy)
+            dist[k] = r
+            q[k] = _minimum(r - d[i], 0.0) if group == 2 else r - d[i]
+            k += 1
+
+
+@njit(inline="always")
+def _add_forces(force, owner, K, diff, dist, tanh_q, k):
+    """Add edges k.. of ``owner`` to ``force``: K tanh(q) diff / |diff| (0 for coincident points); the next k."""
+    for i in range(len(owner)):
+        s = tanh_q[k] * K[i] / dist[k] if dist[k] > 0.0 else 0.0
+        o = owner[i]
+        force[o, 0] += diff[k, 0] * s
+        force[o, 1] += diff[k, 1] * s
+        k += 1
+    return k
+
+
+@njit(inline="always")
+def _law(j, state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags):
+    """Robot j's heading estimate, Eq. 13-14 and wheel forces, from its synthesized force.
+
+    Below the hold force the angle of F is noise: phi is held (the heading where none was
+    known yet) and its derivatives restart at zero; dphi and ddphi are low-passed, clipped
+    differences (issue 1's gating, NOTES.md).
+    """
+    fx, fy = force[j, 0], force[j, 1]
+    theta = state[j, 2]
+    held = math.sqrt(fx * fx + fy * fy) < gains[HOLD, j]
+    last_phi = mem[PHI, j]
+    fallback = theta if last_phi != last_phi else last_phi
+    phi = fallback if held else math.atan2(fy, fx)
+    continuing = not held and mem_tracking[j]
+    e = _wrap(theta - phi)
+    last = mem[DPHI, j]
+    dphi = last + gains[DPHI_ALPHA, j] * (_wrap(phi - fallback) / dt - last) if continuing else 0.0
+    dphi = _minimum(_maximum(dphi, gains[NEG_DPHI_LIMIT, j]), gains[DPHI_LIMIT, j])
+    ddphi = 0.0
+    if use_ddphi:
+        last_dd = mem[DDPHI, j]
+        ddphi = last_dd + gains[DDPHI_ALPHA, j] * ((dphi - last) / dt - last_dd) if continuing else 0.0
+        ddphi = _minimum(_maximum(ddphi, gains[NEG_DDPHI_LIMIT, j]), gains[DDPHI_LIMIT, j])
+    u = fx * math.cos(theta) + fy * math.sin(theta) - gains[K_V, j] * state[j, 3]
+    tau = gains[INERTIA, j] * (gains[NEG_K_P, j] * e - gains[K_D, j] * (state[j, 4] - dphi) + ddphi)
+    f1, f2, saturated = _wheels(u, tau, gains[WHEEL_BASE, j], gains[LIMIT, j], translation_first)
+    out[PHI, j], out[DPHI, j], out[DDPHI, j], out[E, j] = phi, dphi, ddphi, e
+    out[U, j], out[TAU, j], out[F1, j], out[F2, j] = u, tau, f1, f2
+    flags[HELD, j], flags[SATURATED, j], flags[TRACKING, j] = held, saturated, not held
+
+
+def control(state, nb_owner, nb_K, lead, lead_K, ob_owner, ob_K, diff, dist, tanh_q, mem, mem_tracking, gains,
+            use_ddphi, translation_first, dt, force, out, flags):
+    """A control step from the edges' tanh(q) (edge_errors, then numpy's tanh): F, then every robot's law.
+
+    F sums the neighbour edges, adds the leaders' target edges, then the sum of the obstacle
+    edges (the order of the numpy law: numpy.bincount per group).
+    """
+    b = len(state)
+    force[:, :] = 0.0
+    k = _add_forces(force, nb_owner, nb_K, diff, dist, tanh_q, 0)
+    k = _add_forces(force, lead, lead_K, diff, dist, tanh_q, k)
+    if len(ob_owner):  # without obstacle edges nothing is added (+0 would turn a -0 into +0)
+        ob_sum = np.zeros((b, 2))
+        _add_forces(ob_sum, ob_owner, ob_K, diff, dist, tanh_q, k)
+        force += ob_sum
+    for j in range(b):
+        _law(j, state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags)
+
+
+def law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags):
+    """The law of every robot of a batch from given synthesized forces (agent.controller.estimate_heading)."""
+    for j in range(len(state)):
+        _law(j, state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags)
+
+
+def wheels(u, tau, wheel_base, limit, translation_first, f1, f2, saturated):
+    """Wheel forces of (u, tau) per robot within the limit (agent.wheels.command)."""
+    for j in range(len(u)):
+        f1[j], f2[j], saturated[j] = _wheels(u[j], tau[j], wheel_base[j], limit[j], translation_first)
+
+
+def translation_first(u, tau, wheel_base, limit, u_c, tau_c):
+    """(u, tau) limited so both wheels stay within the limit, u first (agent.wheels.translation_first)."""
+    for j in range(len(u)):
+        u_c[j], tau_c[j] = _translation_first(u[j], tau[j], wheel_base[j], limit[j])
+
+
+# The entry points and the one set of argument types each is compiled for (agent.compiled).
+SIGNATURES = {
+    "edge_errors": _sig(_F2, _I1, _F2, _F1, _I1, _F2, _F1, _I1, _F2, _F1, _OF2, _OF1, _OF1),
+    "control": _sig(_F2, _I1, _F1, _I1, _F1, _I1, _F1, _F2, _F1, _F1, _F2, _B1, _F2, _BOOL, _BOOL, _FLOAT,
+                    _OF2, _OF2, _OB2),
+    "law": _sig(_F2, _F2, _F2, _B1, _F2, _BOOL, _BOOL, _FLOAT, _OF2, _OB2),
+    "wheels": _sig(_F1, _F1, _F1, _F1, _BOOL, _OF1, _OF1, _OB1),
+    "translation_first": _sig(_F1, _F1, _F1, _F1, _OF1, _OF1),
+}
