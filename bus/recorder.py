@@ -52,6 +52,9 @@ SUBSCRIPTION_CAPACITY = 1 << 16
 BATCH = 256  # most items taken from one source in one pass
 IDLE_SLEEP = 0.001  # s the writer sleeps when nothing waits
 QUARANTINE_TOPIC = "quarantine"  # refused messages, as they came (schemas.Quarantined)
+# Truths whose views a recorder stopped by SIGTERM or Ctrl-C still writes (about 0.7 s, 30 s of a run at
+# 5 ms): a stop must be quick. Beyond, the file is finished without them and ``formation recover`` adds them.
+VIEWS_ON_STOP = 6000
 
 # Which schema each recorded topic carries, by the last element of its key.
 _BY_SUFFIX: dict[str, type[schemas.Message]] = {
@@ -85,6 +88,7 @@ class RecorderOptions:
     drain: float = 0.5
     boot_timeout: float = 60.0
     scenario_digest: str | None = None  # take only the plant's scenario with this sha256 (Scenario.digest)
+    views_on_stop: int = VIEWS_ON_STOP  # stopped by a signal, the most truths whose views are still written
     metadata: dict[str, str] = field(default_factory=dict)
     stop: threading.Event = field(default_factory=threading.Event)
 
@@ -123,6 +127,7 @@ class RecorderNode:
         self._cpu_start: float | None = None  # process CPU time at the plant's first "running" status
         self.cpu_s: float | None = None  # CPU seconds from the plant's "running" to its "finished" (all threads)
         self.views_cpu_s = 0.0  # CPU seconds the Foxglove views took after the run
+        self.views = "none"  # written, skipped (and why) or none (no truth recorded)
 
     def _item(self, sample: zenoh.Sample) -> tuple:
         """A Zenoh sample as the writer's item; its log time is now, when the writer takes it."""
@@ -265,6 +270,13 @@ class RecorderNode:
         spool = self._truths
         if spool is None or not spool.count:
             return
+        if self.opts.stop.is_set() and spool.count > self.opts.views_on_stop:
+            self.views = f"skipped: stopped by a signal after {spool.count} truths; formation recover adds them"
+            log.warning("recorder: stopped: the Foxglove views of %d truths are not written, so that the file is "
+                        "finished at once; `formation recover %s -o FILE` writes a copy with them",
+                        spool.count, self.opts.out)
+            return
+        self.views = "written"
         t0, cpu0 = time.monotonic(), time.process_time()
         viz = FoxgloveViz(sc, rec)
         try:
@@ -301,6 +313,7 @@ class RecorderNode:
             "can": json.dumps([msgspec.to_builtins(load) for load in loads]),
             "cpu_s": "" if self.cpu_s is None else f"{self.cpu_s:.3f}",
             "views_cpu_s": f"{self.views_cpu_s:.3f}",
+            "views": self.views,
         })
         for load in loads:
             log.info("recorder: CAN %s: %d frames recorded, at most %.3f s after they were sent", load.channel,

@@ -130,13 +130,19 @@ def test_a_recorder_killed_with_sigkill_is_recovered_up_to_the_last_second(tmp_p
     assert rec.scenario.n == 5 and DBC_ATTACHMENT in rec.attachment_names
 
 
-def test_a_recorder_stopped_with_sigterm_finalizes_its_file(tmp_path: Path) -> None:
+@pytest.mark.parametrize("views_on_stop", [10_000, 100])
+def test_a_recorder_stopped_with_sigterm_finalizes_its_file(views_on_stop: int, tmp_path: Path) -> None:
+    """Within its --views-on-stop the file gets its Foxglove views; beyond, it is finished without them, and
+    formation recover adds them."""
     launcher = _launch(tmp_path, 20)
+    launcher.recorder_args = ["--views-on-stop", str(views_on_stop)]
     stopped = threading.Event()
+    signalled: list[float] = []
 
     def on_status(st: schemas.PlantStatus) -> None:
         if st.step > 400 and not stopped.is_set():
             stopped.set()
+            signalled.append(time.monotonic())
             launcher.recorder.proc.send_signal(signal.SIGTERM)
 
     launcher.start()
@@ -147,14 +153,25 @@ def test_a_recorder_stopped_with_sigterm_finalizes_its_file(tmp_path: Path) -> N
         t.start()
         while launcher.recorder.proc.poll() is None:
             assert time.monotonic() < deadline
-            time.sleep(0.1)
+            time.sleep(0.05)
+        took = time.monotonic() - signalled[0]
         stop.set()
         t.join(timeout=5)
     finally:
         launcher.stop_all()
     assert launcher.recorder.proc.returncode == 0
+    assert took < 2.0, f"the recorder took {took:.2f} s to finish after SIGTERM"
     rec = Recording(tmp_path)  # finished: summary and index present
     assert rec.message_count and rec.message_count > 400
+    truths = rec.channel_counts()["plant/truth"]
+    views = rec.metadata["recorder"]["views"]
+    if views_on_stop > truths:
+        assert views == "written" and rec.channel_counts()["viz/robot/1/state"] == truths
+        return
+    assert views.startswith("skipped") and not any(t.startswith("viz/") for t in rec.topics)
+    copy = tmp_path / "with-views.mcap"
+    assert main(["recover", str(tmp_path / "run.mcap"), "-o", str(copy)]) == 0
+    assert Recording(copy).channel_counts()["viz/robot/1/state"] == truths
 
 
 def test_a_failing_can_bus_does_not_stop_the_recording(endpoint: str, tmp_path: Path) -> None:

@@ -280,7 +280,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     if args.output.exists() and not args.force:
         raise FileExistsError(f"{args.output} exists: choose another -o or pass --force")
     opts = RecorderOptions(run=args.run, out=args.output, zenoh=_zenoh_options(args, "recorder"), can=args.can,
-                           boot_timeout=args.boot_timeout, scenario_digest=_digest(args))
+                           boot_timeout=args.boot_timeout, scenario_digest=_digest(args),
+                           **({} if args.views_on_stop is None else {"views_on_stop": args.views_on_stop}))
     stop_on_signals(opts.stop)
     return RecorderNode(opts).run()
 
@@ -829,6 +830,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("record", help="the recorder process alone: the run's messages and CAN frames to MCAP")
     p.add_argument("-o", "--output", type=Path, required=True, help="MCAP file to write")
     p.add_argument("--force", action="store_true", help="overwrite --output")
+    p.add_argument("--views-on-stop", type=int, default=None, metavar="N",
+                   help="stopped by SIGTERM or Ctrl-C, still write the Foxglove views of up to N truths (default "
+                        "6000, 30 s of a run: about 0.7 s); beyond, the file is finished without them and "
+                        "formation recover adds them")
     _digest_arg(p)
     runtime_args(p, "recorder")
     p.set_defaults(func=cmd_record)

@@ -242,6 +242,7 @@ class Launcher:
         self.zenoh_settings = lease_settings(sc.faults.process)
         self.status: schemas.PlantStatus | None = None  # the plant's latest, from the status follower
         self.agent_args: dict[int, list[str]] = {}
+        self.recorder_args: list[str] = []  # more options of formation record
         self._limits = checks.Limits.of(sc)
         self._follower: _StatusFollower | None = None
         self._status_seen = threading.Event()
@@ -302,7 +303,8 @@ class Launcher:
                                              if self.lockstep_timeout is not None else []),
                                            *self._config("plant")])
         self.recorder = self._spawn("recorder", ["record", *common, *digest, "--connect", self.endpoint,
-                                                 "-o", str(self.run_dir / "run.mcap"), *self._config("recorder")])
+                                                 "-o", str(self.run_dir / "run.mcap"), *self.recorder_args,
+                                                 *self._config("recorder")])
         self._follow()
         self._wait_for_recorder()
         # In lockstep the plant waits for the slowest agent (or its lockstep timeout); that is not a lost plant.
