@@ -14,6 +14,10 @@ message costs time, not the run. ``lockstep_timeout`` (opt-in) gives up on a ste
 that many seconds instead, counted per robot: for runs that prefer progress to determinism.
 realtime: steps run on the wall clock every dt, deadline-scheduled; each step
 applies the newest valid command of each robot (computed from an earlier perception).
+The clock starts once every live agent has answered the first perception (at most
+``first_answer`` s): a fleet's first step runs code paths, caches and routes for the first
+time, and is not a fair deadline (on this machine kind most of a short run's missed steps
+were its first three).
 """
 
 from __future__ import annotations
@@ -66,6 +70,7 @@ class PlantOptions:
     wait_for_recorder: bool = False
     status_period: float = 0.25
     settle: float = 2.0   # s, at most, for the agents' Enable=0 frames after the run (see Plant._settle)
+    first_answer: float = 2.0  # s, at most, realtime waits for every agent's answer to step 0 before its clock
     stop: threading.Event = field(default_factory=threading.Event)
 
 
@@ -443,6 +448,8 @@ class Plant:
                 done = self._apply_and_advance(k - 1, last_t, now)
             self._expected_step = k
             last_t = self._publish_perceptions(k, perception)[0]
+            if k == 0:
+                t0 = self._first_answers() - dt  # step 1's deadline is dt after the last answer
             if done is not None:
                 self._publish_truth(truth, bus, *done)
             if now >= next_status:
@@ -453,6 +460,18 @@ class Plant:
         self._read_frames(0.0)
         now = time.monotonic()
         self._publish_truth(truth, bus, *self._apply_and_advance(self.sc.steps, last_t, now))
+
+    def _first_answers(self) -> float:
+        """Wait until every live agent's command for step 0 is in, or ``first_answer`` s; return when."""
+        end = time.monotonic() + self.opts.first_answer
+        while not self.opts.stop.is_set():
+            with self._cond:
+                live = set(self.live)
+            now = time.monotonic()
+            if now >= end or all(self.drivers.last_step(rid - 1) == 0 for rid in live):
+                return now
+            self._read_frames(min(WATCH_PERIOD, end - now))
+        return time.monotonic()
 
     def _stats(self, wall: float, transport: str, cpu: float | None = None) -> schemas.PlantStats:
         frames = self._frames + self._frames_sent + self._flood_frames

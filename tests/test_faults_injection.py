@@ -257,7 +257,8 @@ def test_zenoh_delays_and_duplicates_in_lockstep_cost_time_only(tmp_path: Path) 
 def test_zenoh_reorder_in_lockstep(tmp_path: Path) -> None:
     faults = ('faults.zenoh=[{action="reorder", robots=[2], delay=1.3, start=0.4975, end=0.5025}, '
               '{action="reorder", keys=["control"], robots=[4], delay=0.3, start=0.25, end=0.3}]')
-    report = _run(tmp_path, "lockstep", 1.0, faults)
+    # 2 s: the run's last 300 steps outlast the 1.3 s hold (with 100 steps, a fast machine ended first).
+    report = _run(tmp_path, "lockstep", 2.0, faults)
     rec = Recording(tmp_path)
     held = _injected(_events(rec))["zenoh.reorder"]
     assert report["faults_injected"] == {"zenoh.reorder": held}

@@ -9,6 +9,7 @@ one holding everything but the last second; SIGTERM finalizes the file itself.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import threading
 import time
@@ -32,8 +33,13 @@ pytestmark = pytest.mark.distributed
 
 @pytest.fixture(scope="module")
 def lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 2 s run, made twice into one directory: the second with --force replaces the first."""
     out = tmp_path_factory.mktemp("lockstep")
-    assert main(["run", str(SCENARIOS / "formation.toml"), "-o", str(out), "-q", "--set", "duration=2"]) == 0
+    args = ["run", str(SCENARIOS / "formation.toml"), "-o", str(out), "-q", "--set", "duration=2"]
+    assert main([*args, "--set", "duration=1"]) == 0
+    assert main(args) == 2  # error: ... already holds a run
+    assert main([*args, "--force"]) == 0
+    assert Recording(out).scenario.duration == 2.0
     return out
 
 
@@ -138,10 +144,13 @@ def test_a_recorder_stopped_with_sigterm_finalizes_its_file(views_on_stop: int, 
     launcher.recorder_args = ["--views-on-stop", str(views_on_stop)]
     stopped = threading.Event()
     signalled: list[float] = []
+    niceness: list[int] = []
 
     def on_status(st: schemas.PlantStatus) -> None:
         if st.step > 400 and not stopped.is_set():
             stopped.set()
+            niceness.append(os.getpriority(os.PRIO_PROCESS, launcher.recorder.proc.pid) - os.getpriority(
+                os.PRIO_PROCESS, 0))
             signalled.append(time.monotonic())
             launcher.recorder.proc.send_signal(signal.SIGTERM)
 
@@ -160,6 +169,7 @@ def test_a_recorder_stopped_with_sigterm_finalizes_its_file(views_on_stop: int, 
     finally:
         launcher.stop_all()
     assert launcher.recorder.proc.returncode == 0
+    assert niceness == [10]  # formation record --nice's default: the plant and the agents go first
     assert took < 2.0, f"the recorder took {took:.2f} s to finish after SIGTERM"
     rec = Recording(tmp_path)  # finished: summary and index present
     assert rec.message_count and rec.message_count > 400

@@ -48,8 +48,10 @@ def _progress(console: Console, quiet: bool, unit: str = "steps") -> Progress:
 
 def _run_dir(out: Path | None, name: str, force: bool) -> Path:
     run_dir = out or Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    if (run_dir / "run.mcap").exists() and not force:
-        raise FileExistsError(f"{run_dir} already holds a run (run.mcap): choose another --out or pass --force")
+    if (run_dir / "run.mcap").exists():
+        if not force:
+            raise FileExistsError(f"{run_dir} already holds a run (run.mcap): choose another --out or pass --force")
+        (run_dir / "run.mcap").unlink()  # the recorder of a distributed run refuses a file that exists
     run_dir.mkdir(parents=True, exist_ok=True)
     return run_dir
 
@@ -250,6 +252,17 @@ def cmd_plant(args: argparse.Namespace) -> int:
             audit.close()
 
 
+def _niceness(text: str) -> int:
+    """A --nice value: 0..19 (raising a process's priority needs privileges no run should have)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 0 <= n <= 19:
+        raise argparse.ArgumentTypeError(f"{n}: a niceness 0..19 (0 keeps the priority)")
+    return n
+
+
 def _digest(args: argparse.Namespace) -> str | None:
     """The --scenario-digest of an agent or recorder (None: take the plant's reply), UsageError if malformed."""
     try:
@@ -283,6 +296,8 @@ def cmd_record(args: argparse.Namespace) -> int:
                            boot_timeout=args.boot_timeout, scenario_digest=_digest(args),
                            **({} if args.views_on_stop is None else {"views_on_stop": args.views_on_stop}))
     stop_on_signals(opts.stop)
+    if args.nice:
+        os.nice(args.nice)
     return RecorderNode(opts).run()
 
 
@@ -834,6 +849,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stopped by SIGTERM or Ctrl-C, still write the Foxglove views of up to N truths (default "
                         "6000, 30 s of a run: about 0.7 s); beyond, the file is finished without them and "
                         "formation recover adds them")
+    p.add_argument("--nice", type=_niceness, default=10, metavar="N",
+                   help="lower the recorder's CPU priority by N (default 10; 0 keeps it): on a busy machine the "
+                        "plant and the agents, which have deadlines, go first; the recorder's queues hold what "
+                        "waits meanwhile (as one runs ros2 bag record)")
     _digest_arg(p)
     runtime_args(p, "recorder")
     p.set_defaults(func=cmd_record)
