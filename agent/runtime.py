@@ -11,6 +11,7 @@ over (its steps begin again below the last one acted on): then the controller st
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import threading
@@ -196,6 +197,8 @@ class Agent:
             # Announced only once it can hear its perception: the plant starts on these tokens.
             token = session.liveliness().declare_token(self.keys.alive("agent", self.id))
             self._set_state("waiting", "waiting for the plant's first perception")
+            gc.collect()
+            gc.freeze()  # what boot made is never scanned again: a full collection of it took 24 ms, 5 steps
             last_seen = time.monotonic()  # when the last acceptable perception came (or the start)
             next_status = last_seen + o.status_period
             next_watch = last_seen

@@ -20,6 +20,7 @@ SIGTERM/Ctrl-C.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 from collections import deque
@@ -227,6 +228,8 @@ class RecorderNode:
             token = session.liveliness().declare_token(self.keys.alive("recorder", "recorder"))
             meta = {"mode": "distributed", "run": o.run, "can": transport, **o.metadata}
             log.info("recorder: run %s -> %s (CAN %s)", o.run, o.out, transport)
+            gc.collect()
+            gc.freeze()  # what boot made is never scanned again (a full collection of it: tens of ms)
             with Recorder(o.out, sc, metadata=meta) as rec:
                 self._truths = TruthSpool()
                 quiet_since = None

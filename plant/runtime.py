@@ -22,6 +22,7 @@ were its first three).
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import threading
@@ -248,6 +249,8 @@ class Plant:
             database()  # load the DBC before the first step, not inside its deadline
             self.channel = getattr(bus, "channel", None) or getattr(bus, "channel_info", "can")
             log.info("plant: run %s, %d robots, %s, CAN %s", o.run, sc.n, o.mode, transport)
+            gc.collect()
+            gc.freeze()  # what boot made is never scanned again: a full collection of it took 24 ms, 5 steps
             start = time.monotonic()
             self._wait_for_agents(status)
             if o.stop.is_set():
