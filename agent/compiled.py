@@ -7,7 +7,8 @@ the kernel's source builds it with ``numba.pycc`` (about 10 s, said on stderr), 
 file lock, so that agents started together build it once; the launcher and ``formation
 sim`` build it before anything starts. Where it cannot be built (no C compiler, a numba
 without pycc, a cache that cannot be written) the same functions run under numba's JIT
-instead, cached by numba, with a warning: the same source and the same arithmetic
+instead, cached by numba, with a warning, once: a marker file beside where the module would
+be sends later processes to the JIT at once. The same source and the same arithmetic
 (tests/test_control_reference.py runs both).
 
 ``FORMATION_KERNEL=jit`` chooses the JIT; ``FORMATION_CACHE_DIR`` the cache (default
@@ -68,10 +69,12 @@ def module_path() -> Path:
 
 def _build(path: Path) -> None:
     """Compile every entry point of agent.kernel into the extension module ``path`` (atomically)."""
-    compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    compiler = (os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc").split()[0]  # as distutils picks
     if shutil.which(compiler) is None:  # known before numba spends seconds on the machine code
         raise KernelBuildError(f"no C compiler ({compiler}) to link the module")
-    from numba.pycc import CC
+    with warnings.catch_warnings():  # pycc's pending deprecation: agent.compiled falls back to the JIT without it
+        warnings.simplefilter("ignore")
+        from numba.pycc import CC
 
     from . import kernel
 
@@ -129,8 +132,19 @@ def _load_jit() -> SimpleNamespace:
 
 
 def _jit_marker() -> Path:
-    """Left by :func:`prepare` where the module cannot be built: later processes go to the JIT at once."""
+    """Left where the module could not be built: later processes go to the JIT at once (delete it to retry)."""
     return module_path().with_suffix(".jit")
+
+
+def _no_build(err: KernelBuildError) -> None:
+    """Say why the JIT runs instead, once per machine: the marker keeps later processes from trying again."""
+    marker = _jit_marker()
+    log.warning("%s; the JIT runs the same code instead (0.8 s more to start each process; delete %s to try "
+                "building again)", err, marker)
+    try:
+        marker.write_text(f"{err}\n")
+    except OSError:
+        pass
 
 
 def prepare() -> None:
@@ -138,12 +152,8 @@ def prepare() -> None:
     try:
         build()
     except KernelBuildError as err:
-        log.warning("%s; warming numba's JIT cache instead", err)
+        _no_build(err)
         _load_jit()
-        try:
-            _jit_marker().write_text(f"{err}\n")
-        except OSError:
-            pass
 
 
 def load() -> ModuleType | SimpleNamespace:
@@ -152,5 +162,5 @@ def load() -> ModuleType | SimpleNamespace:
         try:
             return _load_aot()
         except KernelBuildError as err:
-            log.warning("%s; running it under numba's JIT instead (slower to start)", err)
+            _no_build(err)
     return _load_jit()

@@ -23,7 +23,7 @@ import zenoh
 
 from ..bus import checks, schemas
 from ..bus.can_bus import open_can_bus
-from ..bus.can_frames import database
+from ..bus.can_frames import BAUDRATE, database
 from ..bus.faults import CanFaults, FaultyPublisher, Injector
 from ..bus.keys import Keys
 from ..bus.meta import InfoServer, describe
@@ -47,6 +47,7 @@ class AgentOptions:
     run: str
     zenoh: ZenohOptions
     can: str = "auto"
+    bitrate: int = BAUDRATE  # of the CAN bus: the Zenoh transport's sender keeps to it
     perception_timeout: float = 0.25
     safe_stop_period: float = 0.02
     status_period: float = 0.5
@@ -184,7 +185,8 @@ class Agent:
                 self._can_faults = injector.can
             database()  # load the DBC now, not inside the first step's deadline
             # Send-only: nothing here reads the driver's status, so none of it is delivered.
-            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session, receive=False)
+            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session, receive=False,
+                                          bitrate=o.bitrate)
             log.info("robot %d: CAN transport %s", self.id, transport)
             info.update(can=transport)
             sub = session.declare_subscriber(self.keys.perception(self.id), self._on_perception)

@@ -86,6 +86,7 @@ class RecorderOptions:
     out: Path
     zenoh: ZenohOptions
     can: str = "auto"
+    bitrate: int = BAUDRATE  # of the CAN bus: the Zenoh transport's emulated wire, the bus-load figures
     drain: float = 0.5
     boot_timeout: float = 60.0
     scenario_digest: str | None = None  # take only the plant's scenario with this sha256 (Scenario.digest)
@@ -213,7 +214,7 @@ class RecorderNode:
                     for key in self.keys.recorded]
             self.processes[("recorder", "recorder")] = me
             alive = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True)
-            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session)
+            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session, bitrate=o.bitrate)
             info.update(can=transport)
             self._q.append(("meta", "recorder/recorder", info.info, time.time_ns(), None))
             channel = str(getattr(bus, "channel", None) or "can")

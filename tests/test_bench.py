@@ -208,6 +208,22 @@ def test_bench_scale_quick_writes_figures_with_baselines(tmp_path: Path) -> None
     assert main(["bench", "--only", "scale,warp", "-o", str(out)]) == 2
 
 
+@pytest.mark.distributed
+def test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_round_trip(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--only", "lockstep", "--quick", "--agents", "2", "-o", str(out), "-q"]) == 0
+    result = json.loads(out.read_text())
+    assert result["errors"] == {}
+    figures = {f["name"]: f for f in result["figures"]}
+    assert set(figures) == {"lockstep steps/s, 2 agents", "lockstep CPU per step, all processes, 2 agents",
+                            "start-up, launcher to first step, 2 agents"}
+    for f in figures.values():
+        assert f["value"] > 0 and f["baseline"] > 0 and f["ratio"] > 0, f
+    cpu = figures["lockstep CPU per step, all processes, 2 agents"]["detail"]["by_process"]
+    assert set(cpu) == {"plant", "recorder", "agents", "total"} and all(v > 0 for v in cpu.values())
+    assert 0.5 < figures["start-up, launcher to first step, 2 agents"]["value"] < 60
+
+
 def test_the_dbc_codec_is_measured_against_cantools() -> None:
     """formation bench --only can has the codec's frames/s beside cantools' for the same signals."""
     from formation.tools.bench import codec_rate

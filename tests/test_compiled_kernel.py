@@ -55,3 +55,10 @@ def test_a_cache_that_cannot_be_written_gives_the_jit_and_says_why(tmp_path: Pat
     (kind, numba_loaded, _), err = _done(_step(blocked / "cache"))
     assert (kind, numba_loaded) == ("jit", "True")
     assert "the control kernel could not be built into" in err and "JIT" in err
+
+
+def test_without_a_compiler_the_jit_runs_and_only_the_first_process_says_why(tmp_path: Path) -> None:
+    (kind, _, f1), err = _done(_step(tmp_path, CC="/nonexistent/cc"))
+    assert kind == "jit" and "no C compiler (/nonexistent/cc)" in err and "delete" in err
+    (kind, _, again), err = _done(_step(tmp_path, CC="/nonexistent/cc"))
+    assert (kind, again, err) == ("jit", f1, "")

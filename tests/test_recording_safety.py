@@ -38,8 +38,15 @@ def lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     args = ["run", str(SCENARIOS / "formation.toml"), "-o", str(out), "-q", "--set", "duration=2"]
     assert main([*args, "--set", "duration=1"]) == 0
     assert main(args) == 2  # error: ... already holds a run
-    assert main([*args, "--force"]) == 0
-    assert Recording(out).scenario.duration == 2.0
+    assert main([*args, "--force", "--bitrate", "1000000"]) == 0
+    rec = Recording(out)
+    assert rec.scenario.duration == 2.0
+    # --bitrate reaches every process: the plant's and the recorder's emulated wires, the agents' pacing
+    stats = [r.message for r in rec.messages(["plant/stats"])][0]
+    assert [c.bitrate for c in stats.can] == [1_000_000]
+    assert [c["bitrate"] for c in json.loads(rec.metadata["recorder"]["can"])] == [1_000_000]
+    for who in ["agent/1", "agent/5", "recorder/recorder"]:
+        assert json.loads(rec.metadata[f"process/{who}"]["options"])["bitrate"] == 1_000_000, who
     return out
 
 
@@ -95,11 +102,11 @@ def test_every_process_describes_itself_and_the_config_and_dbc_are_attached(lock
     assert config["agent/2"]["options"]["robot_id"] == 2
 
 
-def _launch(tmp_path: Path, duration: float) -> Launcher:
+def _launch(tmp_path: Path, duration: float, mode: str = "lockstep") -> Launcher:
     path = SCENARIOS / "formation.toml"
     sets = [f"duration={duration}"]
     sc, _ = read_scenario(path, sets)
-    return Launcher(path, sc, sets, tmp_path, mode="lockstep", can="auto")
+    return Launcher(path, sc, sets, tmp_path, mode=mode, can="auto")
 
 
 def test_a_recorder_killed_with_sigkill_is_recovered_up_to_the_last_second(tmp_path: Path) -> None:
@@ -136,11 +143,11 @@ def test_a_recorder_killed_with_sigkill_is_recovered_up_to_the_last_second(tmp_p
     assert rec.scenario.n == 5 and DBC_ATTACHMENT in rec.attachment_names
 
 
-@pytest.mark.parametrize("views_on_stop", [10_000, 100])
-def test_a_recorder_stopped_with_sigterm_finalizes_its_file(views_on_stop: int, tmp_path: Path) -> None:
+@pytest.mark.parametrize("mode, views_on_stop", [("lockstep", 10_000), ("realtime", 100)])
+def test_a_recorder_stopped_with_sigterm_finalizes_its_file(mode: str, views_on_stop: int, tmp_path: Path) -> None:
     """Within its --views-on-stop the file gets its Foxglove views; beyond, it is finished without them, and
-    formation recover adds them."""
-    launcher = _launch(tmp_path, 20)
+    formation recover adds them. In realtime the recorder runs at nice 10, in lockstep at the others' priority."""
+    launcher = _launch(tmp_path, 20, mode)
     launcher.recorder_args = ["--views-on-stop", str(views_on_stop)]
     stopped = threading.Event()
     signalled: list[float] = []
@@ -169,7 +176,7 @@ def test_a_recorder_stopped_with_sigterm_finalizes_its_file(views_on_stop: int, 
     finally:
         launcher.stop_all()
     assert launcher.recorder.proc.returncode == 0
-    assert niceness == [10]  # formation record --nice's default: the plant and the agents go first
+    assert niceness == [10 if mode == "realtime" else 0]
     assert took < 2.0, f"the recorder took {took:.2f} s to finish after SIGTERM"
     rec = Recording(tmp_path)  # finished: summary and index present
     assert rec.message_count and rec.message_count > 400

@@ -236,7 +236,16 @@ def _ping_key(run: str) -> str:
     return f"formation/{run}/bench/ping"
 
 
-def echo(connect: str, run: str, rid: int) -> int:
+def bitrate_for(n: int) -> int:
+    """The CAN bitrate of the runs with n agents, the bare ones too: 500 kbit/s up to 5, else classic CAN's 1 Mbit/s.
+
+    10 robots' commands and drivers' status frames at 200 Hz are 4,000 frames/s, 89-108 % of a
+    500 kbit/s bus: no software could keep such a run's deadlines (formation run warns of it).
+    """
+    return 500_000 if n <= 5 else 1_000_000
+
+
+def echo(connect: str, run: str, rid: int, bitrate: int = 500_000) -> int:
     """An agent without a controller: every ping is answered with one message and one CAN frame."""
     import can
 
@@ -249,7 +258,7 @@ def echo(connect: str, run: str, rid: int) -> int:
     stop_on_signals(stop, [signal.SIGTERM])
     keys = Keys(run)
     session = open_session(client_options(connect, timeout=60.0))
-    bus = ZenohCanBus(CHANNEL, run=run, session=session, receive=False)  # as the agent's
+    bus = ZenohCanBus(CHANNEL, run=run, session=session, receive=False, bitrate=bitrate)  # as the agent's
     inbox: queue.Queue[bytes] = queue.Queue()
     sub = session.declare_subscriber(_ping_key(run), lambda s: inbox.put(s.payload.to_bytes()))
     pong = NumberedPublisher(session, f"{keys.root}/bench/pong/{rid}")
@@ -282,7 +291,7 @@ def echo(connect: str, run: str, rid: int) -> int:
 
 
 def bare_driver(listen: str, run: str, robots: int, steps: int, mode: str, dt: float = DT,
-                timeout: float = 1.0, boot_timeout: float = 120.0) -> dict:
+                timeout: float = 1.0, boot_timeout: float = 120.0, bitrate: int = 500_000) -> dict:
     """The plant without a world: put one ping per step, collect N CAN frames; timing as the plant's."""
     from ..bus.keys import Keys
     from ..bus.session import open_session, router_options
@@ -293,7 +302,7 @@ def bare_driver(listen: str, run: str, robots: int, steps: int, mode: str, dt: f
 
     keys = Keys(run)
     session = open_session(router_options(listen))
-    bus = ZenohCanBus(CHANNEL, run=run, session=session,
+    bus = ZenohCanBus(CHANNEL, run=run, session=session, bitrate=bitrate,
                       can_filters=[command_filter(i) for i in range(1, robots + 1)])
     ping = session.declare_publisher(_ping_key(run), congestion_control=zenoh.CongestionControl.BLOCK)
     cond = threading.Condition()
@@ -335,6 +344,7 @@ def bare_driver(listen: str, run: str, robots: int, steps: int, mode: str, dt: f
                     break
             if time.monotonic() > deadline:
                 raise TimeoutError("the echo processes do not answer")
+        first = time.time()  # the first round trip through every echo: the bare start-up ends here
         timeouts = missed = 0
         cpu0 = time.process_time()
         t0 = time.monotonic()
@@ -370,7 +380,7 @@ def bare_driver(listen: str, run: str, robots: int, steps: int, mode: str, dt: f
         session.close()
     per_robot = [_percentiles(lat) for lat in latency]
     return {"mode": mode, "robots": robots, "steps": steps, "wall_s": wall, "steps_per_s": steps / wall,
-            "timeouts": timeouts, "missed": missed, "cpu_s": {"driver": cpu},
+            "timeouts": timeouts, "missed": missed, "cpu_s": {"driver": cpu}, "first_round_trip": first,
             "latency_ms": [{"p50": a, "p99": b, "max": c} for a, b, c in per_robot]}
 
 
@@ -769,20 +779,21 @@ class Bench:
 
     def _launch(self, n: int, mode: str, duration: float, tag: str, profile: bool = False) -> dict:
         """One ``formation run`` of the lattice scenario with n agents; PlantStats and CPU of its processes."""
-        from ..bus.recording import STATS_TOPIC, Recording
+        from ..bus.recording import STATS_TOPIC, TRUTH_TOPIC, Recording
         from ..bus.scenario import read_scenario
         from .launcher import Launcher, ProcessSpawn
 
         overrides = [f"formation.lattice.count={n}", f"duration={duration!r}"]
         sc, _ = read_scenario(SCENARIO, overrides)
         run_dir = self.work / f"{tag}-{mode}-{n}"
-        launcher = Launcher(SCENARIO, sc, overrides, run_dir, mode=mode, can=f"zenoh:{CHANNEL}")
+        launcher = Launcher(SCENARIO, sc, overrides, run_dir, mode=mode, can=f"zenoh:{CHANNEL}",
+                            bitrate=bitrate_for(n))
         if profile:
             launcher.spawner = _ProfileSpawn(run_dir / "profiles", tuple(PROFILE_TARGETS))
         else:
             launcher.spawner = ProcessSpawn()
         sampler = CpuSampler(lambda: {c.name: c.proc.pid for c in launcher.children})
-        t0 = time.monotonic()
+        t0, started = time.monotonic(), time.time()
         try:
             launcher.start()
             launcher.supervise(lambda st: sampler.on_state(st.state))
@@ -790,12 +801,15 @@ class Bench:
             launcher.stop_all()
         wall = time.monotonic() - t0
         stats = None
-        for r in Recording(run_dir / "run.mcap").messages([STATS_TOPIC]):
+        recording = Recording(run_dir / "run.mcap")
+        for r in recording.messages([STATS_TOPIC]):
             stats = r.message
         if stats is None:
             raise RuntimeError(f"{run_dir}: no plant/stats in the recording")
+        first = next(iter(recording.raw_messages([TRUTH_TOPIC])), None)
         out = {"stats": stats, "cpu_s": sampler.used(), "cpu_wall_s": sampler.t_end - sampler.t_start,
-               "wall_s": wall, "run_dir": str(run_dir)}
+               "wall_s": wall, "run_dir": str(run_dir),
+               "startup_s": None if first is None else first[2].log_time / 1e9 - started}
         if profile:
             out["profiles"] = {name: _read_profile(path) for name, path in
                                sorted((p.stem, p) for p in (run_dir / "profiles").glob("*.prof"))}
@@ -808,11 +822,13 @@ class Bench:
         run = f"bench-{secrets.token_hex(4)}"
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         kids = Children(self.work / f"bare-{mode}-{n}")
+        started = time.time()
         try:
-            driver = kids.start("driver", _python("_bare", endpoint, run, str(n), str(steps), mode),
+            bitrate = str(bitrate_for(n))
+            driver = kids.start("driver", _python("_bare", endpoint, run, str(n), str(steps), mode, bitrate),
                                 stdout=subprocess.PIPE)
             for i in range(1, n + 1):
-                kids.start(f"echo-{i}", _python("_echo", endpoint, run, str(i)))
+                kids.start(f"echo-{i}", _python("_echo", endpoint, run, str(i), bitrate))
             out, _ = driver.communicate(timeout=600)
             if driver.returncode != 0:
                 raise RuntimeError(f"bare {mode} {n}: driver failed:\n{kids.tail('driver')}")
@@ -826,6 +842,7 @@ class Bench:
                 result["cpu_s"][f"echo-{i}"] = _json_line(kids.tail(f"echo-{i}", 3))["cpu_s"]
             except (RuntimeError, ValueError, KeyError):
                 pass
+        result["startup_s"] = result["first_round_trip"] - started
         return result
 
     def item_lockstep(self) -> None:
@@ -845,6 +862,7 @@ class Bench:
                 goal=">= 0.5x bare" if n == 5 else None,
                 met=rate >= 0.5 * bare["steps_per_s"] if n == 5 else None,
                 detail={"timeouts": sum(r.timeouts for r in st.robots), "bare_timeouts": bare["timeouts"],
+                        "bitrate": bitrate_for(n),
                         "cpu_ms_per_step": cpu, "bare_cpu_ms_per_step": bare_cpu, "wall_s": st.wall_s}))
             limit = LOCKSTEP_CPU_GOAL if n <= 5 else LOCKSTEP_CPU_GOAL_LARGE
             self.figures.append(Figure(
@@ -853,6 +871,11 @@ class Bench:
                 goal=f"<= {limit:g}x bare", met=cpu["total"] <= limit * bare_cpu["total"],
                 detail={"by_process": cpu, "bare_by_process": bare_cpu,
                         "budget_x_bare": {"recorder": 0.4, "plant": 0.5, "one agent": 0.2}}))
+            if run["startup_s"] is not None:
+                self.figures.append(Figure(
+                    "lockstep", f"start-up, launcher to first step, {n} agents", run["startup_s"], "s",
+                    f"bare: {n} echo processes and the driver started to their first round trip",
+                    bare["startup_s"], ratio_is="value / baseline"))
         if self.opts.profile:  # a run of its own: profiling slows what it watches
             n = self.agents[0]
             self.progress("lockstep", f"formation run --mode lockstep, {n} agents, plant and agent 1 under cProfile")
@@ -901,7 +924,7 @@ class Bench:
                 ratio=(share / bshare) if bshare else None,
                 goal=miss_goal,
                 met=(share < 0.001) if n == 5 else (share < 0.01) if n == 10 else None,
-                detail={"missed": missed, "steps": st.steps, "bare_missed": bare["missed"],
+                detail={"missed": missed, "steps": st.steps, "bare_missed": bare["missed"], "bitrate": bitrate_for(n),
                         "duration_s": duration, "cpu_ms_per_step": cpu_per_step(run["cpu_s"], st.steps),
                         "bare_cpu_ms_per_step": cpu_per_step(bare["cpu_s"], bare["steps"]),
                         "can_frames_per_s": st.can[0].frames_per_s if st.can else None}))
@@ -1208,9 +1231,9 @@ def _helper(argv: list[str]) -> int:
     elif name == "_can-pair":  # inside UML: the kind asked for and the virtual baseline
         out = {args[0]: can_rate(args[0], int(args[1])), "virtual": can_rate("virtual", int(args[1]))}
     elif name == "_echo":
-        return echo(args[0], args[1], int(args[2]))
+        return echo(args[0], args[1], int(args[2]), int(args[3]))
     elif name == "_bare":
-        out = bare_driver(args[0], args[1], int(args[2]), int(args[3]), args[4])
+        out = bare_driver(args[0], args[1], int(args[2]), int(args[3]), args[4], bitrate=int(args[5]))
     elif name == "_flood":
         out = flood(args[0], args[1], int(args[2]), int(args[3]), args[4])
     elif name == "_count":

@@ -252,6 +252,23 @@ def cmd_plant(args: argparse.Namespace) -> int:
             audit.close()
 
 
+def _bitrate(text: str) -> int:
+    """A --bitrate value: classic CAN's 1..1000000 bit/s."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of bit/s") from None
+    if not 0 < n <= 1_000_000:
+        raise argparse.ArgumentTypeError(f"{n}: classic CAN runs at 1..1000000 bit/s")
+    return n
+
+
+def _bitrate_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--bitrate", type=_bitrate, default=500_000, metavar="BIT/S",
+                   help="the CAN bus's bitrate (default 500000, the DBC's): the Zenoh transport's emulated wire "
+                        "and the bus-load figures; a SocketCAN interface has its own (ip link ... bitrate)")
+
+
 def _niceness(text: str) -> int:
     """A --nice value: 0..19 (raising a process's priority needs privileges no run should have)."""
     try:
@@ -278,6 +295,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     _setup_logging()
     sc = read_scenario(args.scenario, args.set)[0] if args.scenario else None
     opts = AgentOptions(robot_id=args.id, run=args.run, zenoh=_zenoh_options(args, "agent"), can=args.can,
+                        bitrate=args.bitrate,
                         perception_timeout=args.perception_timeout, scenario=sc, boot_timeout=args.boot_timeout,
                         on_plant_loss=args.on_plant_loss, plant_loss_timeout=args.plant_loss_timeout,
                         scenario_digest=_digest(args))
@@ -293,6 +311,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     if args.output.exists() and not args.force:
         raise FileExistsError(f"{args.output} exists: choose another -o or pass --force")
     opts = RecorderOptions(run=args.run, out=args.output, zenoh=_zenoh_options(args, "recorder"), can=args.can,
+                           bitrate=args.bitrate,
                            boot_timeout=args.boot_timeout, scenario_digest=_digest(args),
                            **({} if args.views_on_stop is None else {"views_on_stop": args.views_on_stop}))
     stop_on_signals(opts.stop)
@@ -355,7 +374,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(why)
     run_dir = _run_dir(args.out, sc.name, args.force)
     launcher = Launcher(args.scenario, sc, overrides, run_dir, mode=args.mode, can=args.can, secure=args.secure,
-                        lockstep_timeout=args.lockstep_timeout)
+                        lockstep_timeout=args.lockstep_timeout, bitrate=args.bitrate)
     if args.spawn == "container":
         launcher.use_containers(args.image)
         if not args.quiet:
@@ -753,6 +772,7 @@ def build_parser() -> argparse.ArgumentParser:
                                              f"else {DEFAULT_ENDPOINT})")
         p.add_argument("--zenoh-config", type=Path, help="JSON5 Zenoh config to start from (TLS, access control); "
                                                          "multicast scouting and gossip stay off")
+        _bitrate_arg(p)
         p.add_argument("--boot-timeout", type=float, default=60.0, help="seconds to wait for the other processes")
 
     p = sub.add_parser("run", help="run a scenario distributed: plant, recorder and one agent process per robot")
@@ -764,6 +784,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "by default the plant waits for every live agent however long, sending the perception "
                         f"again every {RESEND:g} s, so the run equals formation sim however slow the machine")
     p.add_argument("--can", default="auto", help="CAN bus for the wheel-force frames (see formation agent --help)")
+    _bitrate_arg(p)
     p.add_argument("--spawn", choices=["process", "container"], default="process",
                    help="process: each child a local process; container: each a 'docker run' of --image "
                         "(host network, the run directory bind-mounted)")
@@ -818,7 +839,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", type=Path, help="scenario TOML file")
     _set_arg(p)
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
-    p.add_argument("--bitrate", type=int, default=500_000, help="CAN bitrate for the bus-load figures (bit/s)")
     p.add_argument("--watchdog", type=float, default=0.05, help="motor-driver watchdog, s without a valid command")
     p.add_argument("--lockstep-timeout", type=float, default=None, metavar="S",
                    help="lockstep: give up on a step's missing commands after S s (default: wait for every live agent)")
@@ -849,10 +869,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stopped by SIGTERM or Ctrl-C, still write the Foxglove views of up to N truths (default "
                         "6000, 30 s of a run: about 0.7 s); beyond, the file is finished without them and "
                         "formation recover adds them")
-    p.add_argument("--nice", type=_niceness, default=10, metavar="N",
-                   help="lower the recorder's CPU priority by N (default 10; 0 keeps it): on a busy machine the "
-                        "plant and the agents, which have deadlines, go first; the recorder's queues hold what "
-                        "waits meanwhile (as one runs ros2 bag record)")
+    p.add_argument("--nice", type=_niceness, default=0, metavar="N",
+                   help="lower the recorder's CPU priority by N (0..19, default 0): on a busy machine the plant and "
+                        "the agents, which have deadlines, then go first and the recorder's queues hold what waits "
+                        "(formation run --mode realtime gives 10); in lockstep it must keep pace")
     _digest_arg(p)
     runtime_args(p, "recorder")
     p.set_defaults(func=cmd_record)

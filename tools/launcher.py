@@ -33,7 +33,7 @@ from pathlib import Path
 
 from ..agent import compiled
 from ..bus import checks, schemas
-from ..bus.can_frames import NODES
+from ..bus.can_frames import BAUDRATE, NODES
 from ..bus.keys import Keys
 from ..bus.scenario import Scenario
 from ..bus.security import RunSecurity, load_config, write_run_security
@@ -43,6 +43,10 @@ from .process_faults import PLANT_LOSS_TIMEOUT, ProcessFaults, lease_settings, w
 
 PR_SET_PDEATHSIG = 1
 RECORDER_GRACE = 15.0  # s the recorder may take to finalize after the plant ends
+# The recorder's niceness in realtime: the plant and the agents have deadlines, it has queues. Not in lockstep,
+# where the others take every cycle they can and a recorder at nice 10 fell so far behind that it did not
+# finish within 15 s of the plant (in user-mode Linux, one CPU).
+RECORDER_NICE = 10
 BOOT_TIMEOUT = 60.0  # s the plant and recorder may take to come up before the agents start
 DEFAULT_IMAGE = "formation:latest"
 CONTAINER_LABEL = "formation.run"  # its value is the run id, on every container of a run
@@ -218,13 +222,15 @@ class Launcher:
     """Starts and supervises the processes of one distributed run."""
 
     def __init__(self, scenario_path: Path, sc: Scenario, overrides: list[str], run_dir: Path, *,
-                 mode: str, can: str, secure: bool = False, lockstep_timeout: float | None = None) -> None:
+                 mode: str, can: str, secure: bool = False, lockstep_timeout: float | None = None,
+                 bitrate: int = BAUDRATE) -> None:
         self.scenario_path = scenario_path
         self.sc = sc
         self.overrides = overrides
         self.run_dir = run_dir
         self.mode = mode
         self.can = can
+        self.bitrate = bitrate  # every process's: the Zenoh transport's emulated wire, the bus-load figures
         self.lockstep_timeout = lockstep_timeout
         self.digest = sc.digest()  # every child takes only this scenario from the plant
         self.run_id = f"{sc.name[:64 - RUN_ID_SUFFIX]}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
@@ -295,7 +301,7 @@ class Launcher:
         if isinstance(self.spawner, ProcessSpawn):  # containers bring their own (docker/Dockerfile)
             compiled.prepare()  # the agents' control law, built here once for all of them if it is not yet
         sets = [a for s in self.overrides for a in ("--set", s)]
-        common = ["--run", self.run_id, "--can", self.can]
+        common = ["--run", self.run_id, "--can", self.can, "--bitrate", str(self.bitrate)]
         digest = ["--scenario-digest", self.digest]
         self.plant = self._spawn("plant", ["plant", str(self.scenario_path), *sets, *common, "--listen",
                                            self.endpoint, "--mode", self.mode, "--wait-for-recorder",
@@ -303,7 +309,9 @@ class Launcher:
                                              if self.lockstep_timeout is not None else []),
                                            *self._config("plant")])
         self.recorder = self._spawn("recorder", ["record", *common, *digest, "--connect", self.endpoint,
-                                                 "-o", str(self.run_dir / "run.mcap"), *self.recorder_args,
+                                                 "-o", str(self.run_dir / "run.mcap"),
+                                                 "--nice", str(RECORDER_NICE if self.mode == "realtime" else 0),
+                                                 *self.recorder_args,
                                                  *self._config("recorder")])
         self._follow()
         self._wait_for_recorder()
