@@ -345,6 +345,9 @@ class ZenohCanBus(can.BusABC):
         self.last_sender_timestamp: float | None = None
         """The sender's time.time() at send of the frame :meth:`recv` returned last."""
         self._sender = secrets.randbits(64)
+        # time.time() - time.monotonic(), once: two clocks read apart (a thread switch between the reads) made
+        # frame times that went backwards; with one offset they follow the wire's order.
+        self._wall_offset = time.time() - time.monotonic()
         self._times = frame_times(self.bitrate)
         self._wire = Wire(rx_backlog)
         # (payload, when the callback got it; None when polled) not yet through the wire
@@ -440,7 +443,7 @@ class ZenohCanBus(can.BusABC):
         if self._polled and not self._is_shutdown:
             self._pull()
         now = time.monotonic()
-        wall = time.time()
+        offset = self._wall_offset
         lag = self._lag
         while inbox:
             payload, got = inbox.popleft()
@@ -460,7 +463,7 @@ class ZenohCanBus(can.BusABC):
                 key = arbitration_key(can_id, True, bool(remote))
             else:
                 key = can_id << 21 | bool(remote) << 20
-            age = wall - sent  # how long ago it was sent: its arrival on the wire's clock is now - age
+            age = now - (sent - offset)  # how long ago it was sent: its arrival on the wire's clock is now - age
             if not 0.0 <= age <= RX_LAG:  # NaN, ahead of this clock or too far back
                 age = RX_LAG if age > RX_LAG else 0.0
             if age > self.lag_max:
@@ -554,10 +557,8 @@ class ZenohCanBus(can.BusABC):
                 self._waiting = False
         self.received += 1
         self.last_sender_timestamp = sent
-        wall = time.time()
-        won = wall - (time.monotonic() - start)
         msg = can.Message(
-            timestamp=max(won, sent) if sent <= wall else won,  # when it won the wire, not before it was sent
+            timestamp=start + self._wall_offset,  # when it won the wire: not before it was sent, by this clock
             arbitration_id=can_id,
             is_extended_id=bool(flags & FLAG_EXTENDED),
             is_remote_frame=bool(flags & FLAG_REMOTE),

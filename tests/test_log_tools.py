@@ -234,7 +234,10 @@ def test_export_and_info_of_a_distributed_run(tmp_path: Path) -> None:
     assert main(["run", str(SCENARIOS / "formation.toml"), "-o", str(run), "-q", "--no-plots",
                  "--set", "duration=0.3"]) == 0
     rec = Recording(run)
-    frames = sorted((r.message for r in rec.messages(["can/can0"])), key=lambda f: f.t)
+    recorded = [r.message for r in rec.messages(["can/can0"])]
+    # Frame times follow the wire's order (two clock reads per frame once made them go back a little).
+    assert all(a.t <= b.t for a, b in zip(recorded, recorded[1:]))
+    frames = sorted(recorded, key=lambda f: f.t)
     assert len(frames) >= 2 * 5 * 61, "a command and a status per robot and step"
     for suffix in (".log", ".blf"):
         out = tmp_path / f"run{suffix}"
