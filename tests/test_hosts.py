@@ -246,7 +246,9 @@ def test_link_cut_realtime_safe_stop_watchdog_and_resume(tmp_path: Path) -> None
 def test_link_cut_lockstep_pauses_and_stays_equal_to_sim(tmp_path: Path) -> None:
     """Lockstep with a lockstep timeout longer than the cut: the plant waits, the run still equals sim."""
     links, pids = _links(), []
-    sets = ["duration=4"]
+    # 8 s: the run must outlast the cut and the 2 s look at the connections after it (with the compiled
+    # control law, 4 s of lockstep ended first: no connection left to compare).
+    sets = ["duration=8"]
     patient = ["--perception-timeout", "5.0"]  # the others see no perception while the plant waits
     with Hosts(_host_names()) as hosts:
         run = _start(hosts, tmp_path / "run", "formation", sets=sets,
