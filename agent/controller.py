@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..bus.scenario import LatticeLinks, Scenario
-from .perception import OMEGA, THETA, V, X, Y, EdgeSubset, PerceptionBatch
+from .perception import THETA, EdgeSubset, PerceptionBatch
 from .potential import FloatArray, IntArray
 
 # Rows of the (8, B) block a control step fills (its output; the first three are the next step's memory),
@@ -280,7 +280,7 @@ def control_step(cfg: ControllerConfig, mem: ControllerState,
     np.tanh(q, out=q)  # numpy's own, as the law always had it (see agent.kernel)
     force, out, flags = np.empty((b, 2)), np.empty((8, b)), np.empty((3, b), dtype=bool)
     k.control(p.state, p.nb_owner, edges.K, dv.lead, dv.lead_K, p.ob_owner, edges.ob_K, diff, dist, q,
-                   mem.values, mem.tracking, dv.gains, cfg.use_ddphi, dv.translation_first, cfg.dt, force, out, flags)
+              mem.values, mem.tracking, dv.gains, cfg.use_ddphi, dv.translation_first, cfg.dt, force, out, flags)
     return _output(force, out, flags)
 
 
@@ -303,7 +303,7 @@ def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatAr
     state[:, THETA] = theta
     out, flags = np.empty((8, b)), np.empty((3, b), dtype=bool)
     dv = cfg.derived
-    load_kernel().law(state, np.ascontiguousarray(force, dtype=float), mem.values, mem.tracking, dv.gains, cfg.use_ddphi,
-               dv.translation_first, cfg.dt, out, flags)
+    load_kernel().law(state, np.ascontiguousarray(force, dtype=float), mem.values, mem.tracking, dv.gains,
+                      cfg.use_ddphi, dv.translation_first, cfg.dt, out, flags)
     o, mem = _output(np.asarray(force), out, flags)
     return o.phi, o.phi_held, o.dphi, o.ddphi, mem

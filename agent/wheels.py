@@ -24,7 +24,7 @@ def command(u: FloatArray, tau: FloatArray, wheel_base: FloatArray, limit: Float
     """
     u, tau, wheel_base, limit = np.broadcast_arrays(_f(u), _f(tau), _f(wheel_base), _f(limit))
     f1, f2, saturated = np.empty(len(u)), np.empty(len(u)), np.empty(len(u), dtype=bool)
-    load_kernel().wheels(_f(u), _f(tau), _f(wheel_base), _f(limit), mode != "clip", f1, f2, saturated)
+    load_kernel().wheels(u, tau, wheel_base, limit, mode != "clip", f1, f2, saturated)  # any layout will do
     return f1, f2, saturated
 
 
@@ -44,5 +44,5 @@ def translation_first(u: FloatArray, tau: FloatArray, wheel_base: FloatArray,
     """
     u, tau, wheel_base, limit = np.broadcast_arrays(_f(u), _f(tau), _f(wheel_base), _f(limit))
     u_c, tau_c = np.empty(len(u)), np.empty(len(u))
-    load_kernel().translation_first(_f(u), _f(tau), _f(wheel_base), _f(limit), u_c, tau_c)
+    load_kernel().translation_first(u, tau, wheel_base, limit, u_c, tau_c)
     return u_c, tau_c
