@@ -30,6 +30,23 @@ def test_a_lockstep_timeout_that_is_not_a_time_exits_2(tmp_path: Path, capsys) -
     assert not out.exists()
 
 
+def test_bitrate_niceness_and_views_on_stop_out_of_range_are_one_clear_error(tmp_path: Path, capsys) -> None:
+    import pytest
+
+    out = tmp_path / "x.mcap"
+    for argv, message in [
+        (["run", str(SCENARIOS / "formation.toml"), "--bitrate", "2000000"],
+         "argument --bitrate: 2000000 is not in 1..1000000 (bit/s of classic CAN)"),
+        (["agent", "--id", "1", "--bitrate", "nan"], "argument --bitrate: 'nan' is not a whole number"),
+        (["record", "-o", str(out), "--nice", "-3"], "argument --nice: -3 is not in 0..19 (a niceness; 0 keeps"),
+        (["record", "-o", str(out), "--views-on-stop", "-1"], "argument --views-on-stop: -1 is not in 0..1000000000"),
+    ]:
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        assert exit_.value.code == 2 and message in capsys.readouterr().err, argv
+    assert not out.exists()
+
+
 def test_existing_run_is_not_overwritten(tmp_path: Path, capsys) -> None:
     run = tmp_path / "run"
     run.mkdir()

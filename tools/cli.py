@@ -252,32 +252,24 @@ def cmd_plant(args: argparse.Namespace) -> int:
             audit.close()
 
 
-def _bitrate(text: str) -> int:
-    """A --bitrate value: classic CAN's 1..1000000 bit/s."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of bit/s") from None
-    if not 0 < n <= 1_000_000:
-        raise argparse.ArgumentTypeError(f"{n}: classic CAN runs at 1..1000000 bit/s")
-    return n
+def _whole(low: int, high: int, what: str):
+    """An argparse type: a whole number in low..high, else one error naming the range (``what`` says of what)."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if not low <= n <= high:
+            raise argparse.ArgumentTypeError(f"{n} is not in {low}..{high} ({what})")
+        return n
+    return parse
 
 
 def _bitrate_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--bitrate", type=_bitrate, default=500_000, metavar="BIT/S",
+    p.add_argument("--bitrate", type=_whole(1, 1_000_000, "bit/s of classic CAN"), default=500_000,
+                   metavar="BIT/S",
                    help="the CAN bus's bitrate (default 500000, the DBC's): the Zenoh transport's emulated wire "
                         "and the bus-load figures; a SocketCAN interface has its own (ip link ... bitrate)")
-
-
-def _niceness(text: str) -> int:
-    """A --nice value: 0..19 (raising a process's priority needs privileges no run should have)."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if not 0 <= n <= 19:
-        raise argparse.ArgumentTypeError(f"{n}: a niceness 0..19 (0 keeps the priority)")
-    return n
 
 
 def _digest(args: argparse.Namespace) -> str | None:
@@ -865,11 +857,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("record", help="the recorder process alone: the run's messages and CAN frames to MCAP")
     p.add_argument("-o", "--output", type=Path, required=True, help="MCAP file to write")
     p.add_argument("--force", action="store_true", help="overwrite --output")
-    p.add_argument("--views-on-stop", type=int, default=None, metavar="N",
+    p.add_argument("--views-on-stop", type=_whole(0, 10**9, "truths"), default=None, metavar="N",
                    help="stopped by SIGTERM or Ctrl-C, still write the Foxglove views of up to N truths (default "
                         "6000, 30 s of a run: about 0.7 s); beyond, the file is finished without them and "
                         "formation recover adds them")
-    p.add_argument("--nice", type=_niceness, default=0, metavar="N",
+    # 0..19: raising a process's priority needs privileges no run should have
+    p.add_argument("--nice", type=_whole(0, 19, "a niceness; 0 keeps the priority"), default=0, metavar="N",
                    help="lower the recorder's CPU priority by N (0..19, default 0): on a busy machine the plant and "
                         "the agents, which have deadlines, then go first and the recorder's queues hold what waits "
                         "(formation run --mode realtime gives 10); in lockstep it must keep pace")
