@@ -5,7 +5,8 @@ numba (which alone takes 0.3 s, and its JIT another 0.5 s to load cached code: t
 for each of a fleet's agents at start-up). The first process that finds no module for
 the kernel's source builds it with ``numba.pycc`` (about 10 s, said on stderr), under a
 file lock, so that agents started together build it once; the launcher and ``formation
-sim`` build it before anything starts. Where it cannot be built (no C compiler, a numba
+sim`` build it before anything starts. A module is loaded only if its bytes match the digest
+written beside it when it was built (a cut file would crash the loader): else it is built again. Where it cannot be built (no C compiler, a numba
 without pycc, a cache that cannot be written) the same functions run under numba's JIT
 instead, cached by numba, with a warning, once: a marker file beside where the module would
 be sends later processes to the JIT at once. The same source and the same arithmetic
@@ -18,6 +19,7 @@ be sends later processes to the JIT at once. The same source and the same arithm
 from __future__ import annotations
 
 import fcntl
+import functools
 import hashlib
 import importlib.util
 import logging
@@ -53,6 +55,7 @@ def cache_dir() -> Path:
     return Path(base) / "formation" / "kernel"
 
 
+@functools.cache  # the source and the installed versions do not change while a process runs
 def module_name() -> str:
     """The module's name: a digest of the kernel's source, its array layout and the toolchain that builds it."""
     h = hashlib.sha256(_SOURCE.read_bytes())
@@ -88,19 +91,35 @@ def _build(path: Path) -> None:
         with warnings.catch_warnings():  # setuptools' own, about sys.path: nothing a user can act on
             warnings.simplefilter("ignore")
             cc.compile()
-        os.replace(Path(tmp) / path.name, path)
+        built = Path(tmp) / path.name
+        digest = Path(tmp) / "digest"
+        digest.write_text(hashlib.sha256(built.read_bytes()).hexdigest())
+        os.replace(built, path)
+        os.replace(digest, _digest_path(path))  # last: a module without its digest is not loaded
+
+
+def _digest_path(path: Path) -> Path:
+    return path.with_suffix(".sha256")
+
+
+def _intact(path: Path) -> bool:
+    """Whether ``path`` is the module as built: a damaged one (a full disk, a cut copy) would crash the loader."""
+    try:
+        return _digest_path(path).read_text() == hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return False
 
 
 def build(path: Path | None = None) -> Path:
     """The built module's path, building it first (once, under a lock) if it is not there."""
     path = path or module_path()
-    if path.exists():
+    if _intact(path):
         return path
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(path.parent / ".lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be building it: wait, then take its module
-            if not path.exists():
+            if not _intact(path):  # missing, or damaged: built (again)
                 t0 = time.monotonic()
                 print(f"formation: compiling the control kernel once (numba, about 10 s) into {path.parent}",
                       file=sys.stderr, flush=True)
@@ -118,7 +137,10 @@ def _load_aot() -> ModuleType:
     if spec is None or spec.loader is None:
         raise KernelBuildError(f"{path} is not a loadable module")
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except (ImportError, OSError) as err:
+        raise KernelBuildError(f"{path} does not load ({err}); delete it to build it again") from err
     return module
 
 

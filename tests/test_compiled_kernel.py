@@ -62,3 +62,11 @@ def test_without_a_compiler_the_jit_runs_and_only_the_first_process_says_why(tmp
     assert kind == "jit" and "no C compiler (/nonexistent/cc)" in err and "delete" in err
     (kind, _, again), err = _done(_step(tmp_path, CC="/nonexistent/cc"))
     assert (kind, again, err) == ("jit", f1, "")
+
+
+def test_a_damaged_module_in_the_cache_is_built_again_not_loaded(tmp_path: Path) -> None:
+    (_, _, f1), _ = _done(_step(tmp_path))  # builds it
+    module = next((tmp_path / "kernel").glob("formation_kernel_*.so"))
+    module.write_bytes(module.read_bytes()[:1000])  # cut short, as a full disk leaves a file: loading it crashes
+    (kind, _, again), err = _done(_step(tmp_path))
+    assert (kind, again) == ("aot", f1) and "compiling the control kernel once" in err
