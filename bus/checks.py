@@ -13,6 +13,7 @@ Sizes are checked before any decoding, so a payload's cost is bounded by its lim
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from dataclasses import dataclass
@@ -26,6 +27,8 @@ M = TypeVar("M", bound=schemas.Message)
 MAX_PAYLOAD = 16 << 20  # bytes: no message of any run is larger (a WorldState of 64 robots is ~10 KB)
 POINT_BYTES = 40        # msgpack of a Point {"id", "x", "y"} with float64 coordinates is 32 bytes
 CONTACT_BYTES = 64      # and of a Contact {"a", "b", "kind", "depth"} about 45
+CAPTURE_FRAMES = 1024  # most frames in one CanCapture (the recorder writes at most recorder.BATCH)
+CAPTURE_FRAME_BYTES = 40  # msgpack of one frame's columns: float64 time, id, flags, dlc, 8 data bytes ~ 26
 SEQUENCE_MAX = (1 << 32) - 1  # MCAP's Message.sequence is a uint32
 _SEQ = struct.Struct("<Q")
 
@@ -43,20 +46,32 @@ class Limits:
         """The limits of a scenario (:class:`formation.bus.scenario.Scenario`)."""
         return cls(robots=sc.n, obstacles=len(sc.obstacles), steps=sc.steps)
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_sizes", {})  # max_size by message type, asked for every message
+
     def max_size(self, cls: type[schemas.Message]) -> int:
         """Most bytes a valid message of ``cls`` can take in this run (generous: field names, float64 everywhere)."""
-        n, m = self.robots, self.obstacles
-        if cls is schemas.Perception:
-            size = 512 + POINT_BYTES * (n + m)
-        elif cls is schemas.WorldState:  # seven per-robot lists, and at most every pair in contact
-            size = 1024 + 7 * 10 * n + CONTACT_BYTES * (n * (n - 1) // 2 + n * m)
-        elif cls is schemas.PlantStatus:
-            size = 512 + 4 * n
-        elif cls is schemas.PlantStats:
-            size = 8192 + 256 * n
-        else:  # Control, AgentStatus, FaultEvent, CanFrame: a few hundred bytes
-            size = 4096
-        return min(size, MAX_PAYLOAD)
+        size = self._sizes.get(cls)  # type: ignore[attr-defined]
+        if size is None:
+            size = self._sizes[cls] = _max_size(self, cls)  # type: ignore[attr-defined]
+        return size
+
+
+def _max_size(lim: Limits, cls: type[schemas.Message]) -> int:
+    n, m = lim.robots, lim.obstacles
+    if cls is schemas.Perception:
+        size = 512 + POINT_BYTES * (n + m)
+    elif cls is schemas.WorldState:  # seven per-robot lists, and at most every pair in contact
+        size = 1024 + 7 * 10 * n + CONTACT_BYTES * (n * (n - 1) // 2 + n * m)
+    elif cls is schemas.PlantStatus:
+        size = 512 + 4 * n
+    elif cls is schemas.PlantStats:
+        size = 8192 + 256 * n
+    elif cls is schemas.CanCapture:
+        size = 512 + CAPTURE_FRAME_BYTES * CAPTURE_FRAMES
+    else:  # Control, AgentStatus, FaultEvent, CanFrame: a few hundred bytes
+        size = 4096
+    return min(size, MAX_PAYLOAD)
 
 
 def _robot(rid: int, lim: Limits, what: str) -> None:
@@ -123,6 +138,22 @@ def _agent_status(msg: schemas.AgentStatus, lim: Limits) -> None:
         raise MessageError("bad_step", f"step {msg.step} outside the run's 0..{lim.steps}")
 
 
+def _can_capture(msg: schemas.CanCapture, lim: Limits) -> None:
+    n = len(msg.t)
+    if n > CAPTURE_FRAMES:
+        raise MessageError("bad_length", f"CAN capture of {n} frames, at most {CAPTURE_FRAMES}")
+    lengths = {name: len(getattr(msg, name)) for name in ("arbitration_id", "flags", "dlc", "data")}
+    wrong = {k: v for k, v in lengths.items() if v != n}
+    if wrong:
+        raise MessageError("bad_length", f"CAN capture of {n} frame times with "
+                                         f"{', '.join(f'{k} {v}' for k, v in wrong.items())} entries")
+    for k, (can_id, flags, dlc, data) in enumerate(zip(msg.arbitration_id, msg.flags, msg.dlc, msg.data)):
+        if not flags & 1 and can_id > 0x7FF:
+            raise MessageError("bad_id", f"CAN capture frame {k}: standard id {can_id:#x} beyond 0x7ff")
+        if len(data) != (0 if flags & 2 else dlc):
+            raise MessageError("bad_length", f"CAN capture frame {k}: {len(data)} data bytes for dlc {dlc}")
+
+
 _CHECKS = {
     schemas.Perception: _perception,
     schemas.WorldState: _truth,
@@ -130,6 +161,7 @@ _CHECKS = {
     schemas.PlantStats: _plant_stats,
     schemas.Control: _control,
     schemas.AgentStatus: _agent_status,
+    schemas.CanCapture: _can_capture,
 }
 
 
@@ -161,13 +193,21 @@ def receive(data: bytes, cls: type[M], lim: Limits, topic: str | None = None) ->
 
 def topic_robot(topic: str, lim: Limits) -> int | None:
     """The robot a topic names (``robot/<id>/<what>``), None for other topics; MessageError if it is none of the run's."""
+    if not topic.startswith("robot"):
+        return None
+    return _topic_robot(topic, lim.robots)
+
+
+@functools.lru_cache(maxsize=4096)  # the run's few topics, looked up per message; a bad one raises (never cached)
+def _topic_robot(topic: str, robots: int) -> int | None:
     parts = topic.split("/")
     if parts[0] != "robot":
         return None
     if len(parts) != 3 or not parts[1].isdigit() or len(parts[1]) > 6:
         raise MessageError("bad_key", f"topic {topic!r}: expected robot/<id>/<what>")
     rid = int(parts[1])
-    _robot(rid, lim, f"topic {topic!r}: robot")
+    if not 1 <= rid <= robots:
+        raise MessageError("bad_id", f"topic {topic!r}: robot {rid} (robots 1..{robots})")
     return rid
 
 

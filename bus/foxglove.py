@@ -29,8 +29,6 @@ import colorsys
 import math
 from collections import deque
 from functools import cache
-import struct
-import tempfile
 from collections.abc import Callable, Iterator
 from importlib.resources import files
 from typing import Annotated, Any, Protocol
@@ -41,6 +39,7 @@ import numpy as np
 from ..plant.energy import Lyapunov, link_errors, linked_pairs
 from . import schemas
 from .scenario import Scenario
+from .spool import Spool
 
 SCENE_UPDATE = "foxglove.SceneUpdate"
 FRAME_TRANSFORMS = "foxglove.FrameTransforms"
@@ -313,7 +312,7 @@ class FoxgloveViz:
 
     def on_truths(self, truths: list[schemas.WorldState], log_times_ns: list[int]) -> None:
         """:meth:`on_truth` of consecutive truths, the energy and link errors of all of them in one numpy pass."""
-        sc, n = self.scenario, self.scenario.n
+        n = self.scenario.n
         keep = [k for k, ws in enumerate(truths) if len(ws.x) == n]  # a truth of another scenario: nothing to draw
         if not keep:
             return
@@ -362,35 +361,20 @@ class FoxgloveViz:
                 self._write(WORLD_TOPIC, SCENE_UPDATE, world_objects(sc, log_time_ns), log_time_ns)
 
 
-class TruthSpool:
+class TruthSpool(Spool):
     """The truths of a run, kept for their views until the run is over (the recorder's live path writes none).
 
     The views are derived from the truth alone, so they need not be made while the run
-    needs the CPU: each truth's payload goes to an anonymous temporary file (unlinked at
-    once: nothing is left behind, whatever ends the process; memory stays flat however long
-    the run), and :meth:`write_views` makes every view from it afterwards, in order.
+    needs the CPU: :meth:`write_views` makes every view from the spooled truths afterwards, in order.
     """
 
-    _HEAD = struct.Struct("<qI")
-
     def __init__(self) -> None:
-        self._file = tempfile.TemporaryFile(prefix="formation-truths-")
-        self.count = 0
-
-    def add(self, log_time_ns: int, payload: bytes) -> None:
-        """Keep one truth's msgpack payload and its log time."""
-        self._file.write(self._HEAD.pack(log_time_ns, len(payload)))
-        self._file.write(payload)
-        self.count += 1
+        super().__init__(prefix="formation-truths-")
 
     def truths(self) -> Iterator[tuple[int, schemas.WorldState]]:
         """(log time, truth) of every truth kept, in the order they came."""
-        f = self._file
-        f.flush()
-        f.seek(0)
-        while head := f.read(self._HEAD.size):
-            ns, size = self._HEAD.unpack(head)
-            yield ns, schemas.decode(f.read(size), schemas.WorldState)
+        for ns, payload in self.records():
+            yield ns, schemas.decode(payload, schemas.WorldState)
 
     def write_views(self, viz: "FoxgloveViz", progress: Callable[[int], None] | None = None) -> int:
         """Write the views of every truth kept through ``viz``, VIEW_BATCH at a time; return how many truths."""
@@ -410,12 +394,3 @@ class TruthSpool:
             viz.on_truths(batch, times)
             n += len(batch)
         return n
-
-    def close(self) -> None:
-        self._file.close()
-
-    def __enter__(self) -> "TruthSpool":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -5,12 +5,13 @@ Zenoh messages keep their msgpack payload; their topic is the key without
 (when the writer takes the message from its subscription) and publish time the sender's
 Zenoh timestamp. One thread does all the work: it takes in turn what waits in the
 subscriptions' queues (held by Zenoh: no Python callback thread per subscription), on the
-CAN bus and from the metadata queries, and sleeps 1 ms when nothing does. CAN frames are
-recorded per channel as ``can/<channel>`` (formation.CanFrame: raw and decoded through the
-DBC). The Foxglove views (``viz/``, bus.foxglove) are derived from the plant truths once the
-run is over, not while it needs the CPU: the truths are spooled (bus.foxglove.TruthSpool)
-and their views written before the file is finished, so a finished file has every channel
-(``formation recover`` makes them for a recorder that was killed).
+CAN bus and from the metadata queries, and sleeps 1 ms when nothing does. What is derived
+from what came is made once the run is over, not while it needs the CPU, and written before
+the file is finished, so a finished file has every channel (``formation recover`` makes
+them for a recorder that was killed): CAN frames are recorded live as they came, in one
+``formation.CanCapture`` per pass on ``capture/can/<channel>``, and decoded through the DBC
+into ``can/<channel>`` (formation.CanFrame) afterwards (bus.can_capture); the Foxglove views
+(``viz/``, bus.foxglove) are derived from the plant truths, spooled meanwhile (bus.spool).
 Every message is checked as every receiver checks it (bus.checks: size, schema, ids,
 lengths, steps, sequence number); one that fails is counted by kind and kept as it came
 on the ``quarantine`` channel (schemas.Quarantined), so nothing sent is lost and nothing
@@ -36,12 +37,13 @@ import zenoh
 
 from . import checks, schemas
 from .can_bus import open_can_bus
-from .can_frames import BAUDRATE, bus_load, database, describe_frame
+from .can_capture import CaptureSpool, capture, capture_topic, drain_frames, view_topic
+from .can_frames import BAUDRATE, bus_load, database
 from .foxglove import FoxgloveViz, TruthSpool
 from .keys import Keys
 from .meta import METADATA_PREFIX, InfoServer, ask, config_json, describe
 from .rejections import Rejections
-from .recording import CONFIG_ATTACHMENT, Recorder
+from .recording import CONFIG_ATTACHMENT, TRUTH_TOPIC, Recorder
 from .session import ZenohOptions, fetch_scenario, open_session
 from .zenoh_can import ZenohCanBus
 
@@ -52,6 +54,7 @@ SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux; Python does not
 SUBSCRIPTION_CAPACITY = 1 << 16
 BATCH = 256  # most items taken from one source in one pass
 IDLE_SLEEP = 0.001  # s the writer sleeps when nothing waits
+MAX_ROUTES = 4096  # keys whose topic and type the writer remembers
 QUARANTINE_TOPIC = "quarantine"  # refused messages, as they came (schemas.Quarantined)
 # Truths whose views a recorder stopped by SIGTERM or Ctrl-C still writes (about 0.7 s, 30 s of a run at
 # 5 ms): a stop must be quick. Beyond, the file is finished without them and ``formation recover`` adds them.
@@ -112,6 +115,8 @@ class RecorderNode:
         self.counts: dict[str, int] = {}
         self.rejections = Rejections(log, "recorder: messages")
         self._truths: TruthSpool | None = None
+        self._captures: CaptureSpool | None = None
+        self._routes: dict[str, tuple[str, type[schemas.Message] | None]] = {}  # key -> topic, message type
         self.gaps: dict[str, int] = {}
         self.first_seq: dict[str, int] = {}
         self.reordered: dict[str, int] = {}
@@ -171,20 +176,18 @@ class RecorderNode:
                     break
                 self._take(rec, self._item(sample))
                 n += 1
-        for _ in range(BATCH):
-            try:
-                frame = bus.recv(timeout=0.0)
-            except can.CanError as err:  # a bus error must not end the recording of everything else
-                self.can_errors += 1
-                if self.can_errors == 1:
-                    log.error("recorder: CAN receive failed: %s (further failures are counted)", err)
-                break
-            if frame is None:
-                break
+        try:
+            frames = drain_frames(bus, BATCH)
+        except can.CanError as err:  # a bus error must not end the recording of everything else
+            frames = []
+            self.can_errors += 1
+            if self.can_errors == 1:
+                log.error("recorder: CAN receive failed: %s (further failures are counted)", err)
+        if frames:
             now = time.time_ns()
             self._can_span = (self._can_span[0] or now, now)
-            self._take(rec, ("can", channel, frame, now, None))
-            n += 1
+            self._take(rec, ("can", channel, frames, now, None))
+            n += len(frames)
         q = self._q
         while q:
             self._take(rec, q.popleft())
@@ -232,7 +235,7 @@ class RecorderNode:
             gc.collect()
             gc.freeze()  # what boot made is never scanned again (a full collection of it: tens of ms)
             with Recorder(o.out, sc, metadata=meta) as rec:
-                self._truths = TruthSpool()
+                self._truths, self._captures = TruthSpool(), CaptureSpool()
                 quiet_since = None
                 while not o.stop.is_set():  # checked in busy passes too: SIGTERM ends even a flood
                     if self._drain(rec, subs, bus, channel):
@@ -262,33 +265,45 @@ class RecorderNode:
                 log.error("recorder: %d CAN receive failures", self.can_errors)
             return 0
         finally:
-            if self._truths is not None:
-                self._truths.close()
+            for spool in (self._truths, self._captures):
+                if spool is not None:
+                    spool.close()
             if bus is not None:
                 bus.shutdown()
             if session is not None:
                 session.close()
 
     def _write_views(self, rec: Recorder, sc) -> None:
-        """The Foxglove views of every truth recorded, written after the run (see the module docstring)."""
-        spool = self._truths
-        if spool is None or not spool.count:
+        """The channels derived from what was recorded, written after the run: decoded CAN frames, Foxglove views."""
+        truths, captures = self._truths, self._captures
+        n_truths = truths.count if truths is not None else 0
+        n_captures = captures.count if captures is not None else 0
+        if not n_truths and not n_captures:
             return
-        if self.opts.stop.is_set() and spool.count > self.opts.views_on_stop:
-            self.views = f"skipped: stopped by a signal after {spool.count} truths; formation recover adds them"
-            log.warning("recorder: stopped: the Foxglove views of %d truths are not written, so that the file is "
-                        "finished at once; `formation recover %s -o FILE` writes a copy with them",
-                        spool.count, self.opts.out)
+        if self.opts.stop.is_set() and n_truths > self.opts.views_on_stop:
+            self.views = f"skipped: stopped by a signal after {n_truths} truths; formation recover adds them"
+            log.warning("recorder: stopped: the decoded CAN frames and the Foxglove views of %d truths are not "
+                        "written, so that the file is finished at once; `formation recover %s -o FILE` writes a "
+                        "copy with them", n_truths, self.opts.out)
             return
         self.views = "written"
         t0, cpu0 = time.monotonic(), time.process_time()
-        viz = FoxgloveViz(sc, rec)
-        try:
-            spool.write_views(viz)
-        except Exception as err:  # noqa: BLE001 - the truths are recorded; only their views are missing
-            self.rejections.reject("viz", f"{type(err).__name__}: {err}")
+        if captures is not None and n_captures:
+            try:
+                frames = captures.write_view(rec)
+            except Exception as err:  # noqa: BLE001 - the captures are recorded; only their view is missing
+                self.rejections.reject("can_view", f"{type(err).__name__}: {err}")
+            else:
+                log.info("recorder: %d CAN frames decoded in %.2f s", frames, time.monotonic() - t0)
+        if truths is not None and n_truths:
+            t1 = time.monotonic()
+            viz = FoxgloveViz(sc, rec)
+            try:
+                truths.write_views(viz)
+            except Exception as err:  # noqa: BLE001 - the truths are recorded; only their views are missing
+                self.rejections.reject("viz", f"{type(err).__name__}: {err}")
+            log.info("recorder: Foxglove views of %d truths written in %.2f s", n_truths, time.monotonic() - t1)
         self.views_cpu_s = time.process_time() - cpu0
-        log.info("recorder: Foxglove views of %d truths written in %.2f s", spool.count, time.monotonic() - t0)
 
     def _count(self, topic: str, seq: int) -> None:
         """Track the publisher's numbering of ``topic``: gaps are messages sent but never received."""
@@ -351,7 +366,7 @@ class RecorderNode:
         bus = self._can_bus
         if bus is None:
             return []
-        frames = self.counts.get(f"can/{self._can_channel}", 0)
+        frames = self.counts.get(view_topic(self._can_channel), 0)
         span = (self._can_span[1] - self._can_span[0]) / 1e9
         rate = (frames - 1) / span if span > 0 else 0.0
         bitrate = int(getattr(bus, "bitrate", None) or BAUDRATE)
@@ -370,20 +385,23 @@ class RecorderNode:
             self.described[where] = data
             rec.add_metadata(METADATA_PREFIX + where, data)
             return
-        if kind == "can":
-            frame = data
-            name, signals = describe_frame(frame)
-            msg = schemas.CanFrame(t=frame.timestamp, channel=where, arbitration_id=frame.arbitration_id,
-                                   extended=frame.is_extended_id, remote=frame.is_remote_frame,
-                                   error=frame.is_error_frame, dlc=frame.dlc, data=list(frame.data),
-                                   name=name, signals=signals)
-            topic = f"can/{where}"
-            rec.write(topic, msg, recv_ns)
+        if kind == "can":  # a pass's frames: as they came now, their decoded view after the run
+            payload = schemas.encode(capture(where, data))
+            rec.write_encoded(capture_topic(where), schemas.CanCapture, payload, recv_ns)
+            if self._captures is not None:
+                self._captures.add(recv_ns, payload)
+            topic = view_topic(where)
+            self.counts[topic] = self.counts.get(topic, 0) + len(data)
+            return
         else:
             pub_ns, att = extra
-            topic = self.keys.topic(where)
+            route = self._routes.get(where)
+            if route is None:
+                route = (self.keys.topic(where), schema_of(self.keys.topic(where)))
+                if len(self._routes) < MAX_ROUTES:  # a flood of made-up keys must not grow it
+                    self._routes[where] = route
+            topic, cls = route
             try:
-                cls = schema_of(topic)
                 if cls is None:
                     raise schemas.MessageError("unknown_key", f"no message of this project is published on {topic}")
                 seq = checks.sequence(att)
@@ -403,6 +421,6 @@ class RecorderNode:
                     self.finished = True
                     if self._cpu_start is not None and self.cpu_s is None:
                         self.cpu_s = time.process_time() - self._cpu_start
-            if where == self.keys.truth and self._truths is not None:
+            if topic == TRUTH_TOPIC and self._truths is not None:
                 self._truths.add(recv_ns, data)
         self.counts[topic] = self.counts.get(topic, 0) + 1

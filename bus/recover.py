@@ -9,9 +9,10 @@ inflated) and CRC, and copies schemas, channels, messages, attachments and metad
 new, finished file. A damaged record whose framing still holds (the next record starts where
 its length says) is skipped and named, and the walk goes on: a finished file with a damaged
 chunk gives back every other chunk. It stops at a record that is cut off, or damaged where
-its successor cannot be found, and says where. A recording without Foxglove views (the
-recorder writes them after the run: one that was killed has none) gets them here, derived
-from the plant truths it holds (bus.foxglove), so the recovered file opens with every channel.
+its successor cannot be found, and says where. A recording without the derived channels (the
+recorder writes them after the run: one that was killed has none) gets them here: the
+decoded CAN frames from its CAN captures (bus.can_capture) and the Foxglove views from its
+plant truths (bus.foxglove), so the recovered file opens with every channel.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from mcap.stream_reader import MAGIC_SIZE, StreamReader
 from mcap.summary import Summary
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
+from .can_capture import CAPTURE_PREFIX, VIEW_PREFIX, CaptureSpool
 from .foxglove import FoxgloveViz, TruthSpool
 from .recording import (SCENARIO_ATTACHMENT, TRUTH_TOPIC, BoundedFile, ChannelWriter, RecordingError,
                         chunk_body_problem, describe_error, project_version)
@@ -60,6 +62,7 @@ class Recovered:
     stopped: str            # why the walk ended, for the user
     skipped: tuple[str, ...] = ()  # damaged records passed over, "chunk at byte N: what is wrong"
     views: int = 0          # truths whose Foxglove views were derived here (the source had none)
+    can_frames: int = 0     # CAN frames decoded here from the captures (the source had no decoded view)
 
 
 def _name(opcode: int) -> str:
@@ -127,11 +130,12 @@ def recover(src: Path, dst: Path, *, progress: ProgressFn | None = None) -> Reco
     pending: dict[int, Channel] = {}
     complete = False
     skipped: list[str] = []
-    spool = TruthSpool()
+    spool, captures = TruthSpool(), CaptureSpool()
     truth_channels: set[int] = set()
-    has_views = False
+    capture_channels: set[int] = set()
+    has_views = has_can_view = False
     scenario_json: bytes | None = None
-    with spool, open(src, "rb") as f, open(dst, "wb") as out:
+    with spool, captures, open(src, "rb") as f, open(dst, "wb") as out:
         if f.read(MAGIC_SIZE) != MCAP0_MAGIC:
             raise RecordingError(f"{src}: not an MCAP file (no MCAP magic at the start)")
         declared = _summary_declarations(f, size)
@@ -189,10 +193,15 @@ def recover(src: Path, dst: Path, *, progress: ProgressFn | None = None) -> Reco
                         channel_ids[r.channel_id] = writer.register_channel(
                             ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), dict(ch.metadata))
                         has_views |= ch.topic.startswith("viz/")
+                        has_can_view |= ch.topic.startswith(VIEW_PREFIX)
                         if ch.topic == TRUTH_TOPIC:
                             truth_channels.add(r.channel_id)
+                        elif ch.topic.startswith(CAPTURE_PREFIX):
+                            capture_channels.add(r.channel_id)
                     if r.channel_id in truth_channels:
                         spool.add(r.log_time, r.data)
+                    elif r.channel_id in capture_channels:
+                        captures.add(r.log_time, r.data)
                     writer.add_message(channel_ids[r.channel_id], r.log_time, r.data, r.publish_time, r.sequence)
                     counts["messages"] += 1
                     first = r.log_time if first is None else min(first, r.log_time)
@@ -216,12 +225,18 @@ def recover(src: Path, dst: Path, *, progress: ProgressFn | None = None) -> Reco
                 stopped = ("reached the end of the data section: no message lost" if complete else
                            f"reached the end of the data section; skipped {len(skipped)} damaged record(s)")
                 break
+        can_frames = 0 if has_can_view else _write_can_view(writer, captures)
         views = 0 if has_views else _write_views(writer, scenario_json, spool)
         writer.finish()
     return Recovered(messages=counts["messages"], channels=len(channel_ids), attachments=counts["attachments"],
                      metadata=counts["metadata"], first_log_time_ns=first, last_log_time_ns=last,
                      bytes_read=pos, file_size=size, complete=complete, stopped=stopped, skipped=tuple(skipped),
-                     views=views)
+                     views=views, can_frames=can_frames)
+
+
+def _write_can_view(writer: Writer, captures: CaptureSpool) -> int:
+    """The decoded CAN frames of the captures kept, for a recording that has none."""
+    return captures.write_view(ChannelWriter(writer)) if captures.count else 0
 
 
 def _write_views(writer: Writer, scenario_json: bytes | None, spool: TruthSpool) -> int:

@@ -219,6 +219,24 @@ class CanFrame(Message):
     signals: dict[str, Real]
 
 
+class CanCapture(Message):
+    """CAN frames as the recorder's bus delivered them, in one batch, raw: the live record of a channel.
+
+    The recorder keeps frames this way while the run needs the CPU (one record per pass,
+    no DBC decoding); the per-frame ``can/<channel>`` view (CanFrame) is derived from these
+    after the run, and by ``formation recover``. Columns of equal length, one entry per
+    frame; ``flags`` as the Zenoh CAN transport's (1 extended, 2 remote, 4 error frame).
+    Not in SCHEMAS: readers, replay and verify read the derived view, not this.
+    """
+
+    channel: str
+    t: list[Real]                       # when the frame was on the bus, time.time() seconds
+    arbitration_id: list[Annotated[int, msgspec.Meta(ge=0, le=0x1FFF_FFFF)]]
+    flags: list[Annotated[int, msgspec.Meta(ge=0, le=7)]]
+    dlc: list[Annotated[int, msgspec.Meta(ge=0, le=8)]]
+    data: list[bytes]
+
+
 class FaultEvent(Message):
     """A fault injected on purpose (scenario [faults]), said by the process that did it, so reports show cause and effect."""
 

@@ -570,6 +570,27 @@ class ZenohCanBus(can.BusABC):
         )
         return msg, self._filtered
 
+    def drain(self, limit: int) -> list[tuple[float, int, int, int, bytes]]:
+        """Up to ``limit`` frames the wire has delivered, at once, as ``(timestamp, can_id, flags, dlc, data)``.
+
+        For a reader that keeps frames in bulk (the recorder): no :class:`can.Message` per
+        frame and one lock for all. ``timestamp`` and ``flags`` as :meth:`recv` and the wire
+        format have them; own frames only with ``receive_own_messages``; python-can's
+        software filters are not applied (a bus for this has none). Never waits.
+        """
+        out: list[tuple[float, int, int, int, bytes]] = []
+        offset, size = self._wall_offset, HEADER.size
+        with self._lock:
+            self._take()
+            rx = self._rx
+            for _ in range(min(limit, len(rx))):
+                start, (flags, dlc, can_id, payload, sent, own) = rx.popleft()
+                out.append((start + offset, can_id, flags, dlc, payload[size:]))
+        if out:
+            self.received += len(out)
+            self.last_sender_timestamp = sent
+        return out
+
     def _pace(self, msg: can.Message, timeout: float | None) -> None:
         """Wait, as a blocking CAN socket does, while this node's frames are more than TX_BACKLOG s ahead of the wire."""
         duration = self._times[int(msg.is_extended_id), 0 if msg.is_remote_frame else msg.dlc]

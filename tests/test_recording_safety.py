@@ -141,6 +141,16 @@ def test_a_recorder_killed_with_sigkill_is_recovered_up_to_the_last_second(tmp_p
     assert steps == list(range(len(steps))), "a gapless prefix of the run"
     rec = Recording(out)  # our reader too: scenario, DBC still attached
     assert rec.scenario.n == 5 and DBC_ATTACHMENT in rec.attachment_names
+    # The recorder kept CAN frames live as raw captures only: their decoded view is derived in the copy.
+    counts = rec.channel_counts()
+    with open(out, "rb") as f:
+        captured = [schemas.decode(m.data, schemas.CanCapture)
+                    for _, _, m in make_reader(f).iter_messages(topics=["capture/can/can0"])]
+    frames = [(t, i, d) for c in captured for t, i, d in zip(c.t, c.arbitration_id, c.data)]
+    assert len(frames) >= 8 * len(truth) and counts["can/can0"] == len(frames)
+    view = [m.message for m in rec.messages(["can/can0"])]
+    assert [(f.t, f.arbitration_id, bytes(f.data)) for f in view] == frames
+    assert {f.name for f in view} == {f"{kind}_{n}" for kind in ("WheelCommand", "DriverStatus") for n in range(1, 6)}
 
 
 @pytest.mark.parametrize("mode, views_on_stop", [("lockstep", 10_000), ("realtime", 100)])
@@ -182,13 +192,18 @@ def test_a_recorder_stopped_with_sigterm_finalizes_its_file(mode: str, views_on_
     assert rec.message_count and rec.message_count > 400
     truths = rec.channel_counts()["plant/truth"]
     views = rec.metadata["recorder"]["views"]
+    frames = rec.channel_counts()["capture/can/can0"] and rec.metadata["recorder"]["received"]
+    frames = json.loads(frames)["can/can0"]
+    assert frames >= 10 * 400
     if views_on_stop > truths:
         assert views == "written" and rec.channel_counts()["viz/robot/1/state"] == truths
+        assert rec.channel_counts()["can/can0"] == frames
         return
-    assert views.startswith("skipped") and not any(t.startswith("viz/") for t in rec.topics)
+    assert views.startswith("skipped") and not any(t.startswith(("viz/", "can/")) for t in rec.topics)
     copy = tmp_path / "with-views.mcap"
     assert main(["recover", str(tmp_path / "run.mcap"), "-o", str(copy)]) == 0
     assert Recording(copy).channel_counts()["viz/robot/1/state"] == truths
+    assert Recording(copy).channel_counts()["can/can0"] == frames
 
 
 def test_a_failing_can_bus_does_not_stop_the_recording(endpoint: str, tmp_path: Path) -> None:

@@ -181,6 +181,33 @@ def test_2000_frames_in_order_without_loss(make_bus: Callable[..., ZenohCanBus])
     assert b.dropped == 0 and b.malformed == 0
 
 
+def test_drain_takes_in_bulk_what_recv_takes_one_by_one(make_bus: Callable[..., ZenohCanBus]) -> None:
+    """The recorder's bulk read: the frames, flags, times and counts that recv gives, without a Message each."""
+    from formation.bus.can_capture import drain_frames, flags_of
+
+    a, b, c = make_bus(), make_bus(), make_bus()
+    sync(a, b)
+    sync(a, c)
+    sent = [*KINDS, *(frame(0x100 + i, bytes([i] * (i % 9))) for i in range(300))]
+    for msg in sent:
+        a.send(msg)
+    one = []
+    while len(one) < len(sent) and (msg := b.recv(5.0)) is not None:
+        one.append(msg)
+    bulk: list = []
+    deadline = time.monotonic() + 10
+    while len(bulk) < len(sent) and time.monotonic() < deadline:
+        got = drain_frames(c, 64)
+        assert len(got) <= 64
+        bulk.extend(got)
+        time.sleep(0.001 if got else 0.01)
+    assert [(m.timestamp > 0, m.arbitration_id, flags_of(m), m.dlc, b"" if m.is_remote_frame else bytes(m.data))
+            for m in one] == [(t > 0, i, f, d, data) for t, i, f, d, data in bulk]
+    assert all(m.timestamp <= time.time() for m in one) and [t for t, *_ in bulk] == sorted(t for t, *_ in bulk)
+    assert c.received == b.received == len(sent) and c.dropped == 0
+    assert drain_frames(c, 64) == []
+
+
 def test_a_send_only_bus_sends_and_is_delivered_nothing(make_bus: Callable[..., ZenohCanBus]) -> None:
     quiet, b = make_bus(receive=False, receive_own_messages=True), make_bus()
     sync(quiet, b)

@@ -653,6 +653,9 @@ def cmd_recover(args: argparse.Namespace) -> int:
     console.print(f"read {r.bytes_read} of {r.file_size} bytes; stopped: {escape(r.stopped)}")
     for what in r.skipped:
         console.print(f"skipped: {escape(what)}", highlight=False)
+    if r.can_frames:
+        console.print(f"decoded CAN frames (can/) derived from its captures: {r.can_frames} frames, "
+                      "the recording had none")
     if r.views:
         console.print(f"Foxglove views (viz/) derived from {r.views} truths: the recording had none")
     print(out)

@@ -74,8 +74,9 @@ class Report(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         )] = None
     cpu_ms_per_step: Annotated[dict[str, float] | None, _f(
         "distributed runs: CPU per plant step, ms, by process (plant with its Zenoh router, recorder, agent/<id>; "
-        "all threads, as each process measured itself over the run) and in all (total); the recorder's Foxglove "
-        "views, made after the run, are recorder_views; null for formation sim")] = None
+        "all threads, as each process measured itself over the run) and in all (total); the recorder's derived "
+        "channels (decoded CAN frames, Foxglove views), made after the run, are recorder_views; null for "
+        "formation sim")] = None
 
 
 def report_keys() -> dict[str, str]:
