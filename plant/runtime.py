@@ -12,6 +12,11 @@ without it. While it waits, every ``RESEND`` s it sends the step's perception ag
 agents it waits for (an agent answers a step again with the same command), so a lost
 message costs time, not the run. ``lockstep_timeout`` (opt-in) gives up on a step after
 that many seconds instead, counted per robot: for runs that prefer progress to determinism.
+On the Zenoh CAN transport a lockstep step also lasts at least the wire time of its frames
+(each robot's command and status) at LOCKSTEP_BUS_LOAD of the bitrate: a step of a fleet
+that computes faster than its bus carries would otherwise overfill every receiver's
+emulated wire (frames dropped as overload, the recorder's first), which a real bus, whose
+nodes wait for it, never does.
 realtime: steps run on the wall clock every dt, deadline-scheduled; each step
 applies the newest valid command of each robot (computed from an earlier perception).
 The clock starts once every live agent has answered the first perception (at most
@@ -36,7 +41,7 @@ import zenoh
 
 from ..bus import checks, schemas
 from ..bus.can_bus import open_can_bus
-from ..bus.can_frames import FORCE_MAX, WheelCommand, bus_load, command_filter, database
+from ..bus.can_frames import DLC, FORCE_MAX, WheelCommand, bus_load, command_filter, database
 from ..bus.faults import Injector, stalls_lockstep
 from ..bus.keys import Keys
 from ..bus.meta import InfoServer, describe
@@ -45,12 +50,14 @@ from ..bus.rejections import Rejections
 from ..bus.scenario import Scenario, ScenarioError
 from ..bus.session import ZenohOptions, open_session
 from ..bus.wire import perception_messages, truth_message
+from ..bus.zenoh_can import ZenohCanBus, frame_times
 from . import RESEND
 from .motor import Applied, DriverBank
 from .world import World
 
 log = logging.getLogger("formation.plant")
 WATCH_PERIOD = 0.05  # s: how soon a waiting plant notices a stop or an agent gone
+LOCKSTEP_BUS_LOAD = 0.9  # most of the emulated CAN bus a lockstep step's frames may take (module docstring)
 
 Mode = Literal["lockstep", "realtime"]
 
@@ -86,17 +93,18 @@ class Timing:
         self.missed = np.zeros(n, dtype=int)
         self.timeouts = np.zeros(n, dtype=int)
         self.resent = np.zeros(n, dtype=int)  # lockstep perceptions sent again (RESEND)
-        self.counted = np.full(n, -1)
+        self.counted = [-1] * n  # per robot, the latest step answered (Python ints: read for every frame)
 
     def received(self, robot: int, step: int, now: float, dt: float) -> None:
         if step <= self.counted[robot]:
             return  # only the first command answering a perception counts
         self.counted[robot] = step
-        if 0 <= step < len(self.published) and np.isfinite(self.published[step]):
-            lat = now - self.published[step]
-            self.latency[robot, step] = lat
-            if lat > dt:
-                self.late[robot] += 1
+        if 0 <= step < len(self.published):
+            lat = now - self.published.item(step)  # NaN if that perception was never published
+            if lat == lat:
+                self.latency[robot, step] = lat
+                if lat > dt:
+                    self.late[robot] += 1
 
     def summary(self, ids: list[int]) -> list[schemas.RobotTiming]:
         out = []
@@ -411,11 +419,24 @@ class Plant:
                 continue
             self._frames_sent += 1
 
+    def _step_period(self, bus) -> float:
+        """Least wall time of a lockstep step: its frames' wire time at LOCKSTEP_BUS_LOAD (0 without an emulated wire)."""
+        if not isinstance(bus, ZenohCanBus):
+            return 0.0  # SocketCAN: the kernel (vcan: no bitrate) or the controller paces the frames
+        return 2 * self.sc.n * frame_times(bus.bitrate)[0, DLC] / LOCKSTEP_BUS_LOAD
+
     def _lockstep(self, perception, truth, status, bus) -> None:
         next_status = time.monotonic()
+        period = self._step_period(bus)
+        start = 0.0
         for k in range(self.sc.steps + 1):
             if self.opts.stop.is_set():
                 return
+            if period:
+                left = start + period - time.monotonic()
+                if left > 0:
+                    time.sleep(left)
+                start = time.monotonic()
             with self._cond:
                 self._expected_step = k
                 self._waiting_for = set(self.live)
@@ -496,8 +517,8 @@ class Plant:
         )
 
     def _log_stats(self, stats: schemas.PlantStats) -> None:
-        for ch in stats.can:
-            if (note := ch.overload()) is not None:
+        for ch in stats.can:  # lockstep runs as fast as the bus carries: its rate says nothing of the fleet's
+            if stats.mode == "realtime" and (note := ch.overload()) is not None:
                 log.warning("plant: %s", note)
             if (note := ch.losses()) is not None:
                 log.warning("plant: %s", note)

@@ -17,6 +17,8 @@ import pytest
 
 from formation.bus import schemas
 from formation.bus.recording import Recording
+from formation.bus.zenoh_can import frame_times
+from formation.plant.runtime import LOCKSTEP_BUS_LOAD
 from formation.tools.cli import main
 from formation.tools.report import kept_up
 from formation.tools.timeseries import load_series
@@ -83,6 +85,15 @@ def test_lockstep_equals_sim(name: str, paper_sims: dict[str, Path], tmp_path: P
     stats = [r.message for r in rec.messages(["plant/stats"])]
     assert len(stats) == 1 and all(r.timeouts == 0 for r in stats[0].robots)
     assert (tmp_path / "logs" / "plant.log").exists() and (tmp_path / "logs" / "agent-1.log").exists()
+    # A lockstep step lasts at least its frames' wire time (LOCKSTEP_BUS_LOAD), so no receiver's bus overflows
+    # however fast the machine: every command and status frame is recorded.
+    sc, steps = rec.scenario, rec.scenario.steps + 1
+    period = 2 * sc.n * frame_times(stats[0].can[0].bitrate)[0, 8] / LOCKSTEP_BUS_LOAD
+    if stats[0].can[0].transport.startswith("Zenoh"):  # the emulated wire (SocketCAN paces itself)
+        assert stats[0].wall_s >= 0.99 * (steps - 1) * period
+    recorder = json.loads(rec.metadata["recorder"]["can"])
+    assert [c["dropped_overload"] for c in recorder] == [0] and stats[0].can[0].dropped_overload == 0
+    assert rec.channel_counts()["can/can0"] >= 2 * sc.n * steps
 
 
 def test_two_lockstep_runs_are_identical(tmp_path: Path) -> None:

@@ -156,7 +156,8 @@ def notes(report: Report) -> list[str]:
         out.append(f"realtime: {why}: this machine did not keep the {report.duration / max(rt.steps, 1) * 1e3:.3g} ms "
                    "period, so the loop ran steps behind and the outcome may differ from formation sim's")
     for ch in report.runtime.can if report.runtime is not None else []:
-        if (note := ch.overload()) is not None:
+        # Lockstep runs as fast as its bus carries (plant.runtime): its wall-clock rate says nothing of the fleet's.
+        if rt.mode == "realtime" and (note := ch.overload()) is not None:
             out.append(note)
         if (note := ch.losses()) is not None:
             out.append(note)
