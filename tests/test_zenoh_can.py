@@ -188,7 +188,9 @@ def test_drain_takes_in_bulk_what_recv_takes_one_by_one(make_bus: Callable[..., 
     a, b, c = make_bus(), make_bus(), make_bus()
     sync(a, b)
     sync(a, c)
-    sent = [*KINDS, *(frame(0x100 + i, bytes([i] * (i % 9))) for i in range(300))]
+    drain(b)  # the second sync's probes
+    before = (b.received, c.received)
+    sent = [*KINDS, *(frame(0x100 + i, bytes([i % 256] * (i % 9))) for i in range(300))]
     for msg in sent:
         a.send(msg)
     one = []
@@ -204,7 +206,7 @@ def test_drain_takes_in_bulk_what_recv_takes_one_by_one(make_bus: Callable[..., 
     assert [(m.timestamp > 0, m.arbitration_id, flags_of(m), m.dlc, b"" if m.is_remote_frame else bytes(m.data))
             for m in one] == [(t > 0, i, f, d, data) for t, i, f, d, data in bulk]
     assert all(m.timestamp <= time.time() for m in one) and [t for t, *_ in bulk] == sorted(t for t, *_ in bulk)
-    assert c.received == b.received == len(sent) and c.dropped == 0
+    assert (b.received - before[0], c.received - before[1]) == (len(sent), len(sent)) and c.dropped == 0
     assert drain_frames(c, 64) == []
 
 
