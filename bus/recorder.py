@@ -56,9 +56,10 @@ BATCH = 256  # most items taken from one source in one pass
 IDLE_SLEEP = 0.001  # s the writer sleeps when nothing waits
 MAX_ROUTES = 4096  # keys whose topic and type the writer remembers
 QUARANTINE_TOPIC = "quarantine"  # refused messages, as they came (schemas.Quarantined)
-# Truths whose views a recorder stopped by SIGTERM or Ctrl-C still writes (about 0.7 s, 30 s of a run at
-# 5 ms): a stop must be quick. Beyond, the file is finished without them and ``formation recover`` adds them.
-VIEWS_ON_STOP = 6000
+# Truths whose derived channels a recorder stopped by SIGTERM or Ctrl-C still writes (15 s of a run at 5 ms: for
+# 5 robots about 1 s, 0.6 s of it decoding their 30,000 CAN frames): a stop must be quick. Beyond, the file is
+# finished without them and ``formation recover`` adds them.
+VIEWS_ON_STOP = 3000
 
 # Which schema each recorded topic carries, by the last element of its key.
 _BY_SUFFIX: dict[str, type[schemas.Message]] = {

@@ -861,9 +861,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", type=Path, required=True, help="MCAP file to write")
     p.add_argument("--force", action="store_true", help="overwrite --output")
     p.add_argument("--views-on-stop", type=_whole(0, 10**9, "truths"), default=None, metavar="N",
-                   help="stopped by SIGTERM or Ctrl-C, still write the Foxglove views of up to N truths (default "
-                        "6000, 30 s of a run: about 0.7 s); beyond, the file is finished without them and "
-                        "formation recover adds them")
+                   help="stopped by SIGTERM or Ctrl-C, still write the derived channels (decoded CAN frames, "
+                        "Foxglove views) of up to N truths (default 3000, 15 s of a run: about 1 s for 5 robots); "
+                        "beyond, the file is finished without them and formation recover adds them")
     # 0..19: raising a process's priority needs privileges no run should have
     p.add_argument("--nice", type=_whole(0, 19, "a niceness; 0 keeps the priority"), default=0, metavar="N",
                    help="lower the recorder's CPU priority by N (0..19, default 0): on a busy machine the plant and "
