@@ -222,6 +222,15 @@ def test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_ro
     cpu = figures["lockstep CPU per step, all processes, 2 agents"]["detail"]["by_process"]
     assert set(cpu) == {"plant", "recorder", "agents", "total"} and all(v > 0 for v in cpu.values())
     assert 0.5 < figures["start-up, launcher to first step, 2 agents"]["value"] < 60
+    detail = figures["lockstep CPU per step, all processes, 2 agents"]["detail"]
+    assert detail["pairs"] == 1 and detail["total_all"] == [cpu["total"]] and len(detail["ratio_all"]) == 1
+
+
+def test_repeated_runs_are_summarised_by_their_medians_per_process() -> None:
+    from formation.tools.bench import _median_by_key
+
+    rows = [{"plant": 1.0, "total": 3.0}, {"plant": 2.0, "recorder": 1.0, "total": 5.0}, {"plant": 9.0, "total": 4.0}]
+    assert _median_by_key(rows) == {"plant": 2.0, "total": 4.0, "recorder": 1.0}
 
 
 def test_the_dbc_codec_is_measured_against_cantools() -> None:

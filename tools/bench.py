@@ -7,7 +7,9 @@ the same machine, and the ratio is the result. The items (``--only``):
 - ``lockstep``: simulated steps/s of ``formation run --mode lockstep`` for N agents (the
   plant's PlantStats) against the bare round trip of the same transport: one Zenoh put
   fanned out to N subscriber processes, each answering with one message and one CAN frame
-  (ZenohCanBus), no controller (:func:`bare_driver`, :func:`echo`).
+  (ZenohCanBus), no controller (:func:`bare_driver`, :func:`echo`). Three pairs of bare and
+  runtime runs alternate per N (one with ``--quick``) and the figures are their medians: the
+  bare round trip's own CPU per step moves by a quarter between runs here.
 - ``realtime``: per-robot latency perception publish -> command receipt (p50/p99/max) and
   the share of missed 5 ms deadlines of ``--mode realtime`` runs, against the same bare
   round trip paced at 200 Hz.
@@ -54,6 +56,7 @@ from .signals import stop_on_signals
 ITEMS = ("lockstep", "realtime", "recording", "scale", "can")
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "lattice.toml"
 DT = 0.005
+LOCKSTEP_PAIRS = 3             # lockstep: bare and runtime runs, alternating, per fleet size (--quick: 1)
 LOCKSTEP_CPU_GOAL = 2.0        # whole-run CPU per lockstep step, x the bare round trip's, 5 agents (issue 15)
 LOCKSTEP_CPU_GOAL_LARGE = 2.5  # the same for 10 and 20 agents
 REALTIME_P99_GOAL = 2.5        # realtime 5 agents: p99 latency, x the bare round trip's p99
@@ -228,6 +231,12 @@ class CpuSampler:
         if self.start is None or self.end is None:
             return {}
         return {k: self.end[k] - self.start.get(k, 0.0) for k in self.end}
+
+
+def _median_by_key(rows: list[dict[str, float]]) -> dict[str, float]:
+    """Per key, the median over the rows that have it (CPU per step by process over repeated runs)."""
+    keys = dict.fromkeys(k for row in rows for k in row)
+    return {k: float(np.median([row[k] for row in rows if k in row])) for k in keys}
 
 
 # -- the bare round trip: echo processes and the driver -----------------------------------------
@@ -815,13 +824,13 @@ class Bench:
                                sorted((p.stem, p) for p in (run_dir / "profiles").glob("*.prof"))}
         return out
 
-    def _bare(self, n: int, mode: str, steps: int) -> dict:
+    def _bare(self, n: int, mode: str, steps: int, tag: str = "bare") -> dict:
         """The bare round trip of the transport with n echo processes."""
         from .launcher import free_port
 
         run = f"bench-{secrets.token_hex(4)}"
         endpoint = f"tcp/127.0.0.1:{free_port()}"
-        kids = Children(self.work / f"bare-{mode}-{n}")
+        kids = Children(self.work / f"{tag}-{mode}-{n}")
         started = time.time()
         try:
             bitrate = str(bitrate_for(n))
@@ -848,34 +857,49 @@ class Bench:
     def item_lockstep(self) -> None:
         duration = self._steps(10.0, 1.0)
         rounds = int(round(duration / DT))
+        pairs = self._steps(LOCKSTEP_PAIRS, 1)
         for n in self.agents:
-            self.progress("lockstep", f"bare round trip, {n} echo processes")
-            bare = self._bare(n, "lockstep", rounds)
-            self.progress("lockstep", f"formation run --mode lockstep, {n} agents")
-            run = self._launch(n, "lockstep", duration, "lockstep")
-            st = run["stats"]
-            rate = st.steps / st.wall_s
-            cpu, bare_cpu = cpu_per_step(run["cpu_s"], st.steps), cpu_per_step(bare["cpu_s"], bare["steps"])
+            bares, runs = [], []
+            for k in range(pairs):  # alternating: the machine's drift falls on both sides
+                of = f" ({k + 1} of {pairs})" if pairs > 1 else ""
+                self.progress("lockstep", f"bare round trip, {n} echo processes{of}")
+                bares.append(self._bare(n, "lockstep", rounds, f"bare{k}"))
+                self.progress("lockstep", f"formation run --mode lockstep, {n} agents{of}")
+                runs.append(self._launch(n, "lockstep", duration, f"lockstep{k}"))
+            stats = [run["stats"] for run in runs]
+            rates = [st.steps / st.wall_s for st in stats]
+            bare_rates = [bare["steps_per_s"] for bare in bares]
+            cpus = [cpu_per_step(run["cpu_s"], st.steps) for run, st in zip(runs, stats)]
+            bare_cpus = [cpu_per_step(bare["cpu_s"], bare["steps"]) for bare in bares]
+            rate, bare_rate = float(np.median(rates)), float(np.median(bare_rates))
+            cpu, bare_cpu = _median_by_key(cpus), _median_by_key(bare_cpus)
             self.figures.append(Figure(
                 "lockstep", f"lockstep steps/s, {n} agents", rate, "steps/s",
-                f"bare Zenoh put -> {n} echo processes -> message + CAN frame", bare["steps_per_s"],
+                f"bare Zenoh put -> {n} echo processes -> message + CAN frame", bare_rate,
                 goal=">= 0.5x bare" if n == 5 else None,
-                met=rate >= 0.5 * bare["steps_per_s"] if n == 5 else None,
-                detail={"timeouts": sum(r.timeouts for r in st.robots), "bare_timeouts": bare["timeouts"],
-                        "bitrate": bitrate_for(n),
-                        "cpu_ms_per_step": cpu, "bare_cpu_ms_per_step": bare_cpu, "wall_s": st.wall_s}))
+                met=rate >= 0.5 * bare_rate if n == 5 else None,
+                detail={"timeouts": sum(r.timeouts for st in stats for r in st.robots),
+                        "bare_timeouts": sum(bare["timeouts"] for bare in bares), "bitrate": bitrate_for(n),
+                        "pairs": pairs, "steps_per_s_all": rates, "bare_steps_per_s_all": bare_rates,
+                        "ratio_all": [a / b for a, b in zip(rates, bare_rates)],
+                        "cpu_ms_per_step": cpu, "bare_cpu_ms_per_step": bare_cpu,
+                        "wall_s": [st.wall_s for st in stats]}))
             limit = LOCKSTEP_CPU_GOAL if n <= 5 else LOCKSTEP_CPU_GOAL_LARGE
             self.figures.append(Figure(
                 "lockstep", f"lockstep CPU per step, all processes, {n} agents", cpu["total"], "ms",
                 "CPU per step of the bare round trip, all its processes", bare_cpu["total"],
                 goal=f"<= {limit:g}x bare", met=cpu["total"] <= limit * bare_cpu["total"],
-                detail={"by_process": cpu, "bare_by_process": bare_cpu,
+                detail={"by_process": cpu, "bare_by_process": bare_cpu, "pairs": pairs,
+                        "total_all": [c["total"] for c in cpus], "bare_total_all": [c["total"] for c in bare_cpus],
+                        "ratio_all": [a["total"] / b["total"] for a, b in zip(cpus, bare_cpus)],
                         "budget_x_bare": {"recorder": 0.4, "plant": 0.5, "one agent": 0.2}}))
-            if run["startup_s"] is not None:
+            starts = [run["startup_s"] for run in runs if run["startup_s"] is not None]
+            if starts:
                 self.figures.append(Figure(
-                    "lockstep", f"start-up, launcher to first step, {n} agents", run["startup_s"], "s",
+                    "lockstep", f"start-up, launcher to first step, {n} agents", float(np.median(starts)), "s",
                     f"bare: {n} echo processes and the driver started to their first round trip",
-                    bare["startup_s"], ratio_is="value / baseline"))
+                    float(np.median([bare["startup_s"] for bare in bares])), ratio_is="value / baseline",
+                    detail={"startup_s_all": starts, "bare_startup_s_all": [bare["startup_s"] for bare in bares]}))
         if self.opts.profile:  # a run of its own: profiling slows what it watches
             n = self.agents[0]
             self.progress("lockstep", f"formation run --mode lockstep, {n} agents, plant and agent 1 under cProfile")
