@@ -20,6 +20,7 @@ import errno
 import re
 import socket
 from pathlib import Path
+from typing import Literal
 
 import can
 import zenoh
@@ -109,7 +110,7 @@ def open_can_bus(
     can_filters: CanFilters | None = None,
     receive: bool = True,
     bitrate: int = BAUDRATE,
-    polled: bool = False,
+    polled: bool | Literal["record"] = False,
 ) -> tuple[can.BusABC, str]:
     """Open the bus ``spec`` names for run ``run``; returns it and a line saying what was used.
 
@@ -125,7 +126,8 @@ def open_can_bus(
     (:class:`ZenohCanBus`: what it carries, in arbitration order; the rest is dropped and
     counted); a SocketCAN interface has its own, set with ``ip link``, and the virtual bus
     none. ``polled``: the reader only polls (``recv(timeout=0)``), so the Zenoh transport wakes
-    no thread per frame (:class:`ZenohCanBus`); the other buses poll cheaply as they are. Raises ValueError for a bad spec,
+    no thread per frame (:class:`ZenohCanBus`; ``"record"`` for a reader that only records);
+    the other buses poll cheaply as they are. Raises ValueError for a bad spec,
     can.CanInitializationError if SocketCAN was asked for and cannot be used here.
     """
     kind, name = parse_can_spec(spec)

@@ -218,7 +218,9 @@ class RecorderNode:
                     for key in self.keys.recorded]
             self.processes[("recorder", "recorder")] = me
             alive = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True)
-            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session, bitrate=o.bitrate)
+            # Polled: no Python thread woken per frame (15 % of the recorder's CPU), its wire on the senders' clock.
+            bus, transport = open_can_bus(o.can, run=o.run, zenoh_options=o.zenoh, session=session, bitrate=o.bitrate,
+                                          polled="record")
             info.update(can=transport)
             self._q.append(("meta", "recorder/recorder", info.info, time.time_ns(), None))
             channel = str(getattr(bus, "channel", None) or "can")

@@ -68,7 +68,7 @@ import struct
 import threading
 import time
 from collections import deque
-from typing import Any
+from typing import Any, Literal
 
 import can
 import zenoh
@@ -286,7 +286,12 @@ class ZenohCanBus(can.BusABC):
     ``polled=True`` is for a reader that polls (``recv(timeout=0)``: the recorder, the realtime
     plant at each step): frames then wait in Zenoh's own queue (``rx_queue_size`` each
     subscription; when full, Zenoh holds the sender back) and no Python thread is woken per
-    frame, the most a callback costs; ``recv`` with a timeout polls every POLL_PERIOD s.
+    frame, the most a callback costs; ``recv`` with a timeout polls every POLL_PERIOD s. After
+    each poll its wire runs to the reader's clock, so frames already on the bus are delivered at
+    once (a reader with deadlines: the realtime plant). ``polled="record"`` is for a reader that
+    only records (the recorder): its wire runs on the newest send time taken in, as a callback
+    reader's does, so frames still on their way when it polls (a flood backs the router up by
+    tens of ms) are judged by when they were sent, not queued behind frames it already let through.
 
     Frames published before another bus's subscription has reached the network are not
     delivered to it (as on a wire a node that is not up yet misses frames): wait for a
@@ -307,7 +312,7 @@ class ZenohCanBus(can.BusABC):
         paced: bool = True,
         can_filters: CanFilters | None = None,
         receive: bool = True,
-        polled: bool = False,
+        polled: bool | Literal["record"] = False,
         **kwargs: Any,
     ) -> None:
         if session is not None and zenoh_options is not None:
@@ -375,7 +380,8 @@ class ZenohCanBus(can.BusABC):
             keys = subscription_keys(self.key, can_filters) if receive else []
             # Exact-id subscriptions are the filters: python-can need not check them again.
             self._filtered = bool(can_filters) and not any(k.endswith("/*") for k in keys)
-            self._polled = polled
+            self._polled = bool(polled)
+            self._on_send_times = polled == "record"  # the wire follows the senders' clock (see the docstring)
             self._pending_release = 0 if polled else len(keys)
             if not self._pending_release:
                 self._released.set()
@@ -445,6 +451,7 @@ class ZenohCanBus(can.BusABC):
         now = time.monotonic()
         offset = self._wall_offset
         lag = self._lag
+        newest = 0.0  # the latest send time taken in now (the senders' time.time())
         while inbox:
             payload, got = inbox.popleft()
             try:
@@ -470,8 +477,12 @@ class ZenohCanBus(can.BusABC):
                 self.lag_max = age
             # How far behind its sender the callback got it (a polled reader takes all there is: none)
             lag = 0.0 if got is None else min(max(got - sent, 0.0), RX_LAG)
+            if sent > newest:
+                newest = sent
             wire.offer(key, times[flags & FLAG_EXTENDED, 0 if remote else dlc], now - age,
                        (flags, dlc, can_id, payload, sent, own), rx, sender)
+        if self._on_send_times and newest:
+            lag = min(max(time.time() - newest, 0.0), RX_LAG)
         self._lag = lag
         # The wire's clock is the send time of what was read last: a reader that lags gets
         # no more frames than the bus carried while they were sent.

@@ -182,10 +182,11 @@ def test_2000_frames_in_order_without_loss(make_bus: Callable[..., ZenohCanBus])
 
 
 def test_drain_takes_in_bulk_what_recv_takes_one_by_one(make_bus: Callable[..., ZenohCanBus]) -> None:
-    """The recorder's bulk read: the frames, flags, times and counts that recv gives, without a Message each."""
+    """The recorder's bulk read, from its polled bus whose wire runs on the senders' clock: the frames, flags,
+    times and counts that recv of a callback bus gives, without a Message each."""
     from formation.bus.can_capture import drain_frames, flags_of
 
-    a, b, c = make_bus(), make_bus(), make_bus()
+    a, b, c = make_bus(), make_bus(), make_bus(polled="record")
     sync(a, b)
     sync(a, c)
     drain(b)  # the second sync's probes
