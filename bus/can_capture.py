@@ -18,10 +18,9 @@ from collections.abc import Iterator
 import can
 
 from . import checks, schemas
-from .can_frames import describe_frame
+from .can_frames import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, describe_frame, frame_flags
 from .recording import ChannelWriter
 from .spool import Spool
-from .zenoh_can import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE
 
 log = logging.getLogger(__name__)
 CAPTURE_PREFIX = "capture/can/"
@@ -38,12 +37,6 @@ def capture_topic(channel: str) -> str:
 def view_topic(channel: str) -> str:
     """Topic of a channel's decoded frames (formation.CanFrame), derived from its captures."""
     return VIEW_PREFIX + channel
-
-
-def flags_of(msg: can.Message) -> int:
-    """A python-can message's kind as the capture's (and the Zenoh wire format's) flag bits."""
-    return ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0)
-            | (FLAG_ERROR if msg.is_error_frame else 0))
 
 
 def drain_frames(bus: can.BusABC, limit: int) -> list[Frame]:
@@ -64,7 +57,7 @@ def drain_frames(bus: can.BusABC, limit: int) -> list[Frame]:
             raise
         if msg is None:
             break
-        flags = flags_of(msg)
+        flags = frame_flags(msg)
         out.append((msg.timestamp, msg.arbitration_id, flags, msg.dlc,
                     b"" if flags & FLAG_REMOTE else bytes(msg.data or b"")))
     return out

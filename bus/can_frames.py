@@ -61,6 +61,10 @@ BAUDRATE = 500_000
 COMMAND_BASE = 0x200
 STATUS_BASE = 0x180
 DLC = 8
+# A classic frame's kind as flag bits: the Zenoh CAN transport's wire format and the recorder's captures.
+FLAG_EXTENDED = 0x01
+FLAG_REMOTE = 0x02
+FLAG_ERROR = 0x04
 FrameKind = Literal["command", "status"]
 _BASES: dict[FrameKind, int] = {"command": COMMAND_BASE, "status": STATUS_BASE}
 _MESSAGES: dict[FrameKind, str] = {"command": "WheelCommand", "status": "DriverStatus"}
@@ -594,6 +598,12 @@ def describe_frame(msg: can.Message) -> tuple[str, dict[str, float]]:
     except FrameError:
         return "", {}
     return f"{_MESSAGES[kind]}_{node}", {name: float(v) for name, v in values.items()}
+
+
+def frame_flags(msg: can.Message) -> int:
+    """A python-can message's kind (extended id, remote frame, error frame) as FLAG_* bits."""
+    return ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0)
+            | (FLAG_ERROR if msg.is_error_frame else 0))
 
 
 def frame_bits(dlc: int = DLC, extended: bool = False) -> tuple[int, int]:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 from . import schemas
+from .can_frames import FLAG_EXTENDED, FLAG_REMOTE
 from .schemas import MessageError
 
 M = TypeVar("M", bound=schemas.Message)
@@ -148,9 +149,9 @@ def _can_capture(msg: schemas.CanCapture, lim: Limits) -> None:
         raise MessageError("bad_length", f"CAN capture of {n} frame times with "
                                          f"{', '.join(f'{k} {v}' for k, v in wrong.items())} entries")
     for k, (can_id, flags, dlc, data) in enumerate(zip(msg.arbitration_id, msg.flags, msg.dlc, msg.data)):
-        if not flags & 1 and can_id > 0x7FF:
+        if not flags & FLAG_EXTENDED and can_id > 0x7FF:
             raise MessageError("bad_id", f"CAN capture frame {k}: standard id {can_id:#x} beyond 0x7ff")
-        if len(data) != (0 if flags & 2 else dlc):
+        if len(data) != (0 if flags & FLAG_REMOTE else dlc):
             raise MessageError("bad_length", f"CAN capture frame {k}: {len(data)} data bytes for dlc {dlc}")
 
 
@@ -195,19 +196,18 @@ def topic_robot(topic: str, lim: Limits) -> int | None:
     """The robot a topic names (``robot/<id>/<what>``), None for other topics; MessageError if it is none of the run's."""
     if not topic.startswith("robot"):
         return None
-    return _topic_robot(topic, lim.robots)
+    return _topic_robot(topic, lim)
 
 
 @functools.lru_cache(maxsize=4096)  # the run's few topics, looked up per message; a bad one raises (never cached)
-def _topic_robot(topic: str, robots: int) -> int | None:
+def _topic_robot(topic: str, lim: Limits) -> int | None:
     parts = topic.split("/")
     if parts[0] != "robot":
         return None
     if len(parts) != 3 or not parts[1].isdigit() or len(parts[1]) > 6:
         raise MessageError("bad_key", f"topic {topic!r}: expected robot/<id>/<what>")
     rid = int(parts[1])
-    if not 1 <= rid <= robots:
-        raise MessageError("bad_id", f"topic {topic!r}: robot {rid} (robots 1..{robots})")
+    _robot(rid, lim, f"topic {topic!r}: robot")
     return rid
 
 

@@ -400,7 +400,8 @@ class RecorderNode:
             pub_ns, att = extra
             route = self._routes.get(where)
             if route is None:
-                route = (self.keys.topic(where), schema_of(self.keys.topic(where)))
+                topic = self.keys.topic(where)
+                route = (topic, schema_of(topic))
                 if len(self._routes) < MAX_ROUTES:  # a flood of made-up keys must not grow it
                     self._routes[where] = route
             topic, cls = route

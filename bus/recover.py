@@ -225,8 +225,9 @@ def recover(src: Path, dst: Path, *, progress: ProgressFn | None = None) -> Reco
                 stopped = ("reached the end of the data section: no message lost" if complete else
                            f"reached the end of the data section; skipped {len(skipped)} damaged record(s)")
                 break
-        can_frames = 0 if has_can_view else _write_can_view(writer, captures)
-        views = 0 if has_views else _write_views(writer, scenario_json, spool)
+        derived = ChannelWriter(writer)
+        can_frames = 0 if has_can_view else _write_can_view(derived, captures)
+        views = 0 if has_views else _write_views(derived, scenario_json, spool)
         writer.finish()
     return Recovered(messages=counts["messages"], channels=len(channel_ids), attachments=counts["attachments"],
                      metadata=counts["metadata"], first_log_time_ns=first, last_log_time_ns=last,
@@ -234,12 +235,12 @@ def recover(src: Path, dst: Path, *, progress: ProgressFn | None = None) -> Reco
                      views=views, can_frames=can_frames)
 
 
-def _write_can_view(writer: Writer, captures: CaptureSpool) -> int:
+def _write_can_view(writer: ChannelWriter, captures: CaptureSpool) -> int:
     """The decoded CAN frames of the captures kept, for a recording that has none."""
-    return captures.write_view(ChannelWriter(writer)) if captures.count else 0
+    return captures.write_view(writer) if captures.count else 0
 
 
-def _write_views(writer: Writer, scenario_json: bytes | None, spool: TruthSpool) -> int:
+def _write_views(writer: ChannelWriter, scenario_json: bytes | None, spool: TruthSpool) -> int:
     """The Foxglove views of the truths kept, for a recording that has none; 0 without a readable scenario."""
     if scenario_json is None or not spool.count:
         return 0
@@ -248,6 +249,6 @@ def _write_views(writer: Writer, scenario_json: bytes | None, spool: TruthSpool)
     except (ValueError, ScenarioError):
         return 0  # not a scenario this version reads: the file is recovered, only without views
     try:
-        return spool.write_views(FoxgloveViz(sc, ChannelWriter(writer)))
+        return spool.write_views(FoxgloveViz(sc, writer))
     except ValueError:  # a damaged truth ends the views, not the recovery
         return 0

@@ -74,7 +74,7 @@ import can
 import zenoh
 from can.typechecking import CanFilters
 
-from .can_frames import BAUDRATE, frame_bits
+from .can_frames import BAUDRATE, FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, frame_bits, frame_flags
 from .keys import Keys, check_run_id
 from .rejections import Rejections
 from .session import ZenohOptions, open_session
@@ -85,9 +85,6 @@ WIRE_VERSION = 1
 HEADER = struct.Struct("<BBBxIdQ")
 _unpack_header = HEADER.unpack_from
 _unpack_time = struct.Struct("<d").unpack_from
-FLAG_EXTENDED = 0x01
-FLAG_REMOTE = 0x02
-FLAG_ERROR = 0x04
 _KNOWN_FLAGS = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
 MAX_DLC = 8
 MAX_STANDARD_ID = 0x7FF
@@ -151,12 +148,7 @@ def encode_frame(msg: can.Message, sender: int, timestamp: float) -> bytes:
         raise ValueError(f"{len(data)} data bytes do not fit dlc {dlc}")
     else:
         data = data.ljust(dlc, b"\0")  # as SocketCAN sends dlc bytes
-    flags = (
-        (FLAG_EXTENDED if msg.is_extended_id else 0)
-        | (FLAG_REMOTE if msg.is_remote_frame else 0)
-        | (FLAG_ERROR if msg.is_error_frame else 0)
-    )
-    return HEADER.pack(WIRE_VERSION, flags, dlc, msg.arbitration_id, timestamp, sender) + data
+    return HEADER.pack(WIRE_VERSION, frame_flags(msg), dlc, msg.arbitration_id, timestamp, sender) + data
 
 
 def decode_frame(payload: bytes) -> tuple[int, int, int, int, float, bytes]:

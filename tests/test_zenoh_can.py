@@ -184,7 +184,8 @@ def test_2000_frames_in_order_without_loss(make_bus: Callable[..., ZenohCanBus])
 def test_drain_takes_in_bulk_what_recv_takes_one_by_one(make_bus: Callable[..., ZenohCanBus]) -> None:
     """The recorder's bulk read, from its polled bus whose wire runs on the senders' clock: the frames, flags,
     times and counts that recv of a callback bus gives, without a Message each."""
-    from formation.bus.can_capture import drain_frames, flags_of
+    from formation.bus.can_capture import drain_frames
+    from formation.bus.can_frames import frame_flags
 
     a, b, c = make_bus(), make_bus(), make_bus(polled="record")
     sync(a, b)
@@ -204,7 +205,7 @@ def test_drain_takes_in_bulk_what_recv_takes_one_by_one(make_bus: Callable[..., 
         assert len(got) <= 64
         bulk.extend(got)
         time.sleep(0.001 if got else 0.01)
-    assert [(m.timestamp > 0, m.arbitration_id, flags_of(m), m.dlc, b"" if m.is_remote_frame else bytes(m.data))
+    assert [(m.timestamp > 0, m.arbitration_id, frame_flags(m), m.dlc, b"" if m.is_remote_frame else bytes(m.data))
             for m in one] == [(t > 0, i, f, d, data) for t, i, f, d, data in bulk]
     assert all(m.timestamp <= time.time() for m in one) and [t for t, *_ in bulk] == sorted(t for t, *_ in bulk)
     assert (b.received - before[0], c.received - before[1]) == (len(sent), len(sent)) and c.dropped == 0
