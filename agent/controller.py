@@ -168,6 +168,24 @@ class ControllerConfig:
         self._last[2] = edges
         return edges
 
+    def tiled(self, copies: int) -> "ControllerConfig":
+        """The configuration of ``copies`` independent copies of this batch: row c*B + r is row r of copy c.
+
+        For many worlds of one formation at once (plant.worlds): their perceptions name
+        neighbours by their index within their own world, which d and K are indexed by.
+        """
+        if self.lattice is not None:
+            raise ValueError("a lattice formation's configuration is not tiled (its links are looked up per robot)")
+
+        def tile(a: np.ndarray) -> np.ndarray:
+            return np.tile(a, (copies,) + (1,) * (a.ndim - 1))
+
+        arrays = {f: tile(getattr(self, f)) for f in (
+            "d", "K", "target", "K_target", "K_obstacle", "d_safe", "k_v", "k_p", "k_d", "inertia", "wheel_base",
+            "force_limit", "phi_hold_force", "dphi_alpha", "dphi_limit", "ddphi_alpha", "ddphi_limit")}
+        return ControllerConfig(robots=np.arange(copies * len(self.robots), dtype=np.intp), use_ddphi=self.use_ddphi,
+                                saturation=self.saturation, dt=self.dt, **arrays)
+
     @classmethod
     def from_scenario(cls, sc: Scenario, robots: IntArray | None = None) -> "ControllerConfig":
         """Configuration for the robots ``robots`` (0-based; default all) of a scenario."""

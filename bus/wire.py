@@ -45,17 +45,22 @@ def control_messages(step: int, t: float, robots: np.ndarray, c: ControlOutput) 
     ]
 
 
-def truth_message(step: int, t: float, state: np.ndarray, f1: np.ndarray, f2: np.ndarray,
-                  contacts: Contacts) -> schemas.WorldState:
-    """Plant truth message for one step."""
+def contact_list(contacts: Contacts) -> list[schemas.Contact]:
+    """The overlaps of one instant as the truth message lists them (robot and obstacle ids 1-based)."""
     Contact = schemas.Contact
     hits = [Contact(a + 1, b + 1, "robot", dp)
             for (a, b), dp in zip(contacts.robot_pairs.tolist(), contacts.robot_depth.tolist())]
     hits += [Contact(a + 1, b + 1, "obstacle", dp)
              for (a, b), dp in zip(contacts.obstacle_pairs.tolist(), contacts.obstacle_depth.tolist())]
+    return hits
+
+
+def truth_message(step: int, t: float, state: np.ndarray, f1: np.ndarray, f2: np.ndarray,
+                  contacts: Contacts) -> schemas.WorldState:
+    """Plant truth message for one step."""
     x, y, theta, v, omega = state.T.tolist()
     return schemas.WorldState(step=step, t=t, x=x, y=y, theta=theta, v=v, omega=omega,
-                              f1=f1.tolist(), f2=f2.tolist(), contacts=hits)
+                              f1=f1.tolist(), f2=f2.tolist(), contacts=contact_list(contacts))
 
 
 def perception_batch(msg: schemas.Perception, previous: PerceptionBatch | None = None) -> PerceptionBatch:

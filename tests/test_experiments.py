@@ -80,4 +80,7 @@ def test_sweep_counts_outcomes_over_seeds(tmp_path: Path) -> None:
     data = json.loads((tmp_path / "sweep.json").read_text())
     assert [r["seed"] for r in data["runs"]] == [1, 3]
     assert [r["outcome"] for r in data["runs"]] == ["local_minimum", "formed"]
-    assert data["summary"] == {"runs": 2, "outcomes": {"local_minimum": 1, "formed": 1}, "success_rate": 0.5}
+    assert [(r["result"], r["minimum"]) for r in data["runs"]] == [("local_minimum", "swap 2-3 / 4-5"), ("formed", None)]
+    s = data["summary"]
+    assert (s["runs"], s["results"], s["success_rate"]) == (2, {"formed": 1, "local_minimum": 1}, 0.5)
+    assert s["failed_seeds"] == {"local_minimum: swap 2-3 / 4-5": [1]}
