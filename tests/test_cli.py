@@ -66,7 +66,7 @@ def test_report_keys_and_schema(capsys) -> None:
     keys = [line.split("\t")[0] for line in capsys.readouterr().out.splitlines()]
     required = ["formation_error_final", "formation_error_max_after_formed", "time_to_form", "min_robot_distance",
                 "min_obstacle_clearance", "contacts", "leader_target_distance_final", "time_to_reach",
-                "lyapunov_rises"]
+                "lyapunov_rises", "lyapunov_max_rise"]
     assert set(required) <= set(keys) and keys == list(report_keys())
     assert main(["schema", "formation.Perception"]) == 0
     assert json.loads(capsys.readouterr().out)["title"] == "formation.Perception"

@@ -18,9 +18,15 @@ from ..plant.energy import linked_pairs
 from ..plant.sensing import DENSE_LIMIT
 from .timeseries import RunSeries
 
-# A rise of W_trans smaller than this share of its initial value is integration round-off
-# of the 5 ms zero-order hold (measured: below 1e-9 relative in an unsaturated run).
-LYAPUNOV_RISE_TOLERANCE = 1e-8
+# W_trans has risen where it exceeds the lowest value it had reached before (its running
+# minimum) by more than this share of that minimum. Measured (docs/lyapunov.md): the 5 ms
+# zero-order hold alone rises by below 1e-9 of it, the 0.001 N force quantization ripples
+# by up to 0.5 % while a group settles and climbs 2.1-2.3x late in V-B and V-C. A running
+# minimum catches a rise however slow; a per-step threshold misses one made of small steps.
+LYAPUNOV_RISE_TOLERANCE = 0.01
+# The running minimum is floored at this share of W_trans's initial value (round-off level),
+# so that a W_trans that has fallen to round-off does not turn round-off into large ratios.
+LYAPUNOV_FLOOR = 1e-9
 
 
 def _f(description: str) -> object:
@@ -59,7 +65,10 @@ class Report(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     lyapunov_initial: Annotated[float, _f("W_trans at the start, J")]
     lyapunov_final: Annotated[float, _f("W_trans at the end, J")]
     lyapunov_rises: Annotated[int, _f(
-        f"steps where W_trans rose by more than {LYAPUNOV_RISE_TOLERANCE:g} of its initial value")]
+        f"climbs of W_trans more than {LYAPUNOV_RISE_TOLERANCE:.0%} above the lowest value it had reached "
+        "before (its running minimum), each counted once until W_trans reaches a new low; 0: it never rose")]
+    lyapunov_max_rise: Annotated[float, _f(
+        "largest ratio of W_trans to the lowest value it had reached before (1: it never rose)")]
     saturated_fraction: Annotated[float | None, _f("share of robot-steps whose wheel command hit the force limit")]
     runtime: Annotated[PlantStats | None, _f(
         "distributed runs: the plant's statistics (per-robot latency p50/p99/max, late, missed, timeouts; "
@@ -97,6 +106,20 @@ def formation_errors(s: RunSeries) -> np.ndarray:
 def lyapunov(s: RunSeries) -> np.ndarray:
     """W_trans(t) of a run: potentials of the pairs in range, target and visible obstacles, plus kinetic energy."""
     return energy.lyapunov(s.scenario, s.positions, s.v)
+
+
+def lyapunov_rises(W: np.ndarray) -> tuple[int, float]:
+    """The climbs of W_trans above its running minimum and the largest ratio to it: a Lyapunov function never climbs."""
+    low = np.minimum.accumulate(W)
+    ratio = 1.0 + (W - low) / np.maximum(low, max(LYAPUNOV_FLOOR * float(W[0]), np.finfo(float).tiny))
+    episode = np.cumsum(W <= low)  # a new low ends a climb
+    return len(np.unique(episode[ratio > 1.0 + LYAPUNOV_RISE_TOLERANCE])), float(ratio.max())
+
+
+def rise_summary(rises: int, max_rise: float) -> str:
+    """How W_trans climbed, in words, for the report's notes and the Lyapunov figure."""
+    return (f"climbed {rises} time{'s' if rises != 1 else ''} above the lowest value it had reached, "
+            f"at most to {max_rise:.3g}x it")
 
 
 def _first(mask: np.ndarray, t: np.ndarray) -> float | None:
@@ -176,7 +199,7 @@ def compute_report(s: RunSeries, *, errors: np.ndarray | None = None, W: np.ndar
     if outcome is None:
         outcome = "local_minimum" if at_rest else "not_settled"
     contacts, contact_steps = _count_contacts(s)
-    rises = int((np.diff(W) > LYAPUNOV_RISE_TOLERANCE * max(float(W[0]), 1e-12)).sum())
+    rises, max_rise = lyapunov_rises(W)
     return Report(
         scenario=sc.name, robots=n, duration=float(t[-1] - t[0]), steps=len(t), outcome=outcome,
         local_minimum=at_rest and not goal, ended_at_rest=at_rest, formation_threshold=thr,
@@ -189,6 +212,7 @@ def compute_report(s: RunSeries, *, errors: np.ndarray | None = None, W: np.ndar
         contacts=contacts, contact_steps=contact_steps,
         leader_target_distance_final=lead_final, time_to_reach=t_reach,
         lyapunov_initial=float(W[0]), lyapunov_final=float(W[-1]), lyapunov_rises=rises,
+        lyapunov_max_rise=max_rise,
         saturated_fraction=float(s.saturated.mean()) if s.saturated is not None else None,
         runtime=s.plant_stats, rejections=s.rejections, faults_injected=s.faults_injected,
         cpu_ms_per_step=s.cpu_ms_per_step,

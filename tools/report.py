@@ -13,7 +13,7 @@ from rich.table import Table
 
 from ..bus.recording import Recording
 from ..bus.schemas import ChannelLoad, PlantStats
-from .metrics import Report, compute_report, formation_errors, lyapunov
+from .metrics import Report, compute_report, formation_errors, lyapunov, rise_summary
 from .timeseries import RunSeries, load_series
 
 
@@ -143,6 +143,9 @@ def notes(report: Report) -> list[str]:
         out.append("still moving at the end with the goal not reached: a longer duration may be needed")
     elif report.outcome == "reached_not_formed":
         out.append("the leader reached the target but the formation is not within the threshold")
+    if report.lyapunov_rises:
+        out.append(f"W_trans {rise_summary(report.lyapunov_rises, report.lyapunov_max_rise)}: wheel saturation, "
+                   "the 0.001 N force quantization or a pair coming into sensing range can raise it (docs/lyapunov.md)")
     if report.faults_injected:  # the cause, right before its effects
         out.append("faults injected (scenario [faults]): "
                    + ", ".join(f"{k} {n}" for k, n in report.faults_injected.items()))
