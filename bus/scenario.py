@@ -24,7 +24,7 @@ import math
 import re
 import tomllib
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, NoReturn
 
 from dataclasses import dataclass
 
@@ -113,6 +113,18 @@ class Controller(_Table):
     ddphi_filter: NonNegative = 0.05
     ddphi_limit: Positive = 20.0
     saturation: Literal["translation_first", "clip"] = "translation_first"
+    # Options beyond the paper (docs/any-start.md), off by default: the paper's law, bit for bit.
+    safety: bool = False             # collision safety: a push away from every robot and obstacle surface it senses
+    safety_gap: Positive = 0.2       # m: surface-to-surface gap where the push starts, k (1/gap - 1/safety_gap) N
+    safety_gain: Positive = 0.05     # k, N m
+    safety_brake: NonNegative = 2.0  # and while closing in at c: this times m c^2 / (2 gap), what stops it in the gap,
+    safety_decel: Positive = 5.0     # m/s^2: from where stopping at this deceleration would need the gap
+    escape: bool = False             # local-minimum escape: a stuck robot pushes itself round its neighbours
+    stuck_speed: Positive = 0.02     # m/s: slower than this ...
+    stuck_error: Positive = 0.1      # m: ... with a link error to a perceived neighbour above this ...
+    stuck_time: Positive = 1.0       # s: ... for this long is stuck
+    escape_time: Positive = 4.0      # s of push round the centre of its linked neighbours
+    escape_force: Positive = 1.0     # N; clockwise for odd robot numbers, counter-clockwise for even ones
 
 
 class Lattice(_Table):
@@ -136,6 +148,9 @@ class Formation(_Table):
     d: Matrix | None = None
     lattice: Lattice | None = None
     leader: int | None = None
+
+
+MAX_START_DRAWS = 100  # draws of a random start (initial.box) before the box counts as too small
 
 
 def lattice_slots(kind: str, spacing: float, n: int) -> np.ndarray:
@@ -389,9 +404,27 @@ class Scenario(_Table):
         assert self.initial is not None
         xmin, ymin, xmax, ymax = self.initial.box
         rng = np.random.default_rng(self.seed)
-        xy = rng.uniform((xmin, ymin), (xmax, ymax), size=(self.n, 2))
-        theta = rng.uniform(-math.pi, math.pi, size=(self.n, 1))
-        return np.hstack([xy, theta])
+        for _ in range(MAX_START_DRAWS):  # a draw with robots in each other or in an obstacle is not a start: draw again
+            xy = rng.uniform((xmin, ymin), (xmax, ymax), size=(self.n, 2))
+            theta = rng.uniform(-math.pi, math.pi, size=(self.n, 1))
+            if self._clear(xy):
+                return np.hstack([xy, theta])
+        _fail("initial.box", f"no start of {self.n} robots without overlaps in {list(self.initial.box)} in "
+              f"{MAX_START_DRAWS} draws of seed {self.seed}: make the box larger")
+
+    def _clear(self, xy: np.ndarray) -> bool:
+        """Whether robots at ``xy`` overlap neither each other nor an obstacle."""
+        radius = self.robot_param("radius")
+        for o in self.obstacles:
+            if (np.hypot(xy[:, 0] - o.center[0], xy[:, 1] - o.center[1]) <= o.radius + radius).any():
+                return False
+        if self.n < 2:
+            return True
+        from scipy.spatial import cKDTree  # here: only random starts need it
+
+        reach = 2.0 * float(radius.max())
+        i, j = cKDTree(xy).query_pairs(reach, output_type="ndarray").T
+        return not len(i) or bool((np.hypot(*(xy[j] - xy[i]).T) > radius[i] + radius[j]).all())
 
     def to_dict(self) -> dict:
         """Plain-data form (for JSON attachments and messages)."""
@@ -406,7 +439,7 @@ class Scenario(_Table):
         return hashlib.sha256(self.canonical_json()).hexdigest()
 
 
-def _fail(key: str, problem: str) -> None:
+def _fail(key: str, problem: str) -> NoReturn:
     raise ValueError(f"{key}: {problem}")
 
 
@@ -469,6 +502,8 @@ def _check(s: Scenario) -> None:
         xmin, ymin, xmax, ymax = s.initial.box
         if not (xmin < xmax and ymin < ymax):
             _fail("initial.box", f"must be [xmin, ymin, xmax, ymax] with min < max, got {list(s.initial.box)}")
+    if s.initial is not None and not s.robots:
+        s.initial_poses()  # a box too small for the robots fails here, naming initial.box
     if s.formation.leader is not None and not 1 <= s.formation.leader <= n:
         _fail("formation.leader", f"must be a robot number 1..{n}, got {s.formation.leader}")
     if s.target is not None and s.formation.leader is None:
