@@ -23,12 +23,17 @@ from ..bus.scenario import LatticeLinks, Scenario
 from .perception import THETA, EdgeSubset, PerceptionBatch
 from .potential import FloatArray, IntArray
 
-# Rows of the (8, B) block a control step fills (its output; the first three are the next step's memory),
-# and of the (3, B) flags and the (13, B) gains it takes (agent.kernel).
-PHI, DPHI, DDPHI, E, U, TAU, F1, F2 = range(8)
-HELD, SATURATED, TRACKING = range(3)
+# Rows of the (10, B) block a control step fills (its output; the first MEMORY are the next step's memory),
+# and of the (4, B) flags and the (26, B) gains it takes (agent.kernel).
+PHI, DPHI, DDPHI, STUCK, ESCAPE, E, U, TAU, F1, F2 = range(10)
+OUTPUTS, MEMORY = 10, 5
+HELD, SATURATED, TRACKING, ESCAPING = range(4)
+FLAGS = 4
 K_V, NEG_K_P, K_D, INERTIA, HOLD, DPHI_ALPHA, DPHI_LIMIT, NEG_DPHI_LIMIT = range(8)
 DDPHI_ALPHA, DDPHI_LIMIT, NEG_DDPHI_LIMIT, WHEEL_BASE, LIMIT = range(8, 13)
+SAFETY_GAIN, SAFETY_GAP, ROBOT_CONTACT, OBSTACLE_CONTACT = range(13, 17)
+ESCAPE_FORCE, STUCK_SPEED, STUCK_TANH, STUCK_TIME, ESCAPE_TIME, ESCAPE_SIGN = range(17, 23)
+SAFETY_BRAKE, SAFETY_DECEL, MASS = range(23, 26)
 _kernel = None  # agent.kernel compiled (agent.compiled), loaded by the first step, not by every import of this
 
 
@@ -66,7 +71,10 @@ class _Derived:
         lead = np.flatnonzero(cfg.K_target)
         gains = np.stack([cfg.k_v, -cfg.k_p, cfg.k_d, cfg.inertia, cfg.phi_hold_force, cfg.dphi_alpha, cfg.dphi_limit,
                           -cfg.dphi_limit, cfg.ddphi_alpha, cfg.ddphi_limit, -cfg.ddphi_limit, cfg.wheel_base,
-                          cfg.force_limit]).astype(float)
+                          cfg.force_limit, cfg.safety_gain, cfg.safety_gap, 2.0 * cfg.radius, cfg.radius,
+                          cfg.escape_force, cfg.stuck_speed, np.tanh(cfg.stuck_error), cfg.stuck_time,
+                          cfg.escape_time, cfg.escape_sign, cfg.safety_brake, cfg.safety_decel,
+                          cfg.mass]).astype(float)
         return cls(lead, np.ascontiguousarray(cfg.target[lead], dtype=float), np.zeros(len(lead)),
                    np.ascontiguousarray(cfg.K_target[lead], dtype=float), gains, cfg.saturation != "clip")
 
@@ -111,9 +119,23 @@ class ControllerConfig:
     dphi_limit: FloatArray
     ddphi_alpha: FloatArray
     ddphi_limit: FloatArray
+    radius: FloatArray        # of the robot's body disc: where its safety gap starts
+    safety_gain: FloatArray   # collision safety: k of the repulsion k (1/gap - 1/safety_gap)
+    safety_gap: FloatArray
+    safety_brake: FloatArray  # ... plus safety_brake m c^2 / (2 gap) while closing in at c (agent.kernel._repel)
+    safety_decel: FloatArray
+    mass: FloatArray
+    escape_force: FloatArray  # local-minimum escape: the push while escaping, N
+    stuck_speed: FloatArray
+    stuck_error: FloatArray
+    stuck_time: FloatArray
+    escape_time: FloatArray
+    escape_sign: FloatArray   # +1 (even robot numbers: counter-clockwise) or -1 (odd: clockwise)
     use_ddphi: bool
     saturation: str           # "translation_first" or "clip" (agent.wheels.command)
     dt: float
+    use_safety: bool = False
+    use_escape: bool = False
     lattice: LatticeLinks | None = None  # a lattice formation: d_ij, K_ij looked up per perceived pair
     lattice_rows: LatticeLinks | None = None  # the lattice slots of this batch's robots, row by row
     # The last neighbour list and its d_ij, K_ij (see neighbour_terms), kept while it is the same arrays,
@@ -182,9 +204,12 @@ class ControllerConfig:
 
         arrays = {f: tile(getattr(self, f)) for f in (
             "d", "K", "target", "K_target", "K_obstacle", "d_safe", "k_v", "k_p", "k_d", "inertia", "wheel_base",
-            "force_limit", "phi_hold_force", "dphi_alpha", "dphi_limit", "ddphi_alpha", "ddphi_limit")}
+            "force_limit", "phi_hold_force", "dphi_alpha", "dphi_limit", "ddphi_alpha", "ddphi_limit", "radius",
+            "safety_gain", "safety_gap", "safety_brake", "safety_decel", "mass", "escape_force", "stuck_speed",
+            "stuck_error", "stuck_time", "escape_time", "escape_sign")}
         return ControllerConfig(robots=np.arange(copies * len(self.robots), dtype=np.intp), use_ddphi=self.use_ddphi,
-                                saturation=self.saturation, dt=self.dt, **arrays)
+                                saturation=self.saturation, dt=self.dt, use_safety=self.use_safety,
+                                use_escape=self.use_escape, **arrays)
 
     @classmethod
     def from_scenario(cls, sc: Scenario, robots: IntArray | None = None) -> "ControllerConfig":
@@ -222,9 +247,23 @@ class ControllerConfig:
             dphi_limit=full(c.dphi_limit),
             ddphi_alpha=full(sc.dt / (c.ddphi_filter + sc.dt)),
             ddphi_limit=full(c.ddphi_limit),
+            radius=sc.robot_param("radius")[idx],
+            safety_gain=full(c.safety_gain),
+            safety_gap=full(c.safety_gap),
+            safety_brake=full(c.safety_brake),
+            safety_decel=full(c.safety_decel),
+            mass=sc.robot_param("mass")[idx],
+            escape_force=full(c.escape_force),
+            stuck_speed=full(c.stuck_speed),
+            stuck_error=full(c.stuck_error),
+            stuck_time=full(c.stuck_time),
+            escape_time=full(c.escape_time),
+            escape_sign=np.where((idx + 1) % 2 == 0, 1.0, -1.0),
             use_ddphi=c.ddphi == "filtered",
             saturation=c.saturation,
             dt=sc.dt,
+            use_safety=c.safety,
+            use_escape=c.escape,
             lattice=lattice,
             lattice_rows=None if lattice is None else lattice.subset(idx),
         )
@@ -234,7 +273,7 @@ class ControllerConfig:
 class ControllerState:
     """Memory of the heading estimator, per robot: last phi, dphi, ddphi (rows of ``values``) and validity."""
 
-    values: FloatArray        # (>= 3, B): rows PHI, DPHI, DDPHI (the last step's output block)
+    values: FloatArray        # (>= MEMORY, B): rows PHI, DPHI, DDPHI, STUCK, ESCAPE (the last step's output block)
     tracking: np.ndarray      # bool: phi was defined (not held) at the last step
 
     @property
@@ -251,8 +290,8 @@ class ControllerState:
 
     @classmethod
     def initial(cls, size: int) -> "ControllerState":
-        """Fresh state: no previous phi known."""
-        values = np.zeros((3, size))
+        """Fresh state: no previous phi known, not stuck, not escaping."""
+        values = np.zeros((MEMORY, size))
         values[PHI] = np.nan
         return cls(values, np.zeros(size, dtype=bool))
 
@@ -272,12 +311,13 @@ class ControlOutput:
     f1: FloatArray            # commanded wheel forces after clipping
     f2: FloatArray
     saturated: np.ndarray     # bool: a wheel force was clipped
+    escaping: np.ndarray      # bool: leaving a local minimum (controller option escape)
 
 
 def _output(force: FloatArray, out: FloatArray, flags: np.ndarray) -> tuple[ControlOutput, ControllerState]:
     """The output and the next state of the kernels' blocks (their rows, no copies)."""
     return (ControlOutput(force, out[PHI], flags[HELD], out[DPHI], out[DDPHI], out[E], out[U], out[TAU], out[F1],
-                          out[F2], flags[SATURATED]),
+                          out[F2], flags[SATURATED], flags[ESCAPING]),
             ControllerState(out, flags[TRACKING]))
 
 
@@ -296,9 +336,10 @@ def control_step(cfg: ControllerConfig, mem: ControllerState,
     k.edge_errors(p.state, p.nb_owner, p.nb_pos, edges.d, dv.lead, dv.lead_target, dv.lead_d,
                   p.ob_owner, p.ob_pos, edges.ob_d, diff, dist, q)
     np.tanh(q, out=q)  # numpy's own, as the law always had it (see agent.kernel)
-    force, out, flags = np.empty((b, 2)), np.empty((8, b)), np.empty((3, b), dtype=bool)
+    force, out, flags = np.empty((b, 2)), np.empty((OUTPUTS, b)), np.empty((FLAGS, b), dtype=bool)
     k.control(p.state, p.nb_owner, edges.K, dv.lead, dv.lead_K, p.ob_owner, edges.ob_K, diff, dist, q,
-              mem.values, mem.tracking, dv.gains, cfg.use_ddphi, dv.translation_first, cfg.dt, force, out, flags)
+              mem.values, mem.tracking, dv.gains, cfg.use_ddphi, dv.translation_first, cfg.use_safety, cfg.use_escape,
+              cfg.dt, force, out, flags)
     return _output(force, out, flags)
 
 
@@ -319,7 +360,7 @@ def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatAr
     b = len(theta)
     state = np.zeros((b, 5))
     state[:, THETA] = theta
-    out, flags = np.empty((8, b)), np.empty((3, b), dtype=bool)
+    out, flags = np.empty((OUTPUTS, b)), np.empty((FLAGS, b), dtype=bool)
     dv = cfg.derived
     load_kernel().law(state, np.ascontiguousarray(force, dtype=float), mem.values, mem.tracking, dv.gains,
                       cfg.use_ddphi, dv.translation_first, cfg.dt, out, flags)

@@ -18,12 +18,15 @@ import math
 import numpy as np
 from numba import njit, types
 
-from .controller import (DDPHI, DDPHI_ALPHA, DDPHI_LIMIT, DPHI, DPHI_ALPHA, DPHI_LIMIT, E, F1, F2, HELD, HOLD, INERTIA,
-                         K_D, K_V, LIMIT, NEG_DDPHI_LIMIT, NEG_DPHI_LIMIT, NEG_K_P, PHI, SATURATED, TAU, TRACKING, U,
+from .controller import (DDPHI, DDPHI_ALPHA, DDPHI_LIMIT, DPHI, DPHI_ALPHA, DPHI_LIMIT, E, ESCAPE, ESCAPE_FORCE,
+                         ESCAPE_SIGN, ESCAPE_TIME, ESCAPING, F1, F2, HELD, HOLD, INERTIA, K_D, K_V, LIMIT,
+                         MASS, NEG_DDPHI_LIMIT, NEG_DPHI_LIMIT, NEG_K_P, OBSTACLE_CONTACT, PHI, ROBOT_CONTACT,
+                         SAFETY_BRAKE, SAFETY_DECEL, SAFETY_GAIN, SAFETY_GAP, SATURATED, STUCK, STUCK_SPEED, STUCK_TANH, STUCK_TIME, TAU, TRACKING, U,
                          WHEEL_BASE)
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
+MIN_GAP = 1e-3  # m: the safety repulsion's gap never counts as less (at and past contact: its largest push)
 
 
 # Argument types: inputs read-only (writable arrays pass too), any memory layout, so that one compiled
@@ -154,12 +157,96 @@ def _law(j, state, force, mem, mem_tracking, gains, use_ddphi, translation_first
     flags[HELD, j], flags[SATURATED, j], flags[TRACKING, j] = held, saturated, not held
 
 
+@njit(inline="always")
+def _repel(extra, owner, state, diff, dist, gains, contact, k):
+    """Add edges k.. of ``owner``: a push away from the point; the next k.
+
+    gap = |diff| - contact (the owner's ``contact`` gains row: its diameter for robots, its
+    radius for obstacle surfaces), at least MIN_GAP. The push is k (1/gap - 1/safety_gap)
+    while gap < safety_gap, growing without bound as the gap closes, plus, while the robot
+    closes in at speed c and gap < safety_gap + c^2 / (2 safety_decel), safety_brake m c^2 / (2 gap):
+    safety_brake times the force that stops it within the gap.
+    """
+    for i in range(len(owner)):
+        o = owner[i]
+        r = dist[k]
+        if r > 0.0:
+            gap0 = gains[SAFETY_GAP, o]
+            gap = _maximum(r - gains[contact, o], MIN_GAP)
+            ex, ey = diff[k, 0] / r, diff[k, 1] / r
+            c = state[o, 3] * (math.cos(state[o, 2]) * ex + math.sin(state[o, 2]) * ey)
+            push = gains[SAFETY_GAIN, o] * (1.0 / gap - 1.0 / gap0) if gap < gap0 else 0.0
+            if c > 0.0 and gap < gap0 + c * c / (2.0 * gains[SAFETY_DECEL, o]):
+                push += gains[SAFETY_BRAKE, o] * gains[MASS, o] * c * c / (2.0 * gap)
+            extra[o, 0] -= ex * push
+            extra[o, 1] -= ey * push
+        k += 1
+    return k
+
+
+@njit(inline="always")
+def _escape(j, state, stuck_err, centre, linked, mem, gains, dt, extra, out, flags):
+    """Robot j's local-minimum escape: stuck while slow with a link error large for stuck_time, then
+    escape_time s of a push around the centre of its linked neighbours (clockwise for odd robot numbers)."""
+    escaping = mem[ESCAPE, j] > 0.0
+    stuck = abs(state[j, 3]) < gains[STUCK_SPEED, j] and stuck_err[j] > gains[STUCK_TANH, j] and not escaping
+    t_stuck = mem[STUCK, j] + dt if stuck else 0.0
+    if t_stuck >= gains[STUCK_TIME, j]:
+        left = gains[ESCAPE_TIME, j]
+        t_stuck = 0.0
+    else:
+        left = _maximum(mem[ESCAPE, j] - dt, 0.0)
+    out[STUCK, j], out[ESCAPE, j] = t_stuck, left
+    flags[ESCAPING, j] = left > 0.0
+    if left > 0.0 and linked[j] > 0:
+        rx = -centre[j, 0] / linked[j]  # from the centre to the robot: minus the mean of its edges' vectors
+        ry = -centre[j, 1] / linked[j]
+        r = math.sqrt(rx * rx + ry * ry)
+        if r > 0.0:
+            push = gains[ESCAPE_FORCE, j] * gains[ESCAPE_SIGN, j] / r
+            extra[j, 0] -= ry * push
+            extra[j, 1] += rx * push
+
+
+@njit(inline="always")
+def _options(state, nb_owner, nb_K, ob_owner, diff, dist, tanh_q, n_nb, n_ob_from, mem, gains, use_safety, use_escape,
+             dt, force, out, flags):
+    """The controller options (scenario [controller] safety, escape), added to F after the paper's terms."""
+    b = len(state)
+    extra = np.zeros((b, 2))
+    if use_safety:
+        _repel(extra, nb_owner, state, diff, dist, gains, ROBOT_CONTACT, 0)
+        _repel(extra, ob_owner, state, diff, dist, gains, OBSTACLE_CONTACT, n_ob_from)
+    if use_escape:
+        stuck_err = np.zeros(b)  # largest |tanh q| of a linked neighbour (tanh is monotonic: |q| compared)
+        centre = np.zeros((b, 2))
+        linked = np.zeros(b, dtype=np.intp)
+        for i in range(n_nb):
+            if nb_K[i] > 0.0:
+                o = nb_owner[i]
+                stuck_err[o] = _maximum(stuck_err[o], abs(tanh_q[i]))
+                centre[o, 0] += diff[i, 0]
+                centre[o, 1] += diff[i, 1]
+                linked[o] += 1
+        for j in range(b):
+            _escape(j, state, stuck_err, centre, linked, mem, gains, dt, extra, out, flags)
+    force += extra
+
+
+@njit(inline="always")
+def _no_escape(out, flags):
+    for j in range(out.shape[1]):
+        out[STUCK, j], out[ESCAPE, j] = 0.0, 0.0
+        flags[ESCAPING, j] = False
+
+
 def control(state, nb_owner, nb_K, lead, lead_K, ob_owner, ob_K, diff, dist, tanh_q, mem, mem_tracking, gains,
-            use_ddphi, translation_first, dt, force, out, flags):
+            use_ddphi, translation_first, use_safety, use_escape, dt, force, out, flags):
     """A control step from the edges' tanh(q) (edge_errors, then numpy's tanh): F, then every robot's law.
 
     F sums the neighbour edges, adds the leaders' target edges, then the sum of the obstacle
-    edges (the order of the numpy law: numpy.bincount per group).
+    edges (the order of the numpy law: numpy.bincount per group); then the options' terms
+    (off by default: the paper's law, bit for bit).
     """
     b = len(state)
     force[:, :] = 0.0
@@ -169,12 +256,18 @@ def control(state, nb_owner, nb_K, lead, lead_K, ob_owner, ob_K, diff, dist, tan
         ob_sum = np.zeros((b, 2))
         _add_forces(ob_sum, ob_owner, ob_K, diff, dist, tanh_q, k)
         force += ob_sum
+    if not use_escape:
+        _no_escape(out, flags)
+    if use_safety or use_escape:
+        _options(state, nb_owner, nb_K, ob_owner, diff, dist, tanh_q, len(nb_owner), k, mem, gains, use_safety,
+                 use_escape, dt, force, out, flags)
     for j in range(b):
         _law(j, state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags)
 
 
 def law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags):
     """The law of every robot of a batch from given synthesized forces (agent.controller.estimate_heading)."""
+    _no_escape(out, flags)
     for j in range(len(state)):
         _law(j, state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags)
 
@@ -194,8 +287,8 @@ def translation_first(u, tau, wheel_base, limit, u_c, tau_c):
 # The entry points and the one set of argument types each is compiled for (agent.compiled).
 SIGNATURES = {
     "edge_errors": _sig(_F2, _I1, _F2, _F1, _I1, _F2, _F1, _I1, _F2, _F1, _OF2, _OF1, _OF1),
-    "control": _sig(_F2, _I1, _F1, _I1, _F1, _I1, _F1, _F2, _F1, _F1, _F2, _B1, _F2, _BOOL, _BOOL, _FLOAT,
-                    _OF2, _OF2, _OB2),
+    "control": _sig(_F2, _I1, _F1, _I1, _F1, _I1, _F1, _F2, _F1, _F1, _F2, _B1, _F2, _BOOL, _BOOL, _BOOL, _BOOL,
+                    _FLOAT, _OF2, _OF2, _OB2),
     "law": _sig(_F2, _F2, _F2, _B1, _F2, _BOOL, _BOOL, _FLOAT, _OF2, _OB2),
     "wheels": _sig(_F1, _F1, _F1, _F1, _BOOL, _OF1, _OF1, _OB1),
     "translation_first": _sig(_F1, _F1, _F1, _F1, _OF1, _OF1),

@@ -85,6 +85,7 @@ class Control(Message):
     f1: Real
     f2: Real
     saturated: bool
+    escaping: bool = False  # leaving a local minimum (scenario [controller] escape); absent in older recordings
 
 
 class WorldState(Message):

@@ -37,11 +37,11 @@ def control_messages(step: int, t: float, robots: np.ndarray, c: ControlOutput) 
     """Wire messages of a batch's control outputs, one per robot."""
     cols = zip(robots.tolist(), c.force[:, 0].tolist(), c.force[:, 1].tolist(), c.phi.tolist(),
                c.phi_held.tolist(), c.dphi.tolist(), c.ddphi.tolist(), c.e.tolist(), c.u.tolist(),
-               c.tau.tolist(), c.f1.tolist(), c.f2.tolist(), c.saturated.tolist())
+               c.tau.tolist(), c.f1.tolist(), c.f2.tolist(), c.saturated.tolist(), c.escaping.tolist())
     return [
         schemas.Control(step=step, t=t, id=rid + 1, fx=fx, fy=fy, phi=phi, phi_held=held, dphi=dphi,
-                        ddphi=ddphi, e=e, u=u, tau=tau, f1=f1, f2=f2, saturated=sat)
-        for rid, fx, fy, phi, held, dphi, ddphi, e, u, tau, f1, f2, sat in cols
+                        ddphi=ddphi, e=e, u=u, tau=tau, f1=f1, f2=f2, saturated=sat, escaping=esc)
+        for rid, fx, fy, phi, held, dphi, ddphi, e, u, tau, f1, f2, sat, esc in cols
     ]
 
 

@@ -96,6 +96,20 @@ def test_lockstep_equals_sim(name: str, paper_sims: dict[str, Path], tmp_path: P
     assert rec.channel_counts()["can/can0"] >= 2 * sc.n * steps
 
 
+def test_lockstep_with_controller_options_equals_sim(tmp_path: Path) -> None:
+    """Collision safety and local-minimum escape on (V-A, random start 2: the paper's law ends in a swap):
+    the distributed lockstep run equals formation sim bit for bit, and forms."""
+    sets = ["--set", "robots=[]", "--set", "initial.box=[0,0,4,4]", "--set", "seed=2", "--set", "duration=15",
+            "--set", "controller.safety=true", "--set", "controller.escape=true"]
+    report = _run("formation", tmp_path / "run", "--mode", "lockstep", *sets)
+    assert main(["sim", str(SCENARIOS / "formation.toml"), "-o", str(tmp_path / "sim"), "-q", "--no-plots",
+                 *sets]) == 0
+    assert np.array_equal(_truth(tmp_path / "run"), _truth(tmp_path / "sim"))
+    assert report["outcome"] == "formed" and report["contacts"] == 0
+    controls = [r.message for r in Recording(tmp_path / "run").messages(["robot/2/control"])]
+    assert any(m.escaping for m in controls), "robot 2 escaped (the paper's law leaves it swapped)"
+
+
 def test_two_lockstep_runs_are_identical(tmp_path: Path) -> None:
     _run("formation", tmp_path / "a", "--mode", "lockstep", "--set", "duration=5", "--lockstep-timeout", "5")
     _run("formation", tmp_path / "b", "--mode", "lockstep", "--set", "duration=5")  # no timeout: the default
