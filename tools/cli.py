@@ -202,7 +202,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         else:
             table = Table(title=f"sweep grid: {sc.name}, {len(seeds)} seeds each")
             for k, _ in axes:
-                table.add_column(k, justify="right")
+                table.add_column(k, justify="right", min_width=len(k))
             for c in ("success", "95 % interval", "contacts", "local minima"):
                 table.add_column(c, justify="right")
             for g in grid:
