@@ -139,10 +139,15 @@ def test_agent_follows_safe_stops_and_resumes() -> None:
         # The last step: no perception is due after it, so no safe stop. A jump that far is plausible
         # only after a while (bus.checks.plausible_ahead: at most 20x real time): wait for it.
         plant.commands((plant.sc.steps - plant.step) * plant.sc.dt / 20 + 0.2)  # its safe-stop frames
+        before = [c.step for c in resumed if c.enable][-1]
         plant.step = plant.sc.steps
         plant.publish()
         last = plant.commands(1.0)
-        assert [(c.step, c.enable) for c in last] == [(plant.sc.steps, True)]
+        # A safe-stop frame may still be on its way as the perception goes out (it says the step before);
+        # after the answer to the last step nothing follows.
+        answer = next(i for i, c in enumerate(last) if c.enable)
+        assert all((c.step, c.enable, c.f1, c.f2) == (before, False, 0, 0) for c in last[:answer]), last
+        assert [(c.step, c.enable) for c in last[answer:]] == [(plant.sc.steps, True)]
         assert plant.states()[-1] == "running"
         agent.terminate()
         out, _ = agent.communicate(timeout=10)
