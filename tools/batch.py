@@ -66,9 +66,9 @@ def run_worlds(sc: Scenario, seeds: Sequence[int], progress: ProgressFn | None =
     t = step * sc.dt
     none: list[schemas.Contact] = []
     return [RunSeries(scenario=msgspec.structs.replace(sc, seed=seed), step=step, t=t,
-                      **{name: np.ascontiguousarray(a[:, i]) for name, a in cols.items()},
+                      **{name: a[:, i] for name, a in cols.items()},  # views: no second copy of the chunk
                       contacts=[hits[i].get(k, none) for k in range(steps + 1)],
-                      saturated=np.ascontiguousarray(saturated[:, i]))
+                      saturated=saturated[:, i])
             for i, seed in enumerate(worlds.seeds)]
 
 
