@@ -1,4 +1,5 @@
-# One image for every process of a distributed run: plant, recorder and agents.
+# One image for every process of a distributed run: plant, recorder and agents; and, with
+# Dask installed ([dask]), the scheduler and workers of formation sweep --scheduler (docker/dask.yml).
 #
 #   docker build -f docker/Dockerfile -t formation .       # from the repository root
 #   docker run --rm formation --help
@@ -17,9 +18,9 @@ ENV FORMATION_CACHE_DIR=/opt/formation/cache NUMBA_CACHE_DIR=/opt/formation/cach
 COPY . /src
 RUN python3 -m venv /opt/formation \
  && if ls /src/formation-*.whl >/dev/null 2>&1; then \
-        /opt/formation/bin/pip install -q --no-index --find-links /src formation; \
+        /opt/formation/bin/pip install -q --no-index --find-links /src 'formation[dask]'; \
     else \
-        /opt/formation/bin/pip install -q /src; \
+        /opt/formation/bin/pip install -q '/src[dask]'; \
     fi \
  && rm -rf /src \
  && /opt/formation/bin/formation --version \

@@ -201,3 +201,37 @@ def test_ctrl_c_stops_every_container(docker_env: Dockerd, tmp_path: Path) -> No
     with open(tmp_path / "run.mcap", "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics.message_count > 0
+
+
+@pytest.mark.container
+def test_dask_compose_cluster_runs_a_sweep(docker_env: Dockerd, tmp_path: Path, request: pytest.FixtureRequest) -> None:
+    """docker/dask.yml: a scheduler and two workers in containers run formation sweep --scheduler, the same rows
+    as in-process; down removes them."""
+    from formation.tools.launcher import free_port
+
+    port = free_port()
+    env = {"FORMATION_IMAGE": IMAGE, "DASK_PORT": str(port), "DASK_DASHBOARD": f"127.0.0.1:{free_port()}"}
+    base = ["docker-compose", "--no-ansi", "-p", "formation-dask-test", "-f", str(ROOT / "docker" / "dask.yml")]
+    common = ["sweep", str(VA), "--seeds", "0-11", "-q", "--set", "duration=4", "--set", "robots=[]",
+              "--set", "initial.box=[0,0,4,4]"]
+    start = time.monotonic()
+    try:
+        docker_env.run([*base, "up", "-d"], env=env, timeout=120)
+        from distributed import Client
+
+        with Client(f"tcp://127.0.0.1:{port}", timeout=60) as client:
+            client.wait_for_workers(2, timeout=60)
+        assert main([*common, "-o", str(tmp_path / "dask"), "--scheduler", f"tcp://127.0.0.1:{port}",
+                     "--chunk", "3"]) == 0
+    finally:
+        logs = docker_env.run([*base, "logs", "--no-color"], env=env, check=False)
+        (tmp_path / "dask.log").write_text(logs.stdout + logs.stderr)
+        docker_env.run([*base, "down"], env=env, timeout=120, check=False)
+    _report(request, f"dask compose cluster and sweep: {time.monotonic() - start:.1f} s")
+    assert main([*common, "-o", str(tmp_path / "here")]) == 0
+    remote = json.loads((tmp_path / "dask" / "sweep.json").read_text())
+    local = json.loads((tmp_path / "here" / "sweep.json").read_text())
+    assert remote["runs"] == local["runs"]
+    assert (tmp_path / "dask.log").read_text().count("Starting Worker") >= 2
+    ps = docker_env.run([*base, "ps", "-q"], env=env, check=False).stdout.split()
+    assert ps == [], "down removed the cluster's containers"

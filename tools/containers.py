@@ -358,12 +358,13 @@ def _pinned_versions() -> str:
 
 
 def make_wheelhouse(dest: Path) -> Path:
-    """A formation wheel and wheels of all its dependencies in ``dest``, through the host's pip and its index."""
+    """A formation wheel and wheels of all its dependencies (Dask's too: docker/dask.yml) in ``dest``, through the
+    host's pip and its index."""
     dest.mkdir(parents=True, exist_ok=True)
     constraints = dest.parent / "constraints.txt"
     constraints.write_text(_pinned_versions())
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-cache-dir", "-w", str(dest),
-                        "-c", str(constraints), str(ROOT)], capture_output=True, text=True, timeout=600)
+                        "-c", str(constraints), f"{ROOT}[dask]"], capture_output=True, text=True, timeout=600)
     if r.returncode != 0:
         raise ContainerError(f"pip wheel failed ({r.returncode}):\n{(r.stdout + r.stderr)[-2000:]}")
     return dest
