@@ -116,7 +116,7 @@ class Controller(_Table):
     # Options beyond the paper (docs/any-start.md), off by default: the paper's law, bit for bit.
     safety: bool = False             # collision safety: a push away from every robot and obstacle surface it senses
     safety_gap: Positive = 0.2       # m: surface-to-surface gap where the push starts, k (1/gap - 1/safety_gap) N
-    safety_gain: Positive = 0.05     # k, N m
+    safety_gain: Positive = 0.2      # k, N m
     safety_brake: NonNegative = 2.0  # and while closing in at c: this times m c^2 / (2 gap), what stops it in the gap,
     safety_decel: Positive = 5.0     # m/s^2: from where stopping at this deceleration would need the gap
     escape: bool = False             # local-minimum escape: a stuck robot pushes itself round its neighbours
