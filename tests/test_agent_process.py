@@ -12,8 +12,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
-import pytest
 
 from formation.bus import schemas
 from formation.bus.can_bus import open_can_bus

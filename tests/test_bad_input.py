@@ -28,7 +28,6 @@ from formation.bus.scenario import read_scenario
 from formation.bus.session import client_options, open_session
 from formation.tools.cli import main
 from formation.tools.launcher import Launcher
-from formation.tools.report import analyse
 from formation.tools.timeseries import load_series
 
 from conftest import SCENARIOS
