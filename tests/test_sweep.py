@@ -152,6 +152,13 @@ def test_grid_specs(spec: str, problem: str | None) -> None:
             parse_grid([spec])
 
 
+def test_keep_runs_does_not_go_with_a_scheduler(tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "formation.tools.cli", "sweep", str(SCENARIOS / "formation.toml"),
+                        "--seeds", "0-1", "-o", str(tmp_path / "s"), "--keep-runs", "--scheduler",
+                        "tcp://127.0.0.1:1", "-q"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--keep-runs" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_bad_grid_value_is_one_clear_error(tmp_path: Path) -> None:
     """A grid value the scenario refuses fails before any run, naming the key."""
     r = subprocess.run([sys.executable, "-m", "formation.tools.cli", "sweep", str(SCENARIOS / "formation.toml"),

@@ -160,6 +160,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from None
     if args.chunk < 1:
         raise UsageError(f"--chunk {args.chunk}: give at least 1 seed per batch")
+    if args.keep_runs and args.scheduler:
+        raise UsageError("--keep-runs records on this machine; it does not go with --scheduler (the runs would be "
+                         "written on the workers' hosts)")
     sc, _ = read_scenario(args.scenario, args.set)
     if sc.initial is None:
         err_console.print("[yellow]note:[/] the scenario lists fixed poses, so every seed starts the same; "
