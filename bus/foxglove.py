@@ -25,6 +25,8 @@ repeated every ``1/static_rate`` s so that seeking finds them.
 
 from __future__ import annotations
 
+import json
+
 import colorsys
 import math
 from collections import deque
@@ -93,8 +95,10 @@ class VizRobot(schemas.Message):
     theta: schemas.Real
     v: schemas.Real
     omega: schemas.Real
-    q_max: Annotated[schemas.Real | None, msgspec.Meta(
-        description="largest |dist_ij - d_ij| over the robot's formation links (K_ij > 0), m; null without links")]
+    q_max: Annotated[float, msgspec.Meta(
+        ge=-1e12, le=1e12,
+        description="largest |dist_ij - d_ij| over the robot's formation links (K_ij > 0), m; absent without links")
+    ] | msgspec.UnsetType = msgspec.UNSET
 
 
 class VizLyapunov(schemas.Message):
@@ -111,10 +115,42 @@ def foxglove_schema(name: str) -> bytes:
     return (files(__package__) / "foxglove_schemas" / FOXGLOVE_SCHEMA_FILES[name]).read_bytes()
 
 
+def app_schema(schema: dict) -> dict:
+    """``schema`` in the subset of JSON Schema the Foxglove and Lichtblick apps parse (their parseJsonSchema).
+
+    The apps take a field only with a plain ``type`` and nested objects only inline: an
+    ``enum`` gets the type of its values, an optional field (``anyOf`` with ``null``) the type
+    of its value, a ``$ref`` is replaced by what it names. Messages validate against it as
+    against the original, except that a null must be left out, not written.
+    """
+    defs = schema.get("$defs", {})
+
+    def plain(node: object) -> object:
+        if isinstance(node, list):
+            return [plain(x) for x in node]
+        if not isinstance(node, dict):
+            return node
+        if "$ref" in node:
+            return plain({**defs[node["$ref"].rsplit("/", 1)[-1]], **{k: v for k, v in node.items() if k != "$ref"}})
+        if "anyOf" in node:
+            kept = [alt for alt in node["anyOf"] if alt.get("type") != "null"]
+            if len(kept) == 1:
+                return plain({**{k: v for k, v in node.items() if k != "anyOf"}, **kept[0]})
+        out = {k: plain(v) for k, v in node.items() if k != "$defs"}
+        if "enum" in out and "type" not in out:
+            kinds = {bool: "boolean", int: "integer", float: "number", str: "string"}
+            types = {kinds.get(type(v)) for v in out["enum"]}
+            if len(types) == 1 and None not in types:
+                out["type"] = types.pop()
+        return out
+
+    return plain(schema)
+
+
 @cache
 def viz_schema(cls: type[schemas.Message]) -> bytes:
-    """JSON Schema of a scalar viz message, derived from its declaration."""
-    return schemas.json_schema_bytes(cls)
+    """JSON Schema of a scalar viz message, derived from its declaration, as the Foxglove app parses it."""
+    return json.dumps(app_schema(schemas.json_schema(cls)), sort_keys=True).encode()
 
 
 class JsonSink(Protocol):
@@ -335,7 +371,7 @@ class FoxgloveViz:
         robot_name = schemas.schema_name(VizRobot)
         for k, (x, y, th, v, om, qk, has) in enumerate(zip(ws.x, ws.y, ws.theta, ws.v, ws.omega, q_robot,
                                                            self.linked.tolist())):
-            msg = VizRobot(step=step, t=t, x=x, y=y, theta=th, v=v, omega=om, q_max=qk if has else None)
+            msg = VizRobot(step=step, t=t, x=x, y=y, theta=th, v=v, omega=om, q_max=qk if has else msgspec.UNSET)
             rec.write_json(self._state_topics[k], robot_name, robot_schema, msg, log_time_ns)
         rec.write_json(LYAPUNOV_TOPIC, schemas.schema_name(VizLyapunov), viz_schema(VizLyapunov),
                        VizLyapunov(step=step, t=t, W=W), log_time_ns)

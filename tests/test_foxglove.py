@@ -84,7 +84,8 @@ def test_every_viz_message_validates_against_its_published_schema(obstacle_run: 
             assert data == (SCHEMA_DIR / fx.FOXGLOVE_SCHEMA_FILES[name]).read_bytes(), "the published file, unchanged"
             assert schema["title"] == name
         else:
-            assert schema == schemas.json_schema(fx.VizRobot if name == "formation.VizRobot" else fx.VizLyapunov)
+            assert schema == fx.app_schema(schemas.json_schema(fx.VizRobot if name == "formation.VizRobot"
+                                                               else fx.VizLyapunov))
         jsonschema.Draft202012Validator.check_schema(schema)
         validators[topic] = (jsonschema.Draft202012Validator(schema), jsonschema.Draft202012Validator(_strict(schema)))
     checked = 0
@@ -245,7 +246,7 @@ def test_robot_without_links_and_unlimited_sensing() -> None:
     viz = fx.FoxgloveViz(sc, sink)
     for ws in _truths(sc, 11):
         viz.on_truth(ws, ws.step)
-    assert {obj["q_max"] is None for _, obj in sink.by_topic[fx.state_topic(5)]} == {True}
+    assert all("q_max" not in obj for _, obj in sink.by_topic[fx.state_topic(5)]), "absent, not null"
     assert all(obj["q_max"] > 0 for _, obj in sink.by_topic[fx.state_topic(1)])
     assert fx.SENSING_TOPIC not in sink.by_topic, "no circle for an unlimited range"
     (lines,) = sink.by_topic[fx.LINKS_TOPIC][0][1]["entities"][0]["lines"]
