@@ -15,7 +15,7 @@ arithmetic, compiled.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -202,14 +202,10 @@ class ControllerConfig:
         def tile(a: np.ndarray) -> np.ndarray:
             return np.tile(a, (copies,) + (1,) * (a.ndim - 1))
 
-        arrays = {f: tile(getattr(self, f)) for f in (
-            "d", "K", "target", "K_target", "K_obstacle", "d_safe", "k_v", "k_p", "k_d", "inertia", "wheel_base",
-            "force_limit", "phi_hold_force", "dphi_alpha", "dphi_limit", "ddphi_alpha", "ddphi_limit", "radius",
-            "safety_gain", "safety_gap", "safety_brake", "safety_decel", "mass", "escape_force", "stuck_speed",
-            "stuck_error", "stuck_time", "escape_time", "escape_sign")}
-        return ControllerConfig(robots=np.arange(copies * len(self.robots), dtype=np.intp), use_ddphi=self.use_ddphi,
-                                saturation=self.saturation, dt=self.dt, use_safety=self.use_safety,
-                                use_escape=self.use_escape, **arrays)
+        per_row = {f.name: tile(getattr(self, f.name)) for f in fields(self)
+                   if f.init and f.name != "robots" and isinstance(getattr(self, f.name), np.ndarray)}
+        return replace(self, robots=np.arange(copies * len(self.robots), dtype=np.intp), _last=[None, None, None],
+                       **per_row)
 
     @classmethod
     def from_scenario(cls, sc: Scenario, robots: IntArray | None = None) -> "ControllerConfig":

@@ -25,9 +25,8 @@ repeated every ``1/static_rate`` s so that seeking finds them.
 
 from __future__ import annotations
 
-import json
-
 import colorsys
+import json
 import math
 from collections import deque
 from functools import cache
