@@ -151,6 +151,7 @@ class Formation(_Table):
 
 
 MAX_START_DRAWS = 100  # draws of a random start (initial.box) before the box counts as too small
+DENSE_START_CHECK = 256  # robots up to which a start's overlaps are checked over all pairs
 
 
 def lattice_slots(kind: str, spacing: float, n: int) -> np.ndarray:
@@ -420,10 +421,12 @@ class Scenario(_Table):
                 return False
         if self.n < 2:
             return True
-        from scipy.spatial import cKDTree  # here: only random starts need it
+        if self.n <= DENSE_START_CHECK:  # all pairs: no scipy import (0.3 s) in every process that reads the scenario
+            i, j = np.triu_indices(self.n, 1)
+        else:
+            from scipy.spatial import cKDTree
 
-        reach = 2.0 * float(radius.max())
-        i, j = cKDTree(xy).query_pairs(reach, output_type="ndarray").T
+            i, j = cKDTree(xy).query_pairs(2.0 * float(radius.max()), output_type="ndarray").T
         return not len(i) or bool((np.hypot(*(xy[j] - xy[i]).T) > radius[i] + radius[j]).all())
 
     def to_dict(self) -> dict:
