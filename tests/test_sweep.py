@@ -93,11 +93,34 @@ def test_summary_lists_failed_seeds_by_kind() -> None:
     assert s["success_rate"] == 0.25 and s["contacts"] == 1
 
 
+def test_seeds_are_bounded() -> None:
+    from formation.tools.sweep import MAX_SEEDS, parse_seeds
+
+    assert len(parse_seeds(f"0-{MAX_SEEDS - 1}")) == MAX_SEEDS
+    with pytest.raises(ValueError, match="seeds in one sweep"):
+        parse_seeds("0-99999999999999")
+    with pytest.raises(ValueError, match="seeds in one sweep"):
+        parse_seeds(f"0-{MAX_SEEDS - 1},5")
+
+
+def test_long_runs_make_smaller_chunks(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A chunk holds at most CHUNK_BYTES of series: long runs go in fewer worlds per batch, with the same rows."""
+    import formation.tools.sweep as sw
+
+    sizes = []
+    real = sw.run_chunk
+    monkeypatch.setattr(sw, "run_chunk", lambda sc, part: sizes.append(len(part)) or real(sc, part))
+    monkeypatch.setattr(sw, "CHUNK_BYTES", 2 * 401 * 5 * sw.SERIES_BYTES)  # two worlds of 2 s
+    rows = sw.sweep(str(SCENARIOS / "formation.toml"), [*RANDOM, "duration=2"], list(range(5)), jobs=1)
+    assert sizes == [2, 2, 1] and [r["seed"] for r in rows] == list(range(5))
+
+
 def test_chunks_cover_the_seeds_in_order() -> None:
     seeds = list(range(1000))
     parts = chunks(seeds, 2)
     assert [s for p in parts for s in p] == seeds and max(map(len, parts)) <= 100 and len(parts) >= 8
     assert chunks([5, 6], 2) == [[5, 6]]
+    assert chunks(list(range(10)), 2, size=3) == [[0, 1, 2], [3, 4, 5], [6, 7, 8], [9]]  # --chunk is the most
 
 
 def test_sweep_batched_equals_per_seed_recorded(tmp_path: Path) -> None:

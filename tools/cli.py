@@ -168,16 +168,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         err_console.print("[yellow]note:[/] the scenario lists fixed poses, so every seed starts the same; "
                           "for random starts add --set robots=[] --set 'initial.box=[xmin,ymin,xmax,ymax]'")
     points = grid_points(axes)
-    for point in points:  # every combination is a valid scenario, checked before any run
-        read_scenario(args.scenario, [*args.set, *(f"{k}={toml_value(v)}" for k, v in point.items())])
+    sets_of = [[*args.set, *(f"{k}={toml_value(v)}" for k, v in point.items())] for point in points]
+    names = ["-".join(f"{k}={v}" for k, v in point.items()) for point in points]
+    for sets in sets_of:  # every combination is a valid scenario, checked before any run
+        read_scenario(args.scenario, sets)
     out = args.out or Path("runs") / f"{sc.name}-sweep-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     results = []
     with _progress(console, args.quiet, "runs") as bar:
         task = bar.add_task(f"sweep {sc.name}", total=len(seeds) * len(points))
-        for point in points:
-            sets = [*args.set, *(f"{k}={toml_value(v)}" for k, v in point.items())]
-            keep = (out / "-".join(f"{k}={v}" for k, v in point.items()) if point else out) if args.keep_runs else None
+        for point, sets, name in zip(points, sets_of, names):
+            keep = (out / name if point else out) if args.keep_runs else None
             rows = sweep(str(args.scenario), sets, seeds, jobs=args.jobs, keep_dir=keep, scheduler=args.scheduler,
                          chunk=args.chunk, on_done=lambda k: bar.advance(task, k))
             results.append((point, sets, rows))
@@ -191,8 +192,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                    time_to_form(rows, plots / "time_to_form.png", f"{sc.name}: {len(rows)} seeds")]
     else:
         grid = []
-        for point, sets, rows in results:
-            name = "-".join(f"{k}={v}" for k, v in point.items())
+        for (point, sets, rows), name in zip(results, names):
             grid.append({"set": point, "summary": write_sweep(rows, out / f"sweep-{name}.json", set=point)})
         s = None
         (out / "sweep.json").write_text(json.dumps({"grid": grid, "axes": [{"key": k, "values": v} for k, v in axes],

@@ -30,6 +30,9 @@ from .report import analyse, report_dict
 from .sim import run_sim
 
 CHUNK = 100  # most seeds in one batch: 100 five-robot worlds of 20 s hold about 120 MB of series
+CHUNK_BYTES = 512 << 20  # and at most this much of series in one batch, however long the runs
+SERIES_BYTES = 7 * 8 + 1  # per robot-step: x, y, theta, v, omega, f1, f2 and the saturation flag
+MAX_SEEDS = 1_000_000  # seeds in one sweep
 MIN_CHUNK = 8
 CHUNKS_PER_JOB = 4  # at least this many chunks per process, so that the progress bar moves
 MAX_GRID = 256  # parameter combinations in one --grid sweep
@@ -64,7 +67,7 @@ def run_seed(scenario_path: str, overrides: Sequence[str], seed: int, keep_dir: 
 
 def chunks(seeds: Sequence[int], jobs: int, size: int = CHUNK) -> list[list[int]]:
     """The seeds in consecutive chunks of at most ``size``, at least CHUNKS_PER_JOB per job where there are enough."""
-    per = max(MIN_CHUNK, min(size, math.ceil(len(seeds) / (max(1, jobs) * CHUNKS_PER_JOB))))
+    per = min(size, max(MIN_CHUNK, math.ceil(len(seeds) / (max(1, jobs) * CHUNKS_PER_JOB))))
     return [list(seeds[k:k + per]) for k in range(0, len(seeds), per)]
 
 
@@ -105,7 +108,8 @@ def sweep(scenario_path: str, overrides: Sequence[str], seeds: Sequence[int], *,
         tasks = [(_one, scenario_path, list(overrides), s, keep) for s in seeds]
         sizes = [1] * len(tasks)
     else:
-        parts = chunks(seeds, jobs, chunk)
+        per_world = (sc.steps + 1) * sc.n * SERIES_BYTES
+        parts = chunks(seeds, jobs, max(1, min(chunk, CHUNK_BYTES // per_world)))
         tasks = [(run_chunk, sc, part) for part in parts]
         sizes = [len(part) for part in parts]
     results: dict[int, list[dict]] = {}
@@ -170,5 +174,8 @@ def parse_seeds(text: str) -> list[int]:
             raise ValueError(f"--seeds {text!r}: expected ranges like 0-19 or lists like 1,4,7")
         if sep and int(hi) < int(lo):
             raise ValueError(f"--seeds {text!r}: range {part.strip()} runs backwards (give low-high, e.g. 2-5)")
-        seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+        part_seeds = range(int(lo), int(hi) + 1) if sep else range(int(lo), int(lo) + 1)
+        if len(seeds) + len(part_seeds) > MAX_SEEDS:  # before the list is made
+            raise ValueError(f"--seeds {text!r}: more than {MAX_SEEDS:,} seeds in one sweep")
+        seeds.extend(part_seeds)
     return seeds
