@@ -110,10 +110,8 @@ class Worlds:
 
     def contacts(self, world: int) -> contacts.Contacts:
         """Overlaps in world ``world`` now: plant.world.World.contacts of that world alone."""
-        pos = self.positions()[world]
-        w, i, j = self._pairs(self.contact_reach)
-        mine = w == world
-        return contacts.detect(pos, self.radius, self.obstacle_centers, self.obstacle_radii, (i[mine], j[mine]))
+        i, j = (self.distances()[world] <= self.contact_reach).nonzero()  # that world's pairs, sorted as _pairs's
+        return contacts.detect(self.positions()[world], self.radius, self.obstacle_centers, self.obstacle_radii, (i, j))
 
     def apply_commands(self, f1: FloatArray, f2: FloatArray) -> tuple[FloatArray, FloatArray]:
         """What the motor drivers apply of the wheel forces they received (clipped to the limit)."""
