@@ -161,6 +161,15 @@ def test_grid_sweep_table_and_heatmap(tmp_path: Path, capsys: pytest.CaptureFixt
     assert "gains.k_p" in capsys.readouterr().out
 
 
+def test_grid_values_make_safe_file_names(tmp_path: Path) -> None:
+    """A grid value with '/' or spaces (here a run name) names its sweep-<point>.json without them."""
+    args = ["sweep", str(SCENARIOS / "formation.toml"), "--seeds", "0", "-o", str(tmp_path), "-q", "-j", "1",
+            "--grid", 'description=["a/b c", "d"]', "--set", "duration=0.5"]
+    assert main(args) == 0
+    assert sorted(p.name for p in tmp_path.glob("sweep-*.json")) == ["sweep-description=a_b_c.json",
+                                                                      "sweep-description=d.json"]
+
+
 @pytest.mark.parametrize("spec, problem", [("gains.k_p", "expected KEY"), ("gains.k_p=3", "non-empty list"),
                                            ("gains.k_p=[", "not a TOML list"), ("a=[1]", None)])
 def test_grid_specs(spec: str, problem: str | None) -> None:

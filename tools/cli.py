@@ -6,6 +6,7 @@ import argparse
 import errno
 import json
 import os
+import re
 import select
 import signal
 import sys
@@ -169,7 +170,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                           "for random starts add --set robots=[] --set 'initial.box=[xmin,ymin,xmax,ymax]'")
     points = grid_points(axes)
     sets_of = [[*args.set, *(f"{k}={toml_value(v)}" for k, v in point.items())] for point in points]
-    names = ["-".join(f"{k}={v}" for k, v in point.items()) for point in points]
+    names = [re.sub(r"[^A-Za-z0-9._=+-]", "_", "-".join(f"{k}={v}" for k, v in point.items()))[:200]
+             for point in points]  # file and directory names: no '/', spaces or quotes from the values
     for sets in sets_of:  # every combination is a valid scenario, checked before any run
         read_scenario(args.scenario, sets)
     out = args.out or Path("runs") / f"{sc.name}-sweep-{time.strftime('%Y%m%d-%H%M%S')}"
