@@ -119,7 +119,8 @@ def app_schema(schema: dict) -> dict:
 
     The apps take a field only with a plain ``type`` and nested objects only inline: an
     ``enum`` gets the type of its values, an optional field (``anyOf`` with ``null``) the type
-    of its value, a ``$ref`` is replaced by what it names. Messages validate against it as
+    of its value, a ``$ref`` is replaced by what it names, a map gets empty ``properties``
+    (its entries are not plotted). Messages validate against it as
     against the original, except that a null must be left out, not written.
     """
     defs = schema.get("$defs", {})
@@ -136,6 +137,8 @@ def app_schema(schema: dict) -> dict:
             if len(kept) == 1:
                 return plain({**{k: v for k, v in node.items() if k != "anyOf"}, **kept[0]})
         out = {k: plain(v) for k, v in node.items() if k != "$defs"}
+        if out.get("type") == "object" and "properties" not in out:
+            out["properties"] = {}  # a map (additionalProperties only): the apps read an object's properties
         if "enum" in out and "type" not in out:
             kinds = {bool: "boolean", int: "integer", float: "number", str: "string"}
             types = {kinds.get(type(v)) for v in out["enum"]}
@@ -153,7 +156,7 @@ def viz_schema(cls: type[schemas.Message]) -> bytes:
 
 
 class JsonSink(Protocol):
-    """Where viz messages go: bus.recording.Recorder."""
+    """Where viz messages go: bus.recording.Recorder, or a live server's channels (bus.foxglove_ws.WsChannels)."""
 
     def write_json(self, topic: str, schema_name: str, schema_data: bytes, obj: object, log_time_ns: int,
                    publish_time_ns: int | None = None) -> None: ...
@@ -337,6 +340,31 @@ class FoxgloveViz:
     def steps_between(rate: float, dt: float) -> int:
         """Truth steps between two writes at ``rate`` Hz (at least 1: at most every step)."""
         return max(1, round(1.0 / (rate * dt)))
+
+    def channels(self) -> list[tuple[str, str, bytes]]:
+        """Every ``(topic, schema name, schema)`` this writes for its scenario (a live server advertises them first)."""
+        sc = self.scenario
+        robot = (schemas.schema_name(VizRobot), viz_schema(VizRobot))
+        out = [(t, *robot) for t in self._state_topics]
+        out.append((LYAPUNOV_TOPIC, schemas.schema_name(VizLyapunov), viz_schema(VizLyapunov)))
+        out.append((TRANSFORMS_TOPIC, FRAME_TRANSFORMS, foxglove_schema(FRAME_TRANSFORMS)))
+        if len(self.pairs[0]):
+            out.append((LINKS_TOPIC, SCENE_UPDATE, foxglove_schema(SCENE_UPDATE)))
+        out += [(t, POSES_IN_FRAME, foxglove_schema(POSES_IN_FRAME)) for t in self._trail_topics]
+        out.append((ROBOTS_TOPIC, SCENE_UPDATE, foxglove_schema(SCENE_UPDATE)))
+        if sensing_circles(sc, 0) is not None:
+            out.append((SENSING_TOPIC, SCENE_UPDATE, foxglove_schema(SCENE_UPDATE)))
+        if sc.obstacles or sc.target is not None:
+            out.append((WORLD_TOPIC, SCENE_UPDATE, foxglove_schema(SCENE_UPDATE)))
+        return out
+
+    def on_grid(self) -> int:
+        """For a reader given only the truths at multiples of ``scene_every`` steps (the live view): trails and the
+        static scene are put on that grid too (their periods rounded to multiples of it); returns ``scene_every``."""
+        k = self.scene_every
+        self.trail_every = k * max(1, round(self.trail_every / k))
+        self.static_every = k * max(1, round(self.static_every / k))
+        return k
 
     def _write(self, topic: str, name: str, obj: dict[str, Any], ns: int) -> None:
         self.recorder.write_json(topic, name, foxglove_schema(name), obj, ns)

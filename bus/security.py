@@ -6,7 +6,7 @@ list (ACL) the plant's router enforces on every message that crosses it:
 
 - ``ca.pem`` (and ``ca-key.pem``, kept to sign more certificates): the run's own CA;
 - ``<name>.pem`` / ``<name>-key.pem`` for ``plant`` (server certificate with the given
-  hosts as subject alternative names), ``recorder``, ``launcher`` and ``agent-<n>``
+  hosts as subject alternative names), ``recorder``, ``launcher``, ``live`` and ``agent-<n>``
   (client certificates, common name = the name);
 - ``users.txt``: the router's ``user:password`` dictionary, one generated password each;
 - ``<name>.json5``: each process's Zenoh config (for ``--zenoh-config``).
@@ -15,7 +15,9 @@ A subject of the ACL is a certificate common name *and* a username, so a process
 both its key and its password. Agent n may publish only its own robot's keys and read
 only its own perception, the plant's status and its driver's status frame; the recorder
 reads everything and publishes only its liveliness token and description; the launcher
-reads the plant's status and publishes the process faults it does. Anything else is dropped by the router (default deny). Private
+reads the plant's status and publishes the process faults it does; the live view (formation
+live) reads the truth and the statuses and publishes nothing. Anything else is dropped by
+the router (default deny). Private
 keys, passwords and the configs holding them are written with mode 0600.
 """
 
@@ -66,9 +68,10 @@ class RunSecurity:
     recorder: Identity
     launcher: Identity
     agents: dict[int, Identity]
+    live: Identity
 
     def config(self, name: str) -> Path:
-        """The Zenoh config file of ``plant``, ``recorder``, ``launcher`` or ``agent-<n>``."""
+        """The Zenoh config file of ``plant``, ``recorder``, ``launcher``, ``live`` or ``agent-<n>``."""
         return self.outdir / f"{name}.json5"
 
 
@@ -161,7 +164,7 @@ def _rule(rule_id: str, flow: str, messages: list[str], key_exprs: list[str]) ->
 
 
 def acl_rules(keys: Keys, name: str, robot: int | None = None) -> list[dict]:
-    """The allow rules of one client identity (``agent-<n>``, ``recorder``, ``launcher``) over a run's keys.
+    """The allow rules of one client identity (``agent-<n>``, ``recorder``, ``launcher``, ``live``) over a run's keys.
 
     Ingress is what the router accepts from that client, egress what it forwards to it.
     A client's publisher only sends while it knows of a matching subscriber, so the router
@@ -201,6 +204,14 @@ def acl_rules(keys: Keys, name: str, robot: int | None = None) -> list[dict]:
             _rule(r + "alive-all", "egress", ["liveliness_token"], [keys.alive_all]),
             _rule(r + "asked", "egress", ["query"], [info]),
             _rule(r + "answers", "egress", ["reply", "declare_queryable"], [keys.scenario, keys.info("*", "*")]),
+        ]
+    if name == "live":  # formation live: reads the truth and the statuses, asks for the scenario, says nothing
+        seen = [keys.truth, keys.plant_status, keys.agent_status("*")]
+        return [
+            _rule(r + "sub", "ingress", ["declare_subscriber"], seen),
+            _rule(r + "hear", "egress", ["put"], seen),
+            _rule(r + "ask", "ingress", ["query"], [keys.scenario]),
+            _rule(r + "answers", "egress", ["reply", "declare_queryable"], [keys.scenario]),
         ]
     if name == "launcher":
         return [
@@ -271,9 +282,9 @@ def write_run_security(outdir: Path, run: str, robots: int, *, hosts: tuple[str,
         return Identity(name, cert, key, secrets.token_urlsafe(24), outdir / f"{name}.json5")
 
     plant = identity("plant", server=True)
-    recorder, launcher = identity("recorder"), identity("launcher")
+    recorder, launcher, live = identity("recorder"), identity("launcher"), identity("live")
     agents = {i: identity(f"agent-{i}") for i in range(1, robots + 1)}
-    clients = [recorder, launcher, *agents.values()]
+    clients = [recorder, launcher, live, *agents.values()]
     users = outdir / "users.txt"
     _write_private(users, "".join(f"{c.name}:{c.password}\n" for c in clients).encode())
     host = hosts[0]
@@ -285,7 +296,7 @@ def write_run_security(outdir: Path, run: str, robots: int, *, hosts: tuple[str,
         "transport": {"link": {"protocols": ["tls"],
                                "tls": _tls(outdir / "ca.pem", plant.cert, plant.key, listen=True)},
                       "auth": {"usrpwd": {"dictionary_file": str(users)}}},
-        "access_control": access_control(keys, [("recorder", None), ("launcher", None),
+        "access_control": access_control(keys, [("recorder", None), ("launcher", None), ("live", None),
                                                  *((a.name, i) for i, a in agents.items())]),
     }
     write_config(plant.config, plant_conf, f"the plant of run {run}")
@@ -298,7 +309,7 @@ def write_run_security(outdir: Path, run: str, robots: int, *, hosts: tuple[str,
                           "auth": {"usrpwd": {"user": c.name, "password": c.password}}},
         }
         write_config(c.config, conf, f"{c.name} of run {run}")
-    return RunSecurity(run, outdir, outdir / "ca.pem", users, plant, recorder, launcher, agents)
+    return RunSecurity(run, outdir, outdir / "ca.pem", users, plant, recorder, launcher, agents, live)
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")

@@ -375,6 +375,40 @@ def cmd_record(args: argparse.Namespace) -> int:
     return RecorderNode(opts).run()
 
 
+def _ws_address(text: str) -> tuple[str, int]:
+    """An argparse type: a Foxglove WebSocket HOST:PORT (bus.foxglove_ws.parse_address)."""
+    from ..bus.foxglove_ws import parse_address
+
+    try:
+        return parse_address(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def cmd_live(args: argparse.Namespace) -> int:
+    """Serve a running fleet on the Foxglove WebSocket protocol (the 3D scene, the Plot channels, the statuses)."""
+    from ..bus.foxglove_ws import app_url
+    from .live import LiveOptions, LiveView
+
+    _setup_logging()
+    host, port = args.address
+
+    def listening(url: str) -> None:
+        print(f"live: {url} (Foxglove: open connection, Foxglove WebSocket; or {app_url(url)})", flush=True)
+
+    try:
+        opts = LiveOptions(run=args.run, zenoh=_zenoh_options(args, "live"), host=host, port=port, rate=args.rate,
+                           boot_timeout=args.boot_timeout, scenario_digest=_digest(args), on_listening=listening)
+        view = LiveView(opts)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    stop_on_signals(opts.stop)
+    try:
+        return view.run()
+    except OSError as err:  # the address is taken or not ours
+        raise UsageError(f"--address {host}:{port}: {err}") from None
+
+
 def _check_fleet(n: int, what: str) -> None:
     """UsageError unless ``n`` agents fit a distributed run (one process and CAN node id per robot)."""
     from .launcher import check_fleet
@@ -430,6 +464,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     run_dir = _run_dir(args.out, sc.name, args.force)
     launcher = Launcher(args.scenario, sc, overrides, run_dir, mode=args.mode, can=args.can, secure=args.secure,
                         lockstep_timeout=args.lockstep_timeout, bitrate=args.bitrate)
+    if args.live is not None:
+        try:
+            launcher.serve_live(*args.live)
+        except OSError as err:
+            raise UsageError(f"--live {args.live[0]}:{args.live[1]}: {err}") from None
     if args.spawn == "container":
         launcher.use_containers(args.image)
         if not args.quiet:
@@ -439,6 +478,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         if launcher.security:
             console.print(f"secure: mutual TLS, a password per process, access control; keys in "
                           f"{launcher.security.outdir}")
+    if launcher.live_url is not None:
+        from ..bus.foxglove_ws import app_url
+
+        console.print(f"live: [bold]{launcher.live_url}[/] (Foxglove: open connection, Foxglove WebSocket; or "
+                      f"{app_url(launcher.live_url)})", highlight=False)
     if launcher.faults is not None and not args.quiet:
         console.print(f"process faults: {len(sc.faults.process)} ({', '.join(f.action for f in sc.faults.process)})")
     try:
@@ -600,6 +644,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from .replay import ReplayOptions, Replayer, Selection, parse_robots, summary_lines, summary_table
 
     console = Console(stderr=True, soft_wrap=True)
+    if args.foxglove is not None:
+        return _replay_foxglove(args, console)
     try:
         selection = Selection(topics=tuple(args.topics or ()), exclude=tuple(args.exclude or ()),
                               robots=parse_robots(args.robots) if args.robots else None,
@@ -628,6 +674,33 @@ def cmd_replay(args: argparse.Namespace) -> int:
         StdoutConsole().print(summary_table(stats))
     for line in summary_lines(stats, args.rate):
         print(line)
+    return 0
+
+
+def _replay_foxglove(args: argparse.Namespace, console: Console) -> int:
+    """Serve a recording to the Foxglove app with its timeline until Ctrl-C or SIGTERM."""
+    import threading
+
+    from ..bus.foxglove_ws import app_url
+    from .playback import Player
+
+    host, port = args.foxglove
+    stop = threading.Event()
+    try:
+        player = Player(args.run, host, port, stop=stop, say=lambda line: console.print(escape(line), highlight=False))
+    except OSError as err:
+        raise UsageError(f"--foxglove {host}:{port}: {err}") from None
+    with player:
+        previous = stop_on_signals(stop)
+        try:
+            print(f"replay: {player.url} (Foxglove: open connection, Foxglove WebSocket; or {app_url(player.url)}); "
+                  f"{(player.end_ns - player.start_ns) / 1e9:.1f} s of {len(player.channels)} channels, paused at "
+                  f"the start: play, pause, seek and speed from the app's timeline; Ctrl-C ends", flush=True)
+            player.serve()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+    print(f"replay: {player.sent} messages sent, {player.seeks} seeks", flush=True)
     return 0
 
 
@@ -867,6 +940,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a process fault besides the scenario's [[faults.process]]: ACTION[:ROBOT]@AT[+AFTER], "
                         "AT in s of run time: kill:3@5+2 (SIGKILL agent 3, restart it 2 s later), stop:2@4+3 "
                         "(SIGSTOP agent 2, SIGCONT 3 s later), kill_recorder@6, kill_plant@8 (repeatable)")
+    p.add_argument("--live", type=_ws_address, nargs="?", const=("127.0.0.1", 8765), default=None,
+                   metavar="HOST:PORT",
+                   help="watch the run in Foxglove while it runs: a formation live process serves it on the "
+                        "Foxglove WebSocket protocol (default 127.0.0.1:8765)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("soak", help="a long distributed run (default V-B, realtime, 10 min): every process's RSS "
@@ -943,6 +1020,24 @@ def build_parser() -> argparse.ArgumentParser:
     runtime_args(p, "recorder")
     p.set_defaults(func=cmd_record)
 
+    from ..bus.session import DEFAULT_ENDPOINT
+
+    p = sub.add_parser("live", help="serve a running fleet to Foxglove over its WebSocket protocol (3D scene, "
+                                    "plots, agent states), as foxglove_bridge does for ROS")
+    p.add_argument("--run", required=True, help="run id (formation run prints it)")
+    p.add_argument("--connect", help=f"the plant's Zenoh endpoint (default: the --zenoh-config file's, "
+                                     f"else {DEFAULT_ENDPOINT})")
+    p.add_argument("--zenoh-config", type=Path, help="JSON5 Zenoh config to start from (TLS, access control); "
+                                                     "multicast scouting and gossip stay off")
+    p.add_argument("--address", type=_ws_address, default=("127.0.0.1", 8765), metavar="HOST:PORT",
+                   help="where the WebSocket server listens (default 127.0.0.1:8765, this machine only; "
+                        "0.0.0.0:8765 to let other hosts connect)")
+    p.add_argument("--rate", type=float, default=20.0, metavar="HZ",
+                   help="truths drawn per second of run time (default 20): the scene, trails and plots")
+    p.add_argument("--boot-timeout", type=float, default=60.0, help="seconds to wait for the plant")
+    _digest_arg(p)
+    p.set_defaults(func=cmd_live)
+
     p = sub.add_parser("compose", help="write a docker-compose file for a scenario: plant, recorder and one "
                                        "agent container per robot (see docker/compose.yml)")
     p.add_argument("scenario", type=Path, help="scenario TOML file; its directory is mounted into the containers")
@@ -998,6 +1093,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exclude", nargs="+", action="extend", metavar="GLOB", help="leave out topics matching these globs")
     p.add_argument("--robots", metavar="IDS", help="only these robots' topics and CAN frames, e.g. 1,3-4 "
                                                    "(plant topics stay)")
+    p.add_argument("--foxglove", type=_ws_address, nargs="?", const=("127.0.0.1", 8765), default=None,
+                   metavar="HOST:PORT",
+                   help="instead of Zenoh and CAN: serve the recording to the Foxglove app over its WebSocket "
+                        "protocol with the app's timeline (play, pause, seek, speed), every channel as JSON "
+                        "(default 127.0.0.1:8765)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
     p.set_defaults(func=cmd_replay)
 

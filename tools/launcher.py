@@ -16,6 +16,7 @@ container the run started.
 from __future__ import annotations
 
 import ctypes
+import logging
 import os
 import re
 import secrets
@@ -40,6 +41,8 @@ from ..bus.security import RunSecurity, load_config, write_run_security
 from ..bus.session import client_options, open_session
 from ..plant import LOCKSTEP_PERCEPTION_TIMEOUT
 from .process_faults import PLANT_LOSS_TIMEOUT, ProcessFaults, lease_settings, write_zenoh_config
+
+log = logging.getLogger(__name__)
 
 PR_SET_PDEATHSIG = 1
 RECORDER_GRACE = 15.0  # s the recorder may take to finalize after the plant ends
@@ -253,6 +256,25 @@ class Launcher:
         self._follower: _StatusFollower | None = None
         self._status_seen = threading.Event()
         self._on_status: Callable[[schemas.PlantStatus], None] | None = None
+        self.live: tuple[str, int] | None = None  # where formation live serves the run (serve_live)
+        self.live_url: str | None = None
+        self._live_warned = False
+
+    def serve_live(self, host: str, port: int) -> None:
+        """Start a ``formation live`` child beside the recorder, serving the run to Foxglove on host:port.
+
+        The address is tried here, before any child starts, so a port in use is one error up front
+        (port 0: a free one is chosen now). OSError if it cannot be bound.
+        """
+        from ..bus.foxglove_ws import ws_url
+
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind((host, port))
+            port = s.getsockname()[1]
+        self.live = (host, port)
+        self.live_url = ws_url(host, port)
 
     def use_containers(self, image: str = DEFAULT_IMAGE, docker: str = "docker") -> None:
         """Start every child as a container of ``image`` instead of a process (before ``start``)."""
@@ -313,6 +335,11 @@ class Launcher:
                                                  "--nice", str(RECORDER_NICE if self.mode == "realtime" else 0),
                                                  *self.recorder_args,
                                                  *self._config("recorder")])
+        if self.live is not None:
+            host, port = self.live
+            address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+            self._spawn("live", ["live", "--run", self.run_id, *digest, "--connect", self.endpoint,
+                                 "--address", address, *self._config("live")])
         self._follow()
         self._wait_for_recorder()
         # In lockstep the plant waits for the slowest agent (or its lockstep timeout); that is not a lost plant.
@@ -376,8 +403,15 @@ class Launcher:
                     self.faults.tick(self.status, follower.session)
                 for child in self.children:
                     code = child.proc.poll()
-                    if code not in (None, 0) and not (self.faults is not None and self.faults.expected(child, code)):
-                        raise child.failed(code)
+                    if code in (None, 0) or (self.faults is not None and self.faults.expected(child, code)):
+                        continue
+                    if child.name == "live":  # a viewer: its loss is said once and does not end the run
+                        if not self._live_warned:
+                            self._live_warned = True
+                            log.warning("the live view exited with code %s (the run goes on); see %s",
+                                        code, child.log)
+                        continue
+                    raise child.failed(code)
                 if self.plant.proc.poll() is not None:
                     if self.recorder.proc.poll() is not None:
                         break
