@@ -319,8 +319,10 @@ class FoxgloveViz:
 
     def __init__(self, scenario: Scenario, recorder: JsonSink, scene_rate: float = DEFAULT_SCENE_RATE, *,
                  trail_rate: float = DEFAULT_TRAIL_RATE, trail_length: int = DEFAULT_TRAIL_LENGTH,
-                 static_rate: float = DEFAULT_STATIC_RATE) -> None:
+                 static_rate: float = DEFAULT_STATIC_RATE, decimated: bool = False) -> None:
         sc = scenario
+        self.decimated = decimated  # given some truths only (the live view): each view when its period has passed
+        self._last: dict[str, int] = {}
         self.scenario = sc
         self.recorder = recorder
         self.scene_every = self.steps_between(scene_rate, sc.dt)
@@ -358,13 +360,15 @@ class FoxgloveViz:
             out.append((WORLD_TOPIC, SCENE_UPDATE, foxglove_schema(SCENE_UPDATE)))
         return out
 
-    def on_grid(self) -> int:
-        """For a reader given only the truths at multiples of ``scene_every`` steps (the live view): trails and the
-        static scene are put on that grid too (their periods rounded to multiples of it); returns ``scene_every``."""
-        k = self.scene_every
-        self.trail_every = k * max(1, round(self.trail_every / k))
-        self.static_every = k * max(1, round(self.static_every / k))
-        return k
+    def _due(self, what: str, step: int, every: int) -> bool:
+        """Whether the ``what`` views are due at ``step``: every ``every`` steps (decimated: since they were last)."""
+        if not self.decimated:
+            return step % every == 0
+        last = self._last.get(what)
+        if last is None or step - last >= every or step < last:
+            self._last[what] = step
+            return True
+        return False
 
     def _write(self, topic: str, name: str, obj: dict[str, Any], ns: int) -> None:
         self.recorder.write_json(topic, name, foxglove_schema(name), obj, ns)
@@ -405,16 +409,16 @@ class FoxgloveViz:
 
     def _scene(self, ws: schemas.WorldState, log_time_ns: int, q: np.ndarray) -> None:
         sc, step = self.scenario, ws.step
-        if step % self.scene_every == 0:
+        if self._due("scene", step, self.scene_every):
             self._write(TRANSFORMS_TOPIC, FRAME_TRANSFORMS, frame_transforms(ws, log_time_ns), log_time_ns)
             if len(q):
                 self._write(LINKS_TOPIC, SCENE_UPDATE, formation_links(ws, self.pairs, q, log_time_ns), log_time_ns)
-        if step % self.trail_every == 0:
+        if self._due("trail", step, self.trail_every):
             for k, (x, y, th) in enumerate(zip(ws.x, ws.y, ws.theta)):
                 trail = self.trails[k]
                 trail.append(pose(x, y, 0.0, th))
                 self._write(self._trail_topics[k], POSES_IN_FRAME, poses_in_frame(trail, log_time_ns), log_time_ns)
-        if not self._static_sent or step % self.static_every == 0:
+        if self._due("static", step, self.static_every) or not self._static_sent:
             self._static_sent = True
             self._write(ROBOTS_TOPIC, SCENE_UPDATE, robot_bodies(sc, log_time_ns), log_time_ns)
             sensing = sensing_circles(sc, log_time_ns)

@@ -74,6 +74,11 @@ class Keys:
         return f"{self.root}/plant/truth"
 
     @property
+    def live_truth(self) -> str:
+        """The plant's truth at the live-view rate (every few steps; not recorded: the recorder has plant/truth)."""
+        return f"{self.root}/live/truth"
+
+    @property
     def plant_status(self) -> str:
         return f"{self.root}/plant/status"
 

@@ -206,7 +206,7 @@ def acl_rules(keys: Keys, name: str, robot: int | None = None) -> list[dict]:
             _rule(r + "answers", "egress", ["reply", "declare_queryable"], [keys.scenario, keys.info("*", "*")]),
         ]
     if name == "live":  # formation live: reads the truth and the statuses, asks for the scenario, says nothing
-        seen = [keys.truth, keys.plant_status, keys.agent_status("*")]
+        seen = [keys.live_truth, keys.plant_status, keys.agent_status("*")]
         return [
             _rule(r + "sub", "ingress", ["declare_subscriber"], seen),
             _rule(r + "hear", "egress", ["put"], seen),

@@ -58,6 +58,7 @@ from .world import World
 log = logging.getLogger("formation.plant")
 WATCH_PERIOD = 0.05  # s: how soon a waiting plant notices a stop or an agent gone
 LOCKSTEP_BUS_LOAD = 0.9  # most of the emulated CAN bus a lockstep step's frames may take (module docstring)
+LIVE_RATE = 20.0  # Hz of run time of live/truth: what formation live draws, 200 Hz of truths cut to what a view needs
 
 Mode = Literal["lockstep", "realtime"]
 
@@ -79,6 +80,7 @@ class PlantOptions:
     status_period: float = 0.25
     settle: float = 2.0   # s, at most, for the agents' Enable=0 frames after the run (see Plant._settle)
     first_answer: float = 2.0  # s, at most, realtime waits for every agent's answer to step 0 before its clock
+    live_rate: float = LIVE_RATE  # Hz of run time the truth also goes to live/truth (formation live); 0: never
     stop: threading.Event = field(default_factory=threading.Event)
 
 
@@ -132,6 +134,10 @@ class Plant:
         self.sc = sc
         self.keys = Keys(opts.run)
         self.world = World(sc)
+        if not 0 <= opts.live_rate <= 1.0 / sc.dt:
+            raise ValueError(f"live rate {opts.live_rate} Hz: 0 (off) up to the step rate, {1.0 / sc.dt:g} Hz")
+        self._live: zenoh.Publisher | None = None  # live/truth, every _live_every steps
+        self._live_every = 1
         self.drivers = DriverBank(sc.n, self.world.force_limit, watchdog=opts.watchdog,
                                   rejections=Rejections(log, "plant: motor drivers"))
         self.timing = Timing(sc.n, sc.steps)
@@ -241,6 +247,10 @@ class Plant:
                                                                    self._on_liveliness, history=True))
             perception = [NumberedPublisher(session, self.keys.perception(i + 1)) for i in range(sc.n)]
             truth = NumberedPublisher(session, self.keys.truth)
+            if o.live_rate > 0:  # for a live view, if one comes: a put nobody subscribed to goes nowhere
+                self._live = session.declare_publisher(self.keys.live_truth)
+                handles.append(self._live)
+                self._live_every = max(1, round(1.0 / (o.live_rate * sc.dt)))
             status = NumberedPublisher(session, self.keys.plant_status)
             stats_pub = NumberedPublisher(session, self.keys.plant_stats)
             injector = Injector.for_plant(sc, session, self.keys)
@@ -408,7 +418,10 @@ class Plant:
         _apply_and_advance took), not what the drivers apply by now: in realtime a command may
         have arrived in between, and a DriverStatus must agree with plant/truth for its step.
         """
-        truth.put(schemas.encode(msg))
+        payload = schemas.encode(msg)
+        truth.put(payload)
+        if self._live is not None and msg.step % self._live_every == 0:
+            self._live.put(payload)
         for frame in self.drivers.status_frames(applied, msg.step):
             try:
                 bus.send(frame)

@@ -226,6 +226,22 @@ def test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_ro
     assert detail["pairs"] == 1 and detail["total_all"] == [cpu["total"]] and len(detail["ratio_all"]) == 1
 
 
+@pytest.mark.distributed
+def test_bench_live_quick_compares_realtime_with_and_without_a_live_view(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--only", "live", "--quick", "-o", str(out), "-q"]) == 0
+    result = json.loads(out.read_text())
+    assert result["errors"] == {}
+    figures = {f["name"]: f for f in result["figures"]}
+    missed = figures["missed 5 ms deadlines with --live, 5 agents"]
+    assert missed["met"] in (True, False) and missed["value"] >= 0 and missed["baseline"] >= 0
+    # the client really was subscribed: it received every channel the live view serves
+    assert missed["detail"]["topics_received"] == [22] and missed["detail"]["messages_received"][0] > 100
+    cpu = figures["live view CPU per step, 5 agents"]
+    assert 0 < cpu["value"] < cpu["baseline"]
+    assert "live" in cpu["detail"]["with_live_by_process"] and "live" not in cpu["detail"]["without_by_process"]
+
+
 def test_repeated_runs_are_summarised_by_their_medians_per_process() -> None:
     from formation.tools.bench import _median_by_key
 

@@ -22,10 +22,11 @@ from pathlib import Path
 import pytest
 from jsonschema import Draft202012Validator
 
-from formation.bus.foxglove import FOXGLOVE_SCHEMA_FILES, foxglove_schema
+from formation.bus.foxglove import FOXGLOVE_SCHEMA_FILES, WORLD_TOPIC, foxglove_schema
 from formation.bus.foxglove_ws import parse_address, ws_url
 from formation.bus.recording import Recording
 from formation.tools.launcher import free_port
+from formation.tools.layout import foxglove_layout, layout_topics, leaves
 
 from conftest import ROOT, SCENARIOS
 from test_foxglove_app import _check, _harness, _unavailable, parser  # noqa: F401 - parser is a fixture
@@ -243,3 +244,45 @@ def test_replay_into_the_app_timeline(ws_client: Path, parser, recorded: Path, t
         times = [m[2].log_time for m in rec.raw_messages([topic])]
         before = any(seek - 2 * 10**9 <= t < seek for t in times)
         assert got[topic] == sum(t >= seek for t in times) + before, topic
+    _check_layout(out, by_topic)
+
+
+def _field(schema: dict, path: list[str]) -> bool:
+    """Whether ``path`` (field names) leads somewhere in a JSON Schema."""
+    for name in path:
+        props = schema.get("properties", {})
+        if name not in props:
+            return False
+        schema = props[name]
+    return True
+
+
+def _check_layout(out: dict, by_topic: dict[str, list[dict]]) -> None:
+    """docs/foxglove-layout.json: every topic and message path it names is served, in the schema and in messages."""
+    layout = json.loads((ROOT / "docs" / "foxglove-layout.json").read_text())
+    assert layout == foxglove_layout(5)  # the shipped file is the one the code makes (formation layout)
+    assert leaves(layout["layout"]) == set(layout["configById"])
+    named = layout_topics(layout)
+    # viz/world is drawn for scenarios with obstacles or a target; V-A has neither
+    assert named["topics"] - set(out["channels"]) <= {WORLD_TOPIC}
+    for path in named["paths"]:
+        topic, *fields = path.split(".")
+        assert topic in out["channels"], path
+        assert _field(json.loads(out["channels"][topic]["schema"]), fields), path
+        assert any(all(f in m for f in fields[:1]) for m in by_topic[topic]), path
+    frames = {t["parent_frame_id"] for m in by_topic["viz/transforms"] for t in m["transforms"]}
+    assert frames == {layout["configById"]["3D!formation"]["followTf"]}
+    assert by_topic["can/can0"][0].keys() >= {"arbitration_id", "name", "signals", "data"}
+
+
+def test_layout_command(tmp_path: Path, capsys) -> None:
+    from formation.tools.cli import main
+
+    out = tmp_path / "layout.json"
+    assert main(["layout", "--robots", "20", "-o", str(out)]) == 0
+    layout = json.loads(out.read_text())
+    assert layout == foxglove_layout(20)
+    assert len(layout["configById"]["Plot!speed"]["paths"]) == 20
+    assert "viz/robot/20/trail" in layout["configById"]["3D!formation"]["topics"]
+    assert main(["layout", "--robots", "65"]) == 2
+    assert "1..64 robots" in capsys.readouterr().err

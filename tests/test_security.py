@@ -237,7 +237,8 @@ def _truth(run_dir: Path) -> np.ndarray:
 def test_secure_lockstep_run_equals_sim(tmp_path: Path) -> None:
     scenario = str(SCENARIOS / "formation.toml")
     short = ["--set", "duration=1", "-q", "--no-plots"]
-    assert main(["run", scenario, "--secure", "-o", str(tmp_path / "run"), *short]) == 0
+    # with the live view too: its own identity may read the truth and the statuses, and nothing is denied
+    assert main(["run", scenario, "--secure", "--live", "127.0.0.1:0", "-o", str(tmp_path / "run"), *short]) == 0
     assert main(["sim", scenario, "-o", str(tmp_path / "sim"), *short]) == 0
     a, b = _truth(tmp_path / "run"), _truth(tmp_path / "sim")
     assert a.shape == b.shape and np.array_equal(a, b)
@@ -245,6 +246,8 @@ def test_secure_lockstep_run_equals_sim(tmp_path: Path) -> None:
     assert "listening on tls/127.0.0.1:" in plant_log
     assert "access denied" not in plant_log, "a legitimate run needs nothing the ACL denies"
     assert ", 0 messages denied" in plant_log
+    live_log = (tmp_path / "run" / "logs" / "live.log").read_text()
+    assert "none invalid" in live_log and " 0 truths drawn" not in live_log, live_log[-2000:]
     described = {k.removeprefix("process/") for k in Recording(tmp_path / "run").metadata if k.startswith("process/")}
     assert described == {"plant/plant", "recorder/recorder", *(f"agent/{i}" for i in range(1, 6))}, \
         "the recorder could still ask every process who it is"

@@ -13,6 +13,9 @@ the same machine, and the ratio is the result. The items (``--only``):
 - ``realtime``: per-robot latency perception publish -> command receipt (p50/p99/max) and
   the share of missed 5 ms deadlines of ``--mode realtime`` runs, against the same bare
   round trip paced at 200 Hz.
+- ``live``: missed deadlines of realtime runs of 5 agents with ``--live`` and a client
+  subscribed to every channel, against the same runs without, alternating; the live view's
+  CPU per step against the whole run's.
 - ``recording``: messages/s the recorder sustains with nothing lost (a flood of numbered
   perceptions) against a bare subscriber that only counts them, and the recorder's CPU
   share during a realtime run with the largest N.
@@ -53,7 +56,7 @@ import numpy as np
 
 from .signals import stop_on_signals
 
-ITEMS = ("lockstep", "realtime", "recording", "scale", "can")
+ITEMS = ("lockstep", "realtime", "live", "recording", "scale", "can")
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "lattice.toml"
 DT = 0.005
 LOCKSTEP_PAIRS = 3             # lockstep: bare and runtime runs, alternating, per fleet size (--quick: 1)
@@ -786,8 +789,12 @@ class Bench:
                                        goal="<= ~1 (O(N log N) at most)", met=b2 is not None and b2 < 1.2))
         self.extra["scale"] = {"runs": runs, "profile": runs[-1].get("profile")}
 
-    def _launch(self, n: int, mode: str, duration: float, tag: str, profile: bool = False) -> dict:
-        """One ``formation run`` of the lattice scenario with n agents; PlantStats and CPU of its processes."""
+    def _launch(self, n: int, mode: str, duration: float, tag: str, profile: bool = False,
+                live: bool = False) -> dict:
+        """One ``formation run`` of the lattice scenario with n agents; PlantStats and CPU of its processes.
+
+        ``live``: with ``--live`` on a free port and a client subscribed to every channel (its counts in "live").
+        """
         from ..bus.recording import STATS_TOPIC, TRUTH_TOPIC, Recording
         from ..bus.scenario import read_scenario
         from .launcher import Launcher, ProcessSpawn
@@ -802,12 +809,24 @@ class Bench:
         else:
             launcher.spawner = ProcessSpawn()
         sampler = CpuSampler(lambda: {c.name: c.proc.pid for c in launcher.children})
+        client_stop, counts, client = threading.Event(), {}, None
+        if live:
+            from .live import subscribe_all
+
+            launcher.serve_live("127.0.0.1", 0)
+            client = threading.Thread(target=subscribe_all, args=(launcher.live_url, client_stop, counts),
+                                      name="live-client", daemon=True)
         t0, started = time.monotonic(), time.time()
         try:
             launcher.start()
+            if client is not None:
+                client.start()
             launcher.supervise(lambda st: sampler.on_state(st.state))
         finally:
+            client_stop.set()
             launcher.stop_all()
+            if client is not None and client.is_alive():
+                client.join(5)
         wall = time.monotonic() - t0
         stats = None
         recording = Recording(run_dir / "run.mcap")
@@ -818,7 +837,7 @@ class Bench:
         first = next(iter(recording.raw_messages([TRUTH_TOPIC])), None)
         out = {"stats": stats, "cpu_s": sampler.used(), "cpu_wall_s": sampler.t_end - sampler.t_start,
                "wall_s": wall, "run_dir": str(run_dir),
-               "startup_s": None if first is None else first[2].log_time / 1e9 - started}
+               "startup_s": None if first is None else first[2].log_time / 1e9 - started, "live": counts}
         if profile:
             out["profiles"] = {name: _read_profile(path) for name, path in
                                sorted((p.stem, p) for p in (run_dir / "profiles").glob("*.prof"))}
@@ -952,6 +971,43 @@ class Bench:
                         "duration_s": duration, "cpu_ms_per_step": cpu_per_step(run["cpu_s"], st.steps),
                         "bare_cpu_ms_per_step": cpu_per_step(bare["cpu_s"], bare["steps"]),
                         "can_frames_per_s": st.can[0].frames_per_s if st.can else None}))
+
+    def item_live(self) -> None:
+        """Realtime 5 agents with and without ``--live`` (a client subscribed to every channel), alternating."""
+        n, duration = 5, self._steps(60.0, 5.0)
+        pairs = self._steps(2, 1)
+        plain, live = [], []
+        for k in range(pairs):
+            of = f" ({k + 1} of {pairs})" if pairs > 1 else ""
+            self.progress("live", f"formation run --mode realtime, {n} agents, {duration:g} s{of}")
+            plain.append(self._launch(n, "realtime", duration, f"live-without{k}"))
+            self.progress("live", f"formation run --mode realtime --live + a client, {n} agents, {duration:g} s{of}")
+            live.append(self._launch(n, "realtime", duration, f"live-with{k}", live=True))
+
+        def share(run: dict) -> float:
+            st = run["stats"]
+            return sum(r.missed for r in st.robots) / max(1, n * st.steps)
+
+        with_live = float(np.mean([share(r) for r in live]))
+        without = float(np.mean([share(r) for r in plain]))
+        over = "over 60 s" if duration >= 60 else f"over 60 s (measured over {duration:g} s)"
+        self.figures.append(Figure(
+            "live", f"missed 5 ms deadlines with --live, {n} agents", with_live * 100, "%",
+            "the same runs without --live", without * 100, ratio=with_live / without if without else None,
+            goal=f"no more than without (or < 0.1 % {over})", met=with_live <= max(without, 0.001),
+            detail={"pairs": pairs, "with_all": [share(r) * 100 for r in live],
+                    "without_all": [share(r) * 100 for r in plain],
+                    "messages_received": [sum(r["live"].values()) for r in live],
+                    "topics_received": [len(r["live"]) for r in live]}))
+        live_cpu = [cpu_per_step(r["cpu_s"], r["stats"].steps) for r in live]
+        plain_cpu = [cpu_per_step(r["cpu_s"], r["stats"].steps) for r in plain]
+        viewer = float(np.median([c.get("live", float("nan")) for c in live_cpu]))
+        total = float(np.median([c["total"] for c in plain_cpu]))
+        self.figures.append(Figure(
+            "live", f"live view CPU per step, {n} agents", viewer, "ms",
+            "the whole run's CPU per step without --live", total,
+            detail={"with_live_by_process": _median_by_key(live_cpu),
+                    "without_by_process": _median_by_key(plain_cpu)}))
 
     def item_recording(self) -> None:
         from ..bus.recording import Recording

@@ -302,7 +302,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     opts = PlantOptions(scenario=sc, run=args.run, zenoh=_zenoh_options(args, "plant"), mode=args.mode,
                         can=args.can, bitrate=args.bitrate, watchdog=args.watchdog,
                         lockstep_timeout=args.lockstep_timeout, boot_timeout=args.boot_timeout,
-                        wait_for_recorder=args.wait_for_recorder)
+                        wait_for_recorder=args.wait_for_recorder, live_rate=args.live_rate)
     stop_on_signals(opts.stop)
     from ..bus.security import AclAudit, acl_enabled
 
@@ -397,12 +397,14 @@ def cmd_live(args: argparse.Namespace) -> int:
         print(f"live: {url} (Foxglove: open connection, Foxglove WebSocket; or {app_url(url)})", flush=True)
 
     try:
-        opts = LiveOptions(run=args.run, zenoh=_zenoh_options(args, "live"), host=host, port=port, rate=args.rate,
+        opts = LiveOptions(run=args.run, zenoh=_zenoh_options(args, "live"), host=host, port=port,
                            boot_timeout=args.boot_timeout, scenario_digest=_digest(args), on_listening=listening)
         view = LiveView(opts)
     except ValueError as err:
         raise UsageError(str(err)) from None
     stop_on_signals(opts.stop)
+    if args.nice:
+        os.nice(args.nice)
     try:
         return view.run()
     except OSError as err:  # the address is taken or not ours
@@ -704,6 +706,22 @@ def _replay_foxglove(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def cmd_layout(args: argparse.Namespace) -> int:
+    """Write a Foxglove layout for a run of N robots (import it in the app: Layouts, Import from file)."""
+    from .layout import foxglove_layout
+
+    try:
+        text = json.dumps(foxglove_layout(args.robots, args.can_channel), indent=2) + "\n"
+    except ValueError as err:
+        raise UsageError(f"--robots {args.robots}: {err}") from None
+    if args.output is None:
+        sys.stdout.write(text)
+    else:
+        args.output.write_text(text)
+        print(f"layout for {args.robots} robots: {args.output} (Foxglove: Layouts, Import from file)")
+    return 0
+
+
 def cmd_verify(args: argparse.Namespace) -> int:
     """Re-drive today's agent code with a recording's perceptions; exit 1 if any command differs."""
     from .sweep import parse_seeds
@@ -986,6 +1004,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: give up on a step's missing commands after S s (default: wait for every live agent)")
     p.add_argument("--wait-for-recorder", action="store_true",
                    help="start stepping only once a recorder is alive too (so the recording is complete)")
+    p.add_argument("--live-rate", type=float, default=20.0, metavar="HZ",
+                   help="truths per second of run time also put on live/truth for formation live (default 20; "
+                        "0: none)")
     runtime_args(p, "plant")
     p.set_defaults(func=cmd_plant)
 
@@ -1032,9 +1053,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", type=_ws_address, default=("127.0.0.1", 8765), metavar="HOST:PORT",
                    help="where the WebSocket server listens (default 127.0.0.1:8765, this machine only; "
                         "0.0.0.0:8765 to let other hosts connect)")
-    p.add_argument("--rate", type=float, default=20.0, metavar="HZ",
-                   help="truths drawn per second of run time (default 20): the scene, trails and plots")
     p.add_argument("--boot-timeout", type=float, default=60.0, help="seconds to wait for the plant")
+    p.add_argument("--nice", type=_whole(0, 19, "a niceness; 0 keeps the priority"), default=0, metavar="N",
+                   help="lower the live view's CPU priority by N (0..19, default 0; formation run --mode realtime "
+                        "gives 10): the plant and the agents, which have deadlines, go first")
     _digest_arg(p)
     p.set_defaults(func=cmd_live)
 
@@ -1100,6 +1122,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 127.0.0.1:8765)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
     p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("layout", help="write a Foxglove layout: 3D scene, formation error and W_trans plots, "
+                                      "speeds, agent states, CAN frames (docs/foxglove-layout.json is 5 robots)")
+    p.add_argument("--robots", type=int, default=5, help="robots of the run (default 5): one plot line each")
+    p.add_argument("--can-channel", default="can0", help="the CAN channel of the frame table (default can0)")
+    p.add_argument("-o", "--output", type=Path, help="file to write (default: standard output)")
+    p.set_defaults(func=cmd_layout)
 
     p = sub.add_parser("verify", help="re-drive today's agent code with a recording's perceptions and compare "
                                       "the wheel commands (exit 1 if any differs)")

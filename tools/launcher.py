@@ -339,7 +339,9 @@ class Launcher:
             host, port = self.live
             address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
             self._spawn("live", ["live", "--run", self.run_id, *digest, "--connect", self.endpoint,
-                                 "--address", address, *self._config("live")])
+                                 "--address", address,
+                                 "--nice", str(RECORDER_NICE if self.mode == "realtime" else 0),
+                                 *self._config("live")])
         self._follow()
         self._wait_for_recorder()
         # In lockstep the plant waits for the slowest agent (or its lockstep timeout); that is not a lost plant.

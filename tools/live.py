@@ -1,10 +1,11 @@
 """``formation live``: a running fleet on the Foxglove WebSocket protocol, as foxglove_bridge serves a ROS graph.
 
 A Zenoh client of the run beside the recorder, off the hot path: it takes the plant's
-truth, the plant's status and every agent's status, and serves at a bounded rate (the
-scene rate, 20 Hz of run time by default) the recording's 3D scene and Plot channels,
-made by the same code as the recording's (:class:`formation.bus.foxglove.FoxgloveViz`),
-with ``plant/truth`` beside them; statuses go out as they come. Everything is JSON
+truth at the live rate (``live/truth``, which the plant puts every few steps: 20 Hz of run
+time by default, ``formation plant --live-rate``), the plant's status and every agent's
+status, and serves the recording's 3D scene and Plot channels, made by the same code as
+the recording's (:class:`formation.bus.foxglove.FoxgloveViz`), with ``plant/truth`` beside
+them; statuses go out as they come. Everything is JSON
 (bus.foxglove_ws). Its subscriptions are rings: a live view that falls behind drops its
 oldest samples, it never holds the plant's router back. Every sample passes the checks
 every receiver makes (bus.checks); one that fails is counted and dropped.
@@ -26,12 +27,12 @@ from ..bus.foxglove import FoxgloveViz
 from ..bus.foxglove_ws import DEFAULT_HOST, DEFAULT_PORT, WsChannels, message_schema, start_server, ws_url
 from ..bus.keys import Keys
 from ..bus.recorder import schema_of
+from ..bus.recording import TRUTH_TOPIC
 from ..bus.rejections import Rejections
 from ..bus.session import ZenohOptions, fetch_scenario, open_session
 
 log = logging.getLogger(__name__)
 
-DEFAULT_RATE = 20.0  # Hz of run time: truths drawn per second
 RING = 512  # samples each subscription keeps for the live view (2.5 s of truths at 200 Hz)
 POLL = 0.01  # s between two passes over the subscriptions
 BATCH = 256  # samples taken from one subscription per pass
@@ -45,7 +46,6 @@ class LiveOptions:
     zenoh: ZenohOptions
     host: str = DEFAULT_HOST
     port: int = DEFAULT_PORT
-    rate: float = DEFAULT_RATE
     boot_timeout: float = 60.0
     scenario_digest: str | None = None  # take only the plant's scenario with this sha256 (Scenario.digest)
     on_listening: Callable[[str], None] | None = None  # called with the ws:// URL once the server listens
@@ -65,8 +65,6 @@ class LiveView:
     """Serves one run live until it is stopped; ``run()`` returns a process exit code."""
 
     def __init__(self, opts: LiveOptions) -> None:
-        if not 0 < opts.rate <= 1000:
-            raise ValueError(f"live rate must be in (0, 1000] Hz, got {opts.rate}")
         self.opts = opts
         self.keys = Keys(opts.run)
         self.rejections = Rejections(log, "live: messages")
@@ -91,8 +89,7 @@ class LiveView:
             limits = checks.Limits.of(sc)
             context = foxglove.Context()
             channels = WsChannels(context)
-            viz = FoxgloveViz(sc, channels, o.rate)
-            every = viz.on_grid()
+            viz = FoxgloveViz(sc, channels, decimated=True)
             # Every channel exists before a client can connect: one made while a client subscribes can be
             # refused to it ("Unknown channel ID", foxglove-sdk 0.30).
             for topic, name, data in live_channels(sc.n) + viz.channels():
@@ -102,8 +99,8 @@ class LiveView:
             log.info("live: run %s on %s", o.run, self.url)
             if o.on_listening is not None:
                 o.on_listening(self.url)
-            truth_key = self.keys.truth
-            keys = [truth_key, self.keys.plant_status, f"{self.keys.root}/robot/*/status"]
+            truth_key = self.keys.live_truth
+            keys = [truth_key, self.keys.plant_status, self.keys.agent_status("*")]
             subs = [session.declare_subscriber(k, zenoh.handlers.RingChannel(RING)) for k in keys]
             gc.collect()
             gc.freeze()
@@ -115,7 +112,7 @@ class LiveView:
                         if sample is None:
                             break
                         took += 1
-                        self._take(sample, channels, viz, limits, every, truth_key)
+                        self._take(sample, channels, viz, limits, truth_key)
                 if not took:
                     o.stop.wait(POLL)
             log.info("live: %d truths drawn, %d messages sent; %s", self.truths, channels.sent,
@@ -133,10 +130,10 @@ class LiveView:
                 session.close()
 
     def _take(self, sample: zenoh.Sample, channels: WsChannels, viz: FoxgloveViz, limits: checks.Limits,
-              every: int, truth_key: str) -> None:
+              truth_key: str) -> None:
         """One sample: checked as every receiver checks it, then drawn or forwarded."""
         key = str(sample.key_expr)
-        topic = self.keys.topic(key)
+        topic = TRUTH_TOPIC if key == truth_key else self.keys.topic(key)
         cls = schema_of(topic)
         if cls is None:
             return
@@ -147,10 +144,50 @@ class LiveView:
             return
         now = time.time_ns()
         if key == truth_key:
-            if msg.step % every:
-                return
             self.truths += 1
             channels.write_message(topic, msg, now)
             viz.on_truth(msg, now)
         else:
             channels.write_message(topic, msg, now)
+
+
+def subscribe_all(url: str, stop: threading.Event, counts: dict[str, int], timeout: float = 60.0) -> None:
+    """A minimal Foxglove client (the bench's): connect to ``url``, subscribe to every channel advertised and
+    count the messages per topic into ``counts`` until ``stop`` is set. Retries the connection until ``timeout``."""
+    import json
+
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    deadline = time.monotonic() + timeout
+    while not stop.is_set():
+        try:
+            ws = connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=2.0)
+            break
+        except (OSError, TimeoutError):
+            if time.monotonic() > deadline:
+                raise
+            stop.wait(0.1)
+    else:
+        return
+    topics: dict[int, str] = {}
+    with ws:
+        while not stop.is_set():
+            try:
+                msg = ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            except ConnectionClosed:  # the run ended and its live view with it
+                return
+            if isinstance(msg, str):
+                m = json.loads(msg)
+                if m.get("op") == "advertise":
+                    subs = []
+                    for ch in m["channels"]:
+                        sid = len(topics) + 1
+                        topics[sid] = ch["topic"]
+                        subs.append({"id": sid, "channelId": ch["id"]})
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            elif msg[:1] == b"\x01":  # message data: opcode, subscription id, timestamp, payload
+                topic = topics.get(int.from_bytes(msg[1:5], "little"), "?")
+                counts[topic] = counts.get(topic, 0) + 1
