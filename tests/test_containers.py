@@ -154,13 +154,15 @@ def test_compose_lockstep_equals_sim(docker_env: Dockerd, tmp_path: Path, reques
 @pytest.mark.container
 def test_spawn_container_equals_sim_and_leaves_nothing(docker_env: Dockerd, tmp_path: Path,
                                                        request: pytest.FixtureRequest) -> None:
-    """formation run --spawn container (V-A, 2 s, lockstep) equals sim; no container is left."""
+    """formation run --spawn container (V-A, 2 s, lockstep, with the live view) equals sim; no container is left."""
     start = time.monotonic()
-    assert main(["run", str(VA), "--spawn", "container", "--image", IMAGE, "--set", SHORT, "-o",
-                 str(tmp_path / "run"), "-q", "--no-plots"]) == 0
+    assert main(["run", str(VA), "--spawn", "container", "--image", IMAGE, "--set", SHORT, "--live", "127.0.0.1:0",
+                 "-o", str(tmp_path / "run"), "-q", "--no-plots"]) == 0
     _report(request, f"formation run --spawn container, V-A {SHORT}: {time.monotonic() - start:.1f} s")
     _equal_to_sim(tmp_path / "run", _sim(tmp_path / "sim", SHORT))
     assert (tmp_path / "run" / "logs" / "agent-5.log").read_text().strip(), "each container's output is its log"
+    live = (tmp_path / "run" / "logs" / "live.log").read_text()  # foxglove-sdk is in the image, the view ran
+    assert "truths drawn" in live and " 0 truths drawn" not in live, live[-2000:]
     assert _our_containers(docker_env) == []
 
 

@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
 import pytest
 from jsonschema import Draft202012Validator
 
@@ -135,6 +136,9 @@ def test_live_view_of_a_running_fleet(ws_client: Path, parser, tmp_path: Path) -
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         _wait_listening(port, proc)
+        # in realtime the view runs on idle CPU time only (SCHED_IDLE): it can slow itself, never the run
+        live = [c for c in psutil.Process(proc.pid).children(recursive=True) if "live" in c.cmdline()]
+        assert len(live) == 1 and os.sched_getscheduler(live[0].pid) == os.SCHED_IDLE
         out = _client(ws_client, f"ws://127.0.0.1:{port}", {"duration_ms": 4000}, tmp_path)
         stdout, _ = proc.communicate(timeout=120)
     finally:
@@ -166,6 +170,41 @@ def test_live_view_of_a_running_fleet(ws_client: Path, parser, tmp_path: Path) -
         assert "running" in {m["state"] for m in by_topic[f"robot/{k}/status"]}
     log = (run / "logs" / "live.log").read_text()
     assert "truths drawn" in log and "none invalid" in log
+
+
+@pytest.mark.distributed
+def test_formation_live_attaches_to_a_running_fleet(ws_client: Path, tmp_path: Path) -> None:
+    """`formation live --run ID --connect ENDPOINT` on its own, against a run started without --live."""
+    run = tmp_path / "run"
+    proc = subprocess.Popen([*CLI, "run", str(SCENARIOS / "formation.toml"), "--mode", "realtime", "--set",
+                             "duration=10", "-o", str(run), "--no-plots"], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env={**os.environ, "COLUMNS": "200"})
+    live = None
+    try:
+        first = proc.stdout.readline()  # "run <id>: 5 agents, realtime, plant at <endpoint>"
+        words = first.split()
+        run_id, endpoint = words[1].rstrip(":"), words[-1]
+        port = free_port()
+        live = subprocess.Popen([*CLI, "live", "--run", run_id, "--connect", endpoint, "--address",
+                                 f"127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        _wait_listening(port, live)
+        out = _client(ws_client, f"ws://127.0.0.1:{port}", {"duration_ms": 2500}, tmp_path)
+        live.terminate()
+        log, _ = live.communicate(timeout=30)
+        stdout, _ = proc.communicate(timeout=120)
+    finally:
+        for p in (live, proc):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert proc.returncode == 0, stdout[-3000:]
+    assert live.returncode == 0, log[-3000:]
+    assert f"live: ws://127.0.0.1:{port}" in log and "none invalid" in log
+    by_topic = _validate(out)
+    truths = _truths(run)
+    assert len(by_topic["plant/truth"]) >= 20
+    for m in by_topic["plant/truth"]:
+        assert m["x"] == truths[m["step"]].x
 
 
 @pytest.fixture(scope="module")

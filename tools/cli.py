@@ -405,6 +405,11 @@ def cmd_live(args: argparse.Namespace) -> int:
     stop_on_signals(opts.stop)
     if args.nice:
         os.nice(args.nice)
+    if args.idle:  # before any thread starts: Zenoh's and the server's threads inherit it
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except (AttributeError, OSError) as err:
+            print(f"live: --idle not available here ({err}); at normal priority", file=sys.stderr)
     try:
         return view.run()
     except OSError as err:  # the address is taken or not ours
@@ -1055,8 +1060,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "0.0.0.0:8765 to let other hosts connect)")
     p.add_argument("--boot-timeout", type=float, default=60.0, help="seconds to wait for the plant")
     p.add_argument("--nice", type=_whole(0, 19, "a niceness; 0 keeps the priority"), default=0, metavar="N",
-                   help="lower the live view's CPU priority by N (0..19, default 0; formation run --mode realtime "
-                        "gives 10): the plant and the agents, which have deadlines, go first")
+                   help="lower the live view's CPU priority by N (0..19, default 0): the plant and the agents, "
+                        "which have deadlines, go first")
+    p.add_argument("--idle", action="store_true",
+                   help="run only on CPU time nothing else wants (Linux SCHED_IDLE; formation run --mode realtime "
+                        "gives it): a busy machine slows the view, never the run")
     _digest_arg(p)
     p.set_defaults(func=cmd_live)
 

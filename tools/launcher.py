@@ -339,8 +339,7 @@ class Launcher:
             host, port = self.live
             address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
             self._spawn("live", ["live", "--run", self.run_id, *digest, "--connect", self.endpoint,
-                                 "--address", address,
-                                 "--nice", str(RECORDER_NICE if self.mode == "realtime" else 0),
+                                 "--address", address, *(["--idle"] if self.mode == "realtime" else []),
                                  *self._config("live")])
         self._follow()
         self._wait_for_recorder()
