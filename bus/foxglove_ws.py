@@ -149,4 +149,4 @@ def start_server(name: str, host: str, port: int, context: Any, **kwargs: Any) -
     try:
         return foxglove.start_server(name=name, host=host, port=port, context=context, **kwargs)
     except Exception as err:  # noqa: BLE001 - the SDK raises its own error type for a port in use
-        raise OSError(f"Foxglove WebSocket server on {host}:{port}: {err}") from None
+        raise OSError(str(err).removeprefix("FoxgloveError: ")) from None
