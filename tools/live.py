@@ -33,7 +33,7 @@ from ..bus.session import ZenohOptions, fetch_scenario, open_session
 
 log = logging.getLogger(__name__)
 
-RING = 512  # samples each subscription keeps for the live view (2.5 s of truths at 200 Hz)
+RING = 512  # samples each subscription keeps for the live view (25 s of live truths at 20 Hz)
 POLL = 0.01  # s between two passes over the subscriptions
 BATCH = 256  # samples taken from one subscription per pass
 
