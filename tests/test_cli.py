@@ -96,3 +96,55 @@ def test_the_processes_of_a_run_do_not_import_scipy() -> None:
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
+
+
+def test_tables_fold_what_does_not_fit_instead_of_cutting_it() -> None:
+    """A narrow console (80 columns, a pipe's default) keeps every character of every cell."""
+    from rich.console import Console
+
+    from formation.tools.tables import Table
+
+    table = Table(title="sweep")
+    for name in ["seed", "result", "kind of minimum", "time to form", "largest link error", "contacts"]:
+        table.add_column(name)
+    table.add_row("1234567", "local_minimum", "swap 2-3 / 4-5", "not formed", "0.123456789", "0")
+    console = Console(width=40, record=True, color_system=None)
+    console.print(table)
+    text = console.export_text()
+    assert "…" not in text
+    columns = [""] * 6  # each column's cell, its folded pieces joined again
+    for row in (line for line in text.splitlines() if line.startswith("│")):
+        for k, piece in enumerate(row.strip("│").split("│")):
+            columns[k] += piece.strip()
+    assert columns[0] == "1234567" and columns[1] == "local_minimum" and columns[4] == "0.123456789", text
+
+
+def test_piped_tables_are_lines_to_grep(tmp_path: Path) -> None:
+    """formation info into a pipe: each channel on one line, nothing folded to 80 columns."""
+    assert main(["sim", str(SCENARIOS / "formation.toml"), "-o", str(tmp_path), "-q", "--no-plots",
+                 "--set", "duration=0.2"]) == 0
+    env = {k: v for k, v in __import__("os").environ.items() if k != "COLUMNS"}
+    out = subprocess.run([sys.executable, "-m", "formation.tools.cli", "info", str(tmp_path)], capture_output=True,
+                         text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr
+    line = next(x for x in out.stdout.splitlines() if "robot/1/perception" in x)
+    assert "formation.Perception" in line and "…" not in out.stdout
+
+
+def test_one_line_per_can_channel_and_only_what_was_lost() -> None:
+    from formation.bus.schemas import ChannelLoad, PlantStats
+    from formation.tools.report import can_lines
+
+    def load(receiver: str, frames: int, **drops: int) -> ChannelLoad:
+        return ChannelLoad(channel="can0", transport="Zenoh transport on formation/x/can/can0 via a session",
+                           bitrate=500_000, frames=frames, frames_per_s=2000.0, load_min=0.45, load_max=0.5,
+                           receiver=receiver, **drops)
+
+    quiet = PlantStats(mode="lockstep", steps=10, wall_s=1.0, overruns=0, robots=[], rejected={},
+                       can=[load("plant", 100), load("recorder", 100)])
+    assert can_lines(quiet) == ["CAN can0 (Zenoh transport): 100 frames, 2000/s, 45%-50% of 500 kbit/s; "
+                                "nothing dropped"]
+    lossy = PlantStats(mode="realtime", steps=10, wall_s=1.0, overruns=0, robots=[], rejected={"checksum": 2},
+                       can=[load("plant", 100, dropped_overload=3), load("recorder", 98, dropped_queue_full=1)])
+    assert can_lines(lossy) == ["CAN can0 (Zenoh transport): 100 frames, 2000/s, 45%-50% of 500 kbit/s; dropped: "
+                                "plant bus overload 3, recorder queue full 1", "motor drivers refused: checksum 2"]

@@ -1213,7 +1213,7 @@ def _fmt(x: float | None, unit: str = "") -> str:
 
 def bench_table(result: dict):
     """The figures as a rich table: value, baseline, ratio, goal and whether it is met."""
-    from rich.table import Table
+    from .tables import Table
 
     load = result["machine"]
     table = Table(title=f"formation bench ({'quick' if result['quick'] else 'full'}), {load['cpus']} CPUs, "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import json
 import os
@@ -26,11 +27,20 @@ from .signals import stop_on_signals
 err_console = Console(stderr=True, soft_wrap=True, emoji=False)  # no :name: in a message becomes an emoji
 
 
+PIPED_WIDTH = 160  # columns of a console whose output goes to a pipe or file (rich's default there is 80)
+
+
 class StdoutConsole(Console):
     """A rich console on standard output whose closed pipe raises BrokenPipeError (rich's own exits 1).
 
-    main() then ends every command the same way: quietly, with 141 (128 + SIGPIPE).
+    main() then ends every command the same way: quietly, with 141 (128 + SIGPIPE). Piped
+    (and COLUMNS unset) it is PIPED_WIDTH wide: a line to grep, not a table folded to 80 columns.
     """
+
+    def __init__(self, **kwargs: object) -> None:
+        if "width" not in kwargs and not os.environ.get("COLUMNS") and not sys.stdout.isatty():
+            kwargs["width"] = PIPED_WIDTH
+        super().__init__(**kwargs)
 
     def on_broken_pipe(self) -> None:
         self.quiet = True
@@ -60,6 +70,19 @@ def _run_dir(out: Path | None, name: str, force: bool) -> Path:
     return run_dir
 
 
+def _status(console: Console, quiet: bool, text: str):
+    """A spinner with ``text`` while work without steps runs (nothing when quiet or not on a terminal)."""
+    return contextlib.nullcontext() if quiet else console.status(text)
+
+
+def _analysed(console: Console, quiet: bool, path: Path):
+    """tools.report.analyse of a recording, under a spinner: the series, metrics and report of a run."""
+    from .report import analyse
+
+    with _status(console, quiet, f"report: reading {path} and computing the metrics"):
+        return analyse(path)
+
+
 def _finish(console: Console, analysis, run_dir: Path | None, plots: bool, quiet: bool) -> None:
     """Write report.json and plots for a recorded run and show the table."""
     from .report import notes, report_table, runtime_table, write_report
@@ -67,9 +90,15 @@ def _finish(console: Console, analysis, run_dir: Path | None, plots: bool, quiet
     if run_dir is not None:
         write_report(analysis.report, run_dir / "report.json")
     if plots and run_dir is not None:
-        from .plots import make_plots
+        with _status(console, quiet, "plots") as status:
+            from .plots import make_plots
 
-        make_plots(analysis.series, run_dir / "plots", formation_error=analysis.errors, lyapunov=analysis.lyapunov)
+            def drawing(name: str) -> None:
+                if status is not None:
+                    status.update(f"plots: {run_dir / 'plots' / name}")
+
+            make_plots(analysis.series, run_dir / "plots", formation_error=analysis.errors,
+                       lyapunov=analysis.lyapunov, progress=drawing)
     if not quiet:
         console.print(report_table(analysis.report))
         if analysis.report.runtime is not None:
@@ -80,10 +109,9 @@ def _finish(console: Console, analysis, run_dir: Path | None, plots: bool, quiet
 
 def cmd_sim(args: argparse.Namespace) -> int:
     """Run a scenario in one process and write a run directory."""
-    from .report import analyse
     from .sim import run_sim
 
-    console = Console()
+    console = StdoutConsole()
     sc, text = read_scenario(args.scenario, args.set)
     if args.record_every < 1 or (args.record_every > 1 and args.record != "truth"):
         raise UsageError("--record-every K (K >= 1) decimates --record truth only")
@@ -105,7 +133,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
             console.print(f"{sc.n} robots, {sc.steps + 1} steps in {wall:.2f} s = {(sc.steps + 1) / wall:.0f} "
                           f"steps/s ({(sc.steps + 1) * sc.dt / wall:.2f}x real time); nothing recorded (--record none)")
         return 0
-    _finish(console, analyse(mcap_path), run_dir, plots=not args.no_plots, quiet=args.quiet)
+    _finish(console, _analysed(console, args.quiet, mcap_path), run_dir, plots=not args.no_plots, quiet=args.quiet)
     if not args.quiet:
         console.print(f"run directory: [bold]{escape(str(run_dir))}[/]")
     return 0
@@ -147,7 +175,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run a scenario over many seeds (and a --grid of parameters) and summarise the results."""
-    from rich.table import Table
+    from .tables import Table
 
     from .report import fmt
     from .sweep import grid_points, parse_grid, parse_seeds, sweep, toml_value, write_sweep
@@ -254,7 +282,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                             vcan=args.vcan, profile=args.profile, keep=args.keep)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    console = Console() if sys.stdout.isatty() else Console(width=140)
+    console = StdoutConsole()
     with Progress(TextColumn("[bold]bench"), BarColumn(), MofNCompleteColumn(), TextColumn("items"),
                   TimeElapsedColumn(), TextColumn("{task.description}"), console=console,
                   disable=args.quiet) as bar:
@@ -456,9 +484,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from ..bus.faults import stalls_lockstep
     from .launcher import ChildFailed, Launcher, terminate_as_interrupt
     from .process_faults import with_cli_faults
-    from .report import analyse
 
-    console = Console()
+    console = StdoutConsole()
     _check_lockstep_timeout(args.lockstep_timeout)
     _check_can(args.can)
     sc, _ = read_scenario(args.scenario, args.set)
@@ -510,7 +537,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             console.print(f"the recorder was killed (scenario fault): {run_dir / 'run.mcap'} is unfinished; "
                           f"salvage it with 'formation recover {run_dir}'", highlight=False)
             return 0
-    _finish(console, analyse(run_dir / "run.mcap"), run_dir, plots=not args.no_plots, quiet=args.quiet)
+    _finish(console, _analysed(console, args.quiet, run_dir / "run.mcap"), run_dir, plots=not args.no_plots,
+            quiet=args.quiet)
     if not args.quiet:
         console.print(f"run directory: [bold]{escape(str(run_dir))}[/]")
     return 0
@@ -518,14 +546,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_soak(args: argparse.Namespace) -> int:
     """A long run with every agent: RSS, descriptors and latency over time; exit 1 unless they stay flat."""
-    from rich.table import Table
+    from .tables import Table
 
     from .launcher import ChildFailed, terminate_as_interrupt
     from .soak import soak
 
     if not args.minutes > 0 or not args.interval > 0:
         raise UsageError("--minutes and --interval must be > 0")
-    console = Console()
+    console = StdoutConsole()
     _check_can(args.can)
     overrides = [*args.set, f"duration={args.minutes * 60:g}"]
     sc, _ = read_scenario(args.scenario, overrides)
@@ -769,7 +797,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(c.as_dict(args.tolerance), indent=2))
     else:
-        console = Console()
+        console = StdoutConsole()
         console.print(robot_table(c))
         console.print(metrics_table(c))
         if args.output:

@@ -12,10 +12,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from rich.table import Table
 
 from ..agent.controller import wrap_angle
 from .report import Analysis, analyse, fmt, report_dict
+from .tables import Table
 
 
 class CompareError(ValueError):

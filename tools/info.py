@@ -20,12 +20,12 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Group
-from rich.table import Table
 
 from ..bus.meta import METADATA_PREFIX
 from ..bus.recording import STATS_TOPIC, TRUTH_TOPIC, Recording, RecordingError
 from ..bus.schemas import MessageError, PlantStats, WorldState, decode
 from .report import fmt, recorder_can_loads
+from .tables import Table
 
 
 def topic_counts(path: Path | Recording) -> dict[str, int]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 
 import matplotlib
@@ -277,8 +278,12 @@ def _log_plot(t: np.ndarray, curves: dict[str, np.ndarray], ylabel: str, title: 
 
 
 def make_plots(series: RunSeries, out_dir: Path, *, formation_error: np.ndarray | None = None,
-               lyapunov: np.ndarray | None = None) -> list[Path]:
-    """Write the run's figures as PNG into out_dir (created) and return their paths."""
+               lyapunov: np.ndarray | None = None, progress: Callable[[str], None] | None = None) -> list[Path]:
+    """Write the run's figures as PNG into out_dir (created) and return their paths.
+
+    ``progress`` is told the name of each figure before it is drawn (about half a second each).
+    """
+    say = progress or (lambda name: None)
     sc = series.scenario
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -288,14 +293,16 @@ def make_plots(series: RunSeries, out_dir: Path, *, formation_error: np.ndarray 
     formation_error = np.asarray(formation_error, dtype=float)
     if formation_error.shape != (steps, 2):
         raise ValueError(f"formation_error must have shape ({steps}, 2), got {formation_error.shape}")
-    paths = [
-        _trajectories(series, out_dir / "trajectories.png"),
-        _per_robot_plot(series, series.v, "v [m/s]", "forward velocities", out_dir / "velocities.png"),
-        _orientations(series, out_dir / "orientations.png"),
-        _log_plot(series.t, {"max |q_ij|": formation_error[:, 0], "mean |q_ij|": formation_error[:, 1]},
-                  "|q_ij| [m]", f"{sc.name}: formation error over linked pairs", out_dir / "formation_error.png",
-                  threshold=sc.metrics.formation_threshold),
-    ]
+    say("trajectories.png")
+    paths = [_trajectories(series, out_dir / "trajectories.png")]
+    say("velocities.png")
+    paths.append(_per_robot_plot(series, series.v, "v [m/s]", "forward velocities", out_dir / "velocities.png"))
+    say("orientations.png")
+    paths.append(_orientations(series, out_dir / "orientations.png"))
+    say("formation_error.png")
+    paths.append(_log_plot(series.t, {"max |q_ij|": formation_error[:, 0], "mean |q_ij|": formation_error[:, 1]},
+                           "|q_ij| [m]", f"{sc.name}: formation error over linked pairs",
+                           out_dir / "formation_error.png", threshold=sc.metrics.formation_threshold))
     if lyapunov is not None:
         lyapunov = np.asarray(lyapunov, dtype=float)
         if lyapunov.shape != (steps,):
@@ -303,6 +310,7 @@ def make_plots(series: RunSeries, out_dir: Path, *, formation_error: np.ndarray 
         rises, max_rise = lyapunov_rises(lyapunov)
         note = f"\n{rise_summary(rises, max_rise)}" if rises else ""
         low = "lowest value so far"
+        say("lyapunov.png")
         paths.append(_log_plot(series.t, {"W_trans": lyapunov, low: np.minimum.accumulate(lyapunov)},
                                "W_trans [J]", f"{sc.name}: translational Lyapunov function{note}",
                                out_dir / "lyapunov.png", dashed=(low,)))

@@ -47,7 +47,6 @@ import can
 import msgspec
 import numpy as np
 import zenoh
-from rich.table import Table
 
 from ..bus.can_bus import AUTO_IFACE, open_can_bus, parse_can_spec, socketcan_available
 from ..bus.can_frames import FrameError, node_of
@@ -55,6 +54,7 @@ from ..bus.keys import PREFIX, check_run_id
 from ..bus.recording import MESSAGE_ENCODING, METADATA_NAME, Recording, RecordingError
 from ..bus.schemas import SCHEMAS, CanFrame, schema_name
 from ..bus.session import ZenohOptions, open_session
+from .tables import Table
 
 DEFAULT_RUN = "replay"
 SPIN = 0.0005  # s before a deadline at which sleeping gives way to spinning on the clock

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
-from rich.table import Table
 
 from ..bus.recording import Recording
 from ..bus.schemas import ChannelLoad, PlantStats
 from .metrics import Report, compute_report, formation_errors, lyapunov, rise_summary
 from .timeseries import RunSeries, load_series
+from .tables import Table
 
 
 @dataclass(frozen=True)
@@ -103,13 +103,27 @@ def runtime_table(stats: PlantStats, cpu: dict[str, float] | None = None) -> Tab
     for r in stats.robots:
         table.add_row(str(r.id), str(r.commands), fmt(r.latency_p50_ms), fmt(r.latency_p99_ms),
                       fmt(r.latency_max_ms), str(r.late), str(r.missed), str(r.timeouts))
-    lines = [f"CAN {ch.channel} ({ch.receiver}, {re.split(r' on | via | [(]', ch.transport)[0]}): {ch.frames} frames, {ch.frames_per_s:.0f}/s = "
-             f"{ch.load_min:.0%}-{ch.load_max:.0%} of {ch.bitrate // 1000} kbit/s; dropped: bus overload "
-             f"{ch.dropped_overload}, queue full {ch.dropped_queue_full}, not sent {ch.send_failed}; "
-             f"malformed {ch.malformed}" for ch in stats.can]
-    table.caption = "\n".join([*([cpu_line(cpu)] if cpu else []), *lines,
-                                f"driver rejections: {dict(stats.rejected) or 'none'}"])
+    table.caption = "\n".join([*([cpu_line(cpu)] if cpu else []), *can_lines(stats)])
     return table
+
+
+def can_lines(stats: PlantStats) -> list[str]:
+    """One line per CAN channel: frames, rate and bus load, and only what was lost or refused (all of it is in
+    report.json, runtime.can and runtime.rejected)."""
+    lines = []
+    for channel in dict.fromkeys(ch.channel for ch in stats.can):
+        seen = [ch for ch in stats.can if ch.channel == channel]
+        top = max(seen, key=lambda ch: ch.frames)  # the plant's view when it has one: it sees every frame
+        lost = [f"{ch.receiver} {what} {n}" for ch in seen
+                for what, n in (("bus overload", ch.dropped_overload), ("queue full", ch.dropped_queue_full),
+                                ("not sent", ch.send_failed), ("malformed", ch.malformed)) if n]
+        lines.append(f"CAN {channel} ({re.split(r' on | via | [(]', top.transport)[0]}): {top.frames} frames, "
+                     f"{top.frames_per_s:.0f}/s, {top.load_min:.0%}-{top.load_max:.0%} of {top.bitrate // 1000} "
+                     f"kbit/s; " + ("dropped: " + ", ".join(lost) if lost else "nothing dropped"))
+    rejected = dict(stats.rejected)
+    if rejected:
+        lines.append(f"motor drivers refused: {', '.join(f'{k} {n}' for k, n in sorted(rejected.items()))}")
+    return lines
 
 
 OVERRUN_NOTE = 0.1  # share of realtime steps overrun beyond which a report says the machine did not keep up

@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 from rich import box
-from rich.table import Table
 
 from ..agent.program import RobotProgram
 from ..bus import can_frames, schemas
@@ -33,6 +32,7 @@ from ..bus.can_frames import FrameError, database, node_of, quantize_force
 from ..bus.recording import SCENARIO_ATTACHMENT, Recording, RecordingError, control_topic, perception_topic
 from ..bus.scenario import Scenario, apply_override, parse_scenario
 from .report import fmt
+from .tables import Table
 
 ProgressFn = Callable[[int, int], None]
 MAX_LISTED = 20    # mismatch details and step lists kept per robot
