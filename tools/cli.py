@@ -17,6 +17,7 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.markup import escape
+from rich.text import Text
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from ..bus.recording import RecordingError, project_version
@@ -72,7 +73,7 @@ def _run_dir(out: Path | None, name: str, force: bool) -> Path:
 
 def _status(console: Console, quiet: bool, text: str):
     """A spinner with ``text`` while work without steps runs (nothing when quiet or not on a terminal)."""
-    return contextlib.nullcontext() if quiet else console.status(text)
+    return contextlib.nullcontext() if quiet else console.status(Text(text))  # Text: a path is not markup
 
 
 def _analysed(console: Console, quiet: bool, path: Path):
@@ -95,7 +96,7 @@ def _finish(console: Console, analysis, run_dir: Path | None, plots: bool, quiet
 
             def drawing(name: str) -> None:
                 if status is not None:
-                    status.update(f"plots: {run_dir / 'plots' / name}")
+                    status.update(Text(f"plots: {run_dir / 'plots' / name}"))
 
             make_plots(analysis.series, run_dir / "plots", formation_error=analysis.errors,
                        lyapunov=analysis.lyapunov, progress=drawing)
