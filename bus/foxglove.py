@@ -150,8 +150,11 @@ def app_schema(schema: dict) -> dict:
 
 
 @cache
-def viz_schema(cls: type[schemas.Message]) -> bytes:
-    """JSON Schema of a scalar viz message, derived from its declaration, as the Foxglove app parses it."""
+def message_schema(cls: type[schemas.Message]) -> bytes:
+    """JSON Schema of a project message, derived from its declaration, as the Foxglove app parses it.
+
+    The scalar viz messages in a recording carry it; on the WebSocket every message does (bus.foxglove_ws).
+    """
     return json.dumps(app_schema(schemas.json_schema(cls)), sort_keys=True).encode()
 
 
@@ -346,9 +349,9 @@ class FoxgloveViz:
     def channels(self) -> list[tuple[str, str, bytes]]:
         """Every ``(topic, schema name, schema)`` this writes for its scenario (a live server advertises them first)."""
         sc = self.scenario
-        robot = (schemas.schema_name(VizRobot), viz_schema(VizRobot))
+        robot = (schemas.schema_name(VizRobot), message_schema(VizRobot))
         out = [(t, *robot) for t in self._state_topics]
-        out.append((LYAPUNOV_TOPIC, schemas.schema_name(VizLyapunov), viz_schema(VizLyapunov)))
+        out.append((LYAPUNOV_TOPIC, schemas.schema_name(VizLyapunov), message_schema(VizLyapunov)))
         out.append((TRANSFORMS_TOPIC, FRAME_TRANSFORMS, foxglove_schema(FRAME_TRANSFORMS)))
         if len(self.pairs[0]):
             out.append((LINKS_TOPIC, SCENE_UPDATE, foxglove_schema(SCENE_UPDATE)))
@@ -398,13 +401,13 @@ class FoxgloveViz:
     def _scalars(self, ws: schemas.WorldState, log_time_ns: int, W: float, q_robot: list[float]) -> None:
         rec = self.recorder
         step, t = ws.step, ws.t
-        robot_schema = viz_schema(VizRobot)
+        robot_schema = message_schema(VizRobot)
         robot_name = schemas.schema_name(VizRobot)
         for k, (x, y, th, v, om, qk, has) in enumerate(zip(ws.x, ws.y, ws.theta, ws.v, ws.omega, q_robot,
                                                            self.linked.tolist())):
             msg = VizRobot(step=step, t=t, x=x, y=y, theta=th, v=v, omega=om, q_max=qk if has else msgspec.UNSET)
             rec.write_json(self._state_topics[k], robot_name, robot_schema, msg, log_time_ns)
-        rec.write_json(LYAPUNOV_TOPIC, schemas.schema_name(VizLyapunov), viz_schema(VizLyapunov),
+        rec.write_json(LYAPUNOV_TOPIC, schemas.schema_name(VizLyapunov), message_schema(VizLyapunov),
                        VizLyapunov(step=step, t=t, W=W), log_time_ns)
 
     def _scene(self, ws: schemas.WorldState, log_time_ns: int, q: np.ndarray) -> None:

@@ -4,21 +4,19 @@ The Foxglove and Lichtblick apps decode JSON, not msgpack, on a WebSocket connec
 every message goes out JSON-encoded with a JSON Schema the app's parser takes: the
 ``viz/*`` channels as the recording has them (bus.foxglove), the project's own messages
 (robot/<id>/status, plant/truth, ...) in the schema derived from their declaration
-(:func:`formation.bus.foxglove.app_schema`). ``formation run --live`` (tools/live.py) and
+(:func:`formation.bus.foxglove.message_schema`). ``formation run --live`` (tools/live.py) and
 ``formation replay --foxglove`` (tools/playback.py) serve through :class:`WsChannels`.
 """
 
 from __future__ import annotations
 
-import json
 import re
-from functools import cache
 from typing import Any
 
 import msgspec
 
 from . import schemas
-from .foxglove import app_schema
+from .foxglove import message_schema
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -57,20 +55,6 @@ def app_url(url: str) -> str:
     return f"https://app.foxglove.dev/?ds=foxglove-websocket&ds.url={url}"
 
 
-@cache
-def message_schema(cls: type[schemas.Message]) -> bytes:
-    """The JSON Schema of a project message as the app's parser takes it (derived from its declaration)."""
-    return json.dumps(app_schema(schemas.json_schema(cls)), sort_keys=True).encode()
-
-
-def recorded_schema(data: bytes) -> bytes:
-    """A recording's JSON Schema in the form the app's parser takes (bus.foxglove.app_schema); ValueError if not JSON."""
-    try:
-        return json.dumps(app_schema(json.loads(data)), sort_keys=True).encode()
-    except (ValueError, TypeError, AttributeError, KeyError) as err:
-        raise ValueError(f"schema is not a JSON Schema object ({err})") from None
-
-
 def without_nulls(obj: Any) -> Any:
     """``obj`` with every null field left out: the app's schemas (app_schema) type an optional field by its value."""
     if isinstance(obj, dict):
@@ -107,10 +91,6 @@ class WsChannels:
             ch = self._channels[topic] = self._fox.Channel(topic, schema=schema, message_encoding=JSON,
                                                             context=self.context)
         return ch
-
-    @property
-    def topics(self) -> list[str]:
-        return sorted(self._channels)
 
     def write_json(self, topic: str, schema_name: str, schema_data: bytes, obj: object, log_time_ns: int,
                    publish_time_ns: int | None = None) -> None:

@@ -188,7 +188,8 @@ def test_formation_live_attaches_to_a_running_fleet(ws_client: Path, tmp_path: P
         live = subprocess.Popen([*CLI, "live", "--run", run_id, "--connect", endpoint, "--address",
                                  f"127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         _wait_listening(port, live)
-        out = _client(ws_client, f"ws://127.0.0.1:{port}", {"duration_ms": 2500}, tmp_path)
+        # 6 s of the 10 s run: the view is up before the plant has booted and stepped (2-3 s of it)
+        out = _client(ws_client, f"ws://127.0.0.1:{port}", {"duration_ms": 6000}, tmp_path)
         live.terminate()
         log, _ = live.communicate(timeout=30)
         stdout, _ = proc.communicate(timeout=120)
@@ -325,3 +326,15 @@ def test_layout_command(tmp_path: Path, capsys) -> None:
     assert "viz/robot/20/trail" in layout["configById"]["3D!formation"]["topics"]
     assert main(["layout", "--robots", "65"]) == 2
     assert "1..64 robots" in capsys.readouterr().err
+    assert main(["layout", "--can-channel", "a/b"]) == 2
+    assert "--can-channel: CAN channel 'a/b'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("rate, message", [("nan", "give a rate in Hz, 0 or more"), ("-1", "give a rate in Hz"),
+                                           ("1000", "at most the step rate, 200 Hz")])
+def test_a_live_rate_the_plant_cannot_keep_is_one_error(rate: str, message: str, capsys) -> None:
+    from formation.tools.cli import main
+
+    with pytest.raises(SystemExit) if rate != "1000" else __import__("contextlib").nullcontext():
+        assert main(["plant", str(SCENARIOS / "formation.toml"), "--live-rate", rate]) == 2
+    assert message in capsys.readouterr().err

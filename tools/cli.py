@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import errno
 import json
+import math
 import os
 import re
 import select
@@ -328,6 +329,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
     _check_lockstep_timeout(args.lockstep_timeout)
     _setup_logging()
     sc, _ = read_scenario(args.scenario, args.set)
+    if args.live_rate > 1.0 / sc.dt:
+        raise UsageError(f"--live-rate {args.live_rate:g}: at most the step rate, {1.0 / sc.dt:g} Hz")
     opts = PlantOptions(scenario=sc, run=args.run, zenoh=_zenoh_options(args, "plant"), mode=args.mode,
                         can=args.can, bitrate=args.bitrate, watchdog=args.watchdog,
                         lockstep_timeout=args.lockstep_timeout, boot_timeout=args.boot_timeout,
@@ -355,6 +358,17 @@ def _whole(low: int, high: int, what: str):
             raise argparse.ArgumentTypeError(f"{n} is not in {low}..{high} ({what})")
         return n
     return parse
+
+
+def _rate(text: str) -> float:
+    """An argparse type: a rate in Hz, a finite number of 0 or more."""
+    try:
+        rate = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(rate) and rate >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a rate in Hz, 0 or more")
+    return rate
 
 
 def _bitrate_arg(p: argparse.ArgumentParser) -> None:
@@ -742,8 +756,13 @@ def _replay_foxglove(args: argparse.Namespace, console: Console) -> int:
 
 def cmd_layout(args: argparse.Namespace) -> int:
     """Write a Foxglove layout for a run of N robots (import it in the app: Layouts, Import from file)."""
+    from ..bus.zenoh_can import check_channel
     from .layout import foxglove_layout
 
+    try:
+        check_channel(args.can_channel)
+    except ValueError as err:
+        raise UsageError(f"--can-channel: {err}") from None
     try:
         text = json.dumps(foxglove_layout(args.robots, args.can_channel), indent=2) + "\n"
     except ValueError as err:
@@ -1038,7 +1057,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: give up on a step's missing commands after S s (default: wait for every live agent)")
     p.add_argument("--wait-for-recorder", action="store_true",
                    help="start stepping only once a recorder is alive too (so the recording is complete)")
-    p.add_argument("--live-rate", type=float, default=20.0, metavar="HZ",
+    p.add_argument("--live-rate", type=_rate, default=20.0, metavar="HZ",
                    help="truths per second of run time also put on live/truth for formation live (default 20; "
                         "0: none)")
     runtime_args(p, "plant")

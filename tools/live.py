@@ -23,8 +23,8 @@ from typing import Callable
 import zenoh
 
 from ..bus import checks, schemas
-from ..bus.foxglove import FoxgloveViz
-from ..bus.foxglove_ws import DEFAULT_HOST, DEFAULT_PORT, WsChannels, message_schema, start_server, ws_url
+from ..bus.foxglove import FoxgloveViz, message_schema
+from ..bus.foxglove_ws import DEFAULT_HOST, DEFAULT_PORT, WsChannels, start_server, ws_url
 from ..bus.keys import Keys
 from ..bus.recorder import schema_of
 from ..bus.recording import TRUTH_TOPIC
@@ -57,7 +57,7 @@ def live_channels(n: int) -> list[tuple[str, str, bytes]]:
     def of(topic: str, cls: type[schemas.Message]) -> tuple[str, str, bytes]:
         return topic, schemas.schema_name(cls), message_schema(cls)
 
-    return [of("plant/truth", schemas.WorldState), of("plant/status", schemas.PlantStatus),
+    return [of(TRUTH_TOPIC, schemas.WorldState), of("plant/status", schemas.PlantStatus),
             *(of(f"robot/{k}/status", schemas.AgentStatus) for k in range(1, n + 1))]
 
 

@@ -25,7 +25,8 @@ import foxglove
 from foxglove.websocket import (Capability, PlaybackCommand, PlaybackState, PlaybackStatus, ServerListener)
 
 from ..bus import checks, schemas
-from ..bus.foxglove_ws import DEFAULT_HOST, DEFAULT_PORT, JSON, WsChannels, message_schema, start_server, ws_url
+from ..bus.foxglove import message_schema
+from ..bus.foxglove_ws import DEFAULT_HOST, DEFAULT_PORT, JSON, WsChannels, start_server, ws_url
 from ..bus.recording import MESSAGE_ENCODING, Recording, RecordingError
 from ..bus.rejections import Rejections
 
@@ -54,7 +55,6 @@ class Player(ServerListener):
     def __init__(self, path: Path, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *,
                  stop: threading.Event | None = None, say: Callable[[str], None] = print) -> None:
         self.stop = stop or threading.Event()
-        self.say = say
         self.recording = rec = Recording(path)
         stats = rec.summary.statistics
         if stats is None or not stats.message_count:
