@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import copy
 import json
+import subprocess
+import sys
 import tracemalloc
 from pathlib import Path
 
@@ -205,6 +207,11 @@ def test_bench_scale_quick_writes_figures_with_baselines(tmp_path: Path) -> None
         assert f["baseline"] is not None and f["ratio"] is not None
     rates = [f for f in figures if f["name"].startswith("sim steps/s")]
     assert [f["detail"]["edges"] > 0 for f in rates] == [True, True]
+    # docs/bench.md's table of a bench.json, as the document shows the command
+    r = subprocess.run([sys.executable, "-m", "formation.tools.bench", "_markdown", out.name], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("| item |") and "sim steps/s, 30 robots" in r.stdout
     assert main(["bench", "--only", "scale,warp", "-o", str(out)]) == 2
 
 

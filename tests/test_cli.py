@@ -72,8 +72,8 @@ def test_report_keys_and_schema(capsys) -> None:
     assert json.loads(capsys.readouterr().out)["title"] == "formation.Perception"
 
 
-def test_readme_documents_every_report_key() -> None:
-    readme = (ROOT / "README.md").read_text()
+def test_docs_document_every_report_key() -> None:
+    readme = (ROOT / "docs" / "recording.md").read_text()
     for key, meaning in report_keys().items():
         cell = meaning.replace("|", "\\|")
         assert f"| `{key}` | {cell} |" in readme, key

@@ -1,8 +1,8 @@
 """Metrics of a run, computed from its recording alone, and the ``report.json`` they fill.
 
 The report is declared once as :class:`Report`: its field descriptions are the
-documentation of ``report.json`` (``formation report --keys`` prints them, the README
-table is checked against them) and its JSON Schema comes from the same declaration.
+documentation of ``report.json`` (``formation report --keys`` prints them, the table in
+docs/recording.md is checked against them) and its JSON Schema comes from the same declaration.
 """
 
 from __future__ import annotations
