@@ -100,3 +100,84 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line(
         "markers", "container: builds the project image and runs containers on a private dockerd "
         "(tests/test_containers.py); FORMATION_REQUIRE_CONTAINERS=1 makes it fail instead of skip")
+    config.addinivalue_line(
+        "markers", "slow: more than ~5 s: starts processes, containers, a user-mode Linux kernel, or long "
+        "simulations; `-m 'not slow'` is the quick loop (set in pytest_collection_modifyitems below)")
+
+
+# --- the slow marker ---------------------------------------------------------------------------
+# `pytest -m "not slow"` is the developers' quick loop; plain `pytest` (CI, the README) runs all.
+# A test is slow when it carries one of these markers ...
+SLOW_MARKERS = ("distributed", "vcan", "container")
+
+# ... or is named here: "module::test" (every parameter of it), a full node id (that parameter
+# only) or "module" (all of it). Each was measured at more than ~3 s with
+# `pytest -m "not distributed and not vcan and not container" --durations=0` on a loaded
+# 2-core machine (load average ~2.3); the times are call + setup there.
+SLOW_TESTS = {
+    # boots user-mode Linux and runs the vcan tests inside it
+    "tests/test_vcan.py::test_socketcan_tests_pass_inside_uml",  # 245 s
+    "tests/test_vcan.py::test_uml_timeout_kills_uml_and_cleans_up",  # 5.2 s
+    # long fuzz and property runs
+    "tests/test_fuzz.py",  # 42 s
+    "tests/test_can_frames.py::test_quantize_force_equals_the_cantools_round_trip_bit_for_bit",  # 6.1 s
+    # the paper's scenarios beyond the shared paper_sims (see SLOW_FIXTURES)
+    "tests/test_experiments.py::test_local_minimum_is_reported",  # 4.7 s
+    "tests/test_plant_bits.py::test_plant_loop_gives_the_reference_bits[lattice200]",  # 6.0 s
+    "tests/test_lyapunov.py::test_without_the_force_quantization_v_b_never_climbs",  # 2.7-3.3 s
+    # numba/AOT kernel builds in fresh processes
+    "tests/test_compiled_kernel.py::test_a_damaged_module_in_the_cache_is_built_again_not_loaded",  # 27 s
+    "tests/test_compiled_kernel.py::test_processes_started_together_build_the_module_once_and_later_ones_load_it_without_numba",  # 18 s
+    "tests/test_compiled_kernel.py::test_without_a_compiler_the_jit_runs_and_only_the_first_process_says_why",  # 3.3 s
+    # start plant, agent or recorder processes (not marked distributed)
+    "tests/test_hostile.py::test_bad_tokens_in_realtime_do_not_crash_the_plant",  # 7.4 s
+    "tests/test_hostile.py::test_sigterm_while_waiting_for_the_plant_is_a_clean_exit",  # 2 x 3.5 s
+    "tests/test_hostile.py::test_an_agent_starved_by_garbage_safe_stops",  # 3.3 s
+    "tests/test_hostile_scenarios.py::test_without_a_digest_only_the_plants_reply_is_taken",  # 6.5 s
+    "tests/test_agent_process.py::test_agent_follows_safe_stops_and_resumes",  # 5.8 s
+    "tests/test_agent_process.py::test_a_waiting_agent_starts_afresh_with_a_restarted_plant",  # 4.6 s
+    "tests/test_plant_process.py::test_the_plant_stays_up_for_the_agents_enable_0_frames",  # 2 x 2.8 s
+    "tests/test_security.py::test_clients_without_valid_credentials_cannot_join",  # 8.8 s
+    # recordings: damaged files read by every reader, a 60 s recording replayed
+    "tests/test_hostile_files.py::test_a_damaged_chunk_is_named_by_every_reader_and_recover_salvages_the_rest",  # 8 params, 35 s
+    "tests/test_hostile_files.py::test_bit_flips_outside_the_chunks_are_named_and_recover_copies_the_rest",  # 6.5 s
+    "tests/test_replay.py::test_rate_0_replays_a_60_s_recording_in_seconds",  # 13.5 s
+    # bus throughput and timing
+    "tests/test_zenoh_can.py::test_measure_throughput_and_round_trip",  # 7.8 s
+    "tests/test_hostile_can.py::test_a_lying_send_time_is_clamped_and_the_frame_still_counts[0.0]",  # 5.0 s
+    "tests/test_hostile_can.py::test_a_lying_send_time_is_clamped_and_the_frame_still_counts[-inf]",  # 5.0 s
+    # sweeps: many simulations, a dask cluster
+    "tests/test_sweep.py::test_dask_sweep_equals_in_process",  # 8.6 s
+    "tests/test_sweep.py::test_sweep_cli_writes_summary_and_plots",  # 3.8 s
+    "tests/test_sweep.py::test_batch_equals_formation_sim_of_each_seed",  # 3 params, 8.6 s
+    "tests/test_sweep.py::test_sweep_batched_equals_per_seed_recorded",  # 2.9 s
+}
+
+# Fixtures whose setup alone takes more than ~5 s: every test using one (directly or through
+# another fixture) is slow. "tests/conftest.py::name" is the shared fixture, for every module;
+# "module::name" is that module's own fixture.
+SLOW_FIXTURES = {
+    "tests/conftest.py::paper_sims",  # 39 s (formation sim of V-A, V-B, V-C) + 12 s of analyses: 8 tests of test_experiments
+    "tests/test_hostile.py::run",  # 13 s: a whole lockstep run under attack, for 6 tests
+}
+
+
+def _is_slow(item: pytest.Item) -> bool:
+    if any(item.get_closest_marker(name) for name in SLOW_MARKERS):
+        return True
+    module, _, rest = item.nodeid.partition("::")
+    if {item.nodeid, f"{module}::{rest.split('[')[0]}", module} & SLOW_TESTS:
+        return True
+    for key in SLOW_FIXTURES:
+        where, _, fixture = key.rpartition("::")
+        if fixture in getattr(item, "fixturenames", ()) and (
+                module == where or (where.endswith("/conftest.py") and module.startswith(where[:-len("conftest.py")]))):
+            return True
+    return False
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark slow tests (above) so that `-m "not slow"` deselects them; runs before -m selects."""
+    for item in items:
+        if _is_slow(item):
+            item.add_marker(pytest.mark.slow)
