@@ -37,6 +37,47 @@ log = logging.getLogger("formation.agent")
 PLANT_LOST_EXIT = 3  # the exit code after giving up on a lost plant (on_plant_loss="exit")
 INBOX = 1024  # perceptions waiting at most; beyond, new ones are dropped and counted (a flood, not the plant)
 BATCH = 256  # most perceptions looked at in one pass, so the safe-stop check runs however much arrives
+TELEMETRY_BATCH = 10  # steps of control telemetry in one message (50 ms at 5 ms steps)
+TELEMETRY_AGE = 0.1  # s the oldest of them waits at most (a slow lockstep run, a pause)
+
+
+class Telemetry:
+    """The control telemetry of consecutive steps, published as one ControlBatch every TELEMETRY_BATCH steps.
+
+    One message a step per robot was a quarter of a run's messages, each routed by the plant and
+    taken in by the recorder; the recorder writes every entry as its own robot/<id>/control.
+    A batch is sent when full, when its oldest entry is TELEMETRY_AGE s old, when a step does
+    not follow the last (a controller started afresh) and when the agent stops; a SIGKILL loses
+    what waits, at most TELEMETRY_BATCH - 1 steps.
+    """
+
+    def __init__(self, pub: NumberedPublisher | FaultyPublisher, robot_id: int, size: int = TELEMETRY_BATCH) -> None:
+        self._pub, self._id, self._size = pub, robot_id, size
+        self._controls: list[schemas.Control] = []
+        self._stamps: list[int] = []
+        self._since = 0.0  # monotonic time of the oldest entry
+
+    def add(self, control: schemas.Control) -> None:
+        if self._controls and control.step <= self._controls[-1].step:
+            self.flush()
+        if not self._controls:
+            self._since = time.monotonic()
+        self._controls.append(control)
+        self._stamps.append(time.time_ns())
+        if len(self._controls) >= self._size:
+            self.flush()
+
+    def due(self, now: float) -> bool:
+        """Whether the oldest entry waited long enough (``now``: time.monotonic())."""
+        return bool(self._controls) and now - self._since >= TELEMETRY_AGE
+
+    def flush(self) -> None:
+        if not self._controls:
+            return
+        n = len(self._controls)
+        payload = schemas.encode(schemas.ControlBatch(id=self._id, controls=self._controls, stamps=self._stamps))
+        self._controls, self._stamps = [], []
+        self._pub.put(payload, n)
 
 
 @dataclass
@@ -87,6 +128,7 @@ class Agent:
         self._plant_back = threading.Event()  # its token came back after that: resumed, or a new plant
         self.safe_frames = 0  # zero-force frames (Enable=0) sent in safe stop and at the end
         self._cpu0: float | None = None  # process CPU time at the first perception acted on
+        self._telemetry: Telemetry | None = None
 
     # -- helpers -------------------------------------------------------------------------
 
@@ -193,9 +235,9 @@ class Agent:
             plant_sub = session.declare_subscriber(self.keys.plant_status, self._on_plant_status)
             plant_alive = session.liveliness().declare_subscriber(self.keys.alive("plant", "plant"),
                                                                   self._on_plant_alive, history=True)
-            telemetry = NumberedPublisher(session, self.keys.control(self.id))
-            if injector is not None:
-                telemetry = injector.wrap(telemetry, "control", self.id)
+            pub = NumberedPublisher(session, self.keys.controls(self.id))
+            telemetry = Telemetry(pub if injector is None else injector.wrap(pub, "control", self.id), self.id)
+            self._telemetry = telemetry
             # Announced only once it can hear its perception: the plant starts on these tokens.
             token = session.liveliness().declare_token(self.keys.alive("agent", self.id))
             self._set_state("waiting", "waiting for the plant's first perception")
@@ -210,6 +252,8 @@ class Agent:
                 if now >= next_status:
                     self._publish_status()
                     next_status = now + o.status_period
+                if telemetry.due(now):
+                    telemetry.flush()
                 if now >= next_watch:  # every safe_stop_period, however much arrives
                     next_watch = now + o.safe_stop_period
                     if self._watch(bus, now, last_seen, sc):
@@ -246,9 +290,10 @@ class Agent:
                 last_seen = time.monotonic()
                 self._last_cmd = (cmd.f1, cmd.f2)
                 self._send(bus, cmd.f1, cmd.f2, msg.step, enable=True)
-                telemetry.put(schemas.encode(cmd.telemetry()))
+                telemetry.add(cmd.telemetry())
                 if self.state != "running":
                     self._set_state("running", "perception flowing")
+            telemetry.flush()
             self._set_state("stopped", f"plant {self.plant_done}" if self.plant_done else "stop requested")
             if self.step >= 0:
                 self._send(bus, 0.0, 0.0, self.step, enable=False)
@@ -263,6 +308,11 @@ class Agent:
             return PLANT_LOST_EXIT if self.plant_done == "lost" else 0
         finally:
             self.rejections.flush()
+            if self._telemetry is not None:
+                try:  # what waits, if the loop ended by an exception
+                    self._telemetry.flush()
+                except Exception:  # noqa: BLE001 - the session may be gone; the cleanup goes on
+                    log.exception("robot %d: the last telemetry could not be sent", self.id)
             if injector is not None:
                 injector.close()
             if bus is not None:

@@ -30,6 +30,8 @@ POINT_BYTES = 40        # msgpack of a Point {"id", "x", "y"} with float64 coord
 CONTACT_BYTES = 64      # and of a Contact {"a", "b", "kind", "depth"} about 45
 CAPTURE_FRAMES = 1024  # most frames in one CanCapture (the recorder writes at most recorder.BATCH)
 CAPTURE_FRAME_BYTES = 40  # msgpack of one frame's columns: float64 time, id, flags, dlc, 8 data bytes ~ 26
+CONTROL_BATCH = 64  # most controls in one ControlBatch (an agent sends agent.runtime.TELEMETRY_BATCH)
+CONTROL_BYTES = 400  # msgpack of one Control with float64 fields ~ 250, and its stamp
 SEQUENCE_MAX = (1 << 32) - 1  # MCAP's Message.sequence is a uint32
 _SEQ = struct.Struct("<Q")
 
@@ -70,6 +72,8 @@ def _max_size(lim: Limits, cls: type[schemas.Message]) -> int:
         size = 8192 + 256 * n
     elif cls is schemas.CanCapture:
         size = 512 + CAPTURE_FRAME_BYTES * CAPTURE_FRAMES
+    elif cls is schemas.ControlBatch:
+        size = 512 + CONTROL_BYTES * CONTROL_BATCH
     else:  # Control, AgentStatus, FaultEvent, CanFrame: a few hundred bytes
         size = 4096
     return min(size, MAX_PAYLOAD)
@@ -133,6 +137,22 @@ def _control(msg: schemas.Control, lim: Limits) -> None:
     _step(msg.step, lim)
 
 
+def _control_batch(msg: schemas.ControlBatch, lim: Limits) -> None:
+    _robot(msg.id, lim, "robot")
+    n = len(msg.controls)
+    if not 1 <= n <= CONTROL_BATCH or len(msg.stamps) != n:
+        raise MessageError("bad_length", f"control batch of {n} controls and {len(msg.stamps)} stamps "
+                                         f"(1..{CONTROL_BATCH}, as many of each)")
+    last = -1
+    for c in msg.controls:
+        if c.id != msg.id:
+            raise MessageError("wrong_robot", f"control of robot {c.id} in robot {msg.id}'s batch")
+        if c.step <= last:
+            raise MessageError("bad_step", f"step {c.step} after step {last} in one batch (steps go up)")
+        _step(c.step, lim)
+        last = c.step
+
+
 def _agent_status(msg: schemas.AgentStatus, lim: Limits) -> None:
     _robot(msg.id, lim, "robot")
     if not 0 <= msg.step <= lim.steps:
@@ -161,6 +181,7 @@ _CHECKS = {
     schemas.PlantStatus: _plant_status,
     schemas.PlantStats: _plant_stats,
     schemas.Control: _control,
+    schemas.ControlBatch: _control_batch,
     schemas.AgentStatus: _agent_status,
     schemas.CanCapture: _can_capture,
 }

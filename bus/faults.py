@@ -1,7 +1,8 @@
 """Fault injection at the sender, as the scenario's ``[faults]`` table declares it, each fault said as a FaultEvent.
 
 Zenoh rules act on the messages a process publishes: the plant's ``perception`` and
-``truth``, an agent's ``control`` and ``status``. ``drop`` sends nothing but uses up the
+``truth``, an agent's ``control`` (each telemetry batch, robot/<id>/controls, is one message) and
+``status``. ``drop`` sends nothing but uses up the
 message's sequence number (the recorder sees the gap), ``duplicate`` sends it twice with
 one number, ``delay`` sends it ``delay`` + U(0, ``jitter``) s (wall time) later and
 ``reorder`` holds it ``delay`` s while the messages after it go out (one held at a time
@@ -239,20 +240,22 @@ class FaultyPublisher:
         self._held: _Entry | None = None
 
     def _stamp(self, payload: bytes) -> tuple[float, int]:
-        """Run time and step of a message: its ``t`` and ``step`` (status: step x dt)."""
+        """Run time and step of a message: its ``t`` and ``step`` (status: step x dt; a batch: its first record's)."""
         msg = msgpack.unpackb(payload, raw=False)
+        if "controls" in msg:
+            msg = msg["controls"][0]
         step = int(msg.get("step", 0))
         return float(msg.get("t", step * self._faults.dt)), step
 
-    def put(self, payload: bytes) -> None:
-        """Publish ``payload`` with the next sequence number, or do to it what a rule says."""
+    def put(self, payload: bytes, count: int = 1) -> None:
+        """Publish ``payload`` (a batch of ``count`` records) with the next sequence number, or do what a rule says."""
         t, step = self._stamp(payload)
         hit = self._faults.decide(self._kind, self._robot, t)
         if hit is None:
-            self._pub.put(payload)
+            self._pub.put(payload, count)
             return
         rule, rng = hit
-        seq = self._pub.take()
+        seq = self._pub.take(count)
         detail = f"seq {seq}"
         if rule.action == "duplicate":
             self._pub.put_numbered(payload, seq)

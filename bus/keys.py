@@ -1,7 +1,8 @@
 """The Zenoh key space of a run. Every key starts with ``formation/<run id>/`` so runs never mix.
 
     formation/<run>/robot/<id>/perception   plant -> agent   formation.Perception
-    formation/<run>/robot/<id>/control      agent -> all     formation.Control (telemetry)
+    formation/<run>/robot/<id>/controls     agent -> all     formation.ControlBatch (telemetry of a few steps;
+                                                             recorded per step as robot/<id>/control, formation.Control)
     formation/<run>/robot/<id>/status       agent -> all     formation.AgentStatus
     formation/<run>/plant/truth             plant -> all     formation.WorldState
     formation/<run>/plant/status            plant -> all     formation.PlantStatus
@@ -64,7 +65,12 @@ class Keys:
         return f"{self.root}/robot/{robot_id}/perception"
 
     def control(self, robot_id: int) -> str:
+        """One step's telemetry (formation.Control): the recording's topic; nothing of a run publishes it."""
         return f"{self.root}/robot/{robot_id}/control"
+
+    def controls(self, robot_id: int) -> str:
+        """An agent's telemetry, a few steps in each message (formation.ControlBatch)."""
+        return f"{self.root}/robot/{robot_id}/controls"
 
     def agent_status(self, robot_id: int) -> str:
         return f"{self.root}/robot/{robot_id}/status"

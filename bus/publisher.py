@@ -23,15 +23,18 @@ class NumberedPublisher:
         self._pub = session.declare_publisher(key, congestion_control=cc)
         self.sent = 0
 
-    def put(self, payload: bytes) -> None:
-        """Publish ``payload`` with the next sequence number."""
-        self._pub.put(payload, attachment=_SEQ.pack(self.sent))
-        self.sent += 1
+    def put(self, payload: bytes, count: int = 1) -> None:
+        """Publish ``payload`` with the next sequence number; a batch of ``count`` records uses up ``count`` of them.
 
-    def take(self) -> int:
-        """Use up the next sequence number without sending (a message sent later, twice or never: bus.faults)."""
+        A batch carries the number of its first record, so the receiver numbers the records (bus.recorder).
+        """
+        self._pub.put(payload, attachment=_SEQ.pack(self.sent))
+        self.sent += count
+
+    def take(self, count: int = 1) -> int:
+        """Use up the next sequence number(s) without sending (a message sent later, twice or never: bus.faults)."""
         seq = self.sent
-        self.sent += 1
+        self.sent += count
         return seq
 
     def put_numbered(self, payload: bytes, seq: int) -> None:

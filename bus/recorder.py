@@ -65,6 +65,7 @@ VIEWS_ON_STOP = 3000
 _BY_SUFFIX: dict[str, type[schemas.Message]] = {
     "perception": schemas.Perception,
     "control": schemas.Control,
+    "controls": schemas.ControlBatch,  # written as one robot/<id>/control per entry
     "status": schemas.AgentStatus,
     "truth": schemas.WorldState,
     "stats": schemas.PlantStats,
@@ -308,8 +309,9 @@ class RecorderNode:
             log.info("recorder: Foxglove views of %d truths written in %.2f s", n_truths, time.monotonic() - t1)
         self.views_cpu_s = time.process_time() - cpu0
 
-    def _count(self, topic: str, seq: int) -> None:
-        """Track the publisher's numbering of ``topic``: gaps are messages sent but never received."""
+    def _count(self, topic: str, seq: int, n: int = 1) -> None:
+        """Track the publisher's numbering of ``topic`` (``n`` records from ``seq`` on): gaps are records sent
+        but never received."""
         last = self._last_seq.get(topic)
         if last is None:
             self.first_seq[topic] = seq
@@ -319,7 +321,23 @@ class RecorderNode:
         elif seq <= last:
             self.reordered[topic] = self.reordered.get(topic, 0) + 1
             return
-        self._last_seq[topic] = seq
+        self._last_seq[topic] = seq + n - 1
+
+    def _write_controls(self, rec: Recorder, topic: str, batch: schemas.ControlBatch, recv_ns: int,
+                        seq: int | None) -> None:
+        """A telemetry batch as the per-step ``robot/<id>/control`` messages a reader expects.
+
+        Each keeps its own publish time (when the agent computed it) and sequence number (the
+        batch's is its first entry's); the log time is the batch's receipt.
+        """
+        single = topic[:-1]  # robot/<id>/controls -> robot/<id>/control
+        n = len(batch.controls)
+        if seq is not None:
+            self._count(single, seq, n)
+        for k, (control, stamp) in enumerate(zip(batch.controls, batch.stamps)):
+            rec.write_encoded(single, schemas.Control, schemas.encode(control), recv_ns, stamp,
+                              None if seq is None else seq + k)
+        self.counts[single] = self.counts.get(single, 0) + n
 
     def _summarise(self, rec: Recorder) -> None:
         """What the recorder saw of the publishers' numbering, and every process's description."""
@@ -414,6 +432,9 @@ class RecorderNode:
                 msg = checks.receive(data, cls, lim, topic=topic)
             except schemas.MessageError as err:
                 self._quarantine(rec, where, err, data, att, recv_ns, pub_ns)
+                return
+            if cls is schemas.ControlBatch:
+                self._write_controls(rec, topic, msg, recv_ns, seq)
                 return
             if seq is not None:
                 self._count(topic, seq)

@@ -88,6 +88,20 @@ class Control(Message):
     escaping: bool = False  # leaving a local minimum (scenario [controller] escape); absent in older recordings
 
 
+class ControlBatch(Message):
+    """Agent telemetry of consecutive steps in one message: what an agent publishes, every few steps.
+
+    One message a step per robot was a quarter of a run's Zenoh traffic (bus.keys
+    ``robot/<id>/controls``). The recorder writes each entry as a ``robot/<id>/control``
+    message of its own (publish time its ``stamps`` entry), so a recording reads as before.
+    Not in SCHEMAS, not recorded as such.
+    """
+
+    id: RobotId
+    controls: list[Control]
+    stamps: list[Annotated[int, msgspec.Meta(ge=0)]]  # when each was computed, ns since the epoch (time.time_ns)
+
+
 class WorldState(Message):
     """Plant truth at one step: every robot's state, the wheel forces applied, overlaps."""
 

@@ -172,7 +172,7 @@ def acl_rules(keys: Keys, name: str, robot: int | None = None) -> list[dict]:
     """
     r = f"{name}-"
     if robot is not None:
-        own = [keys.control(robot), keys.agent_status(robot), keys.faults(f"agent/{robot}"),
+        own = [keys.controls(robot), keys.agent_status(robot), keys.faults(f"agent/{robot}"),
                f"{keys.can('*')}/{COMMAND_BASE + robot:03x}"]
         hears = [keys.perception(robot), keys.plant_status, f"{keys.can('*')}/{STATUS_BASE + robot:03x}"]
         info = keys.info("agent", robot)

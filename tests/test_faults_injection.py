@@ -236,7 +236,7 @@ def test_zenoh_delays_and_duplicates_in_lockstep_cost_time_only(tmp_path: Path) 
         for target in e.target.split(","):
             by_target[e.kind, target] += 1
     assert by_target == {("zenoh.delay", "robot/3/perception"): 5, ("zenoh.duplicate", "robot/2/perception"): 3,
-                         ("zenoh.duplicate", "plant/truth"): 3, ("zenoh.duplicate", "robot/5/control"): 3}
+                         ("zenoh.duplicate", "plant/truth"): 3, ("zenoh.duplicate", "robot/5/controls"): 3}
     a, b = load_series(rec), load_series(Recording(tmp_path / "sim"))
     assert np.array_equal(np.stack([a.x, a.y, a.theta, a.f1, a.f2]), np.stack([b.x, b.y, b.theta, b.f1, b.f2]))
     stats = _stats(rec)
@@ -248,6 +248,8 @@ def test_zenoh_delays_and_duplicates_in_lockstep_cost_time_only(tmp_path: Path) 
     assert not _rejected(rec, 3), "a late perception is still the newest"
     counts = json.loads(rec.metadata["recorder"]["received"])
     n = rec.scenario.steps + 1
+    # Robot 5's telemetry batches of steps 100-102 went out one step each: robot 3's late perceptions held
+    # every step 0.2 s, longer than a batch waits (agent.runtime.TELEMETRY_AGE).
     assert counts["robot/2/perception"] == counts["plant/truth"] == counts["robot/5/control"] == n + 3
     assert _recorder(rec, "reordered") == {"robot/2/perception": 3, "plant/truth": 3, "robot/5/control": 3}
     assert _missing(tmp_path / "run") == {}
@@ -256,7 +258,7 @@ def test_zenoh_delays_and_duplicates_in_lockstep_cost_time_only(tmp_path: Path) 
 @pytest.mark.distributed
 def test_zenoh_reorder_in_lockstep(tmp_path: Path) -> None:
     faults = ('faults.zenoh=[{action="reorder", robots=[2], delay=1.3, start=0.4975, end=0.5025}, '
-              '{action="reorder", keys=["control"], robots=[4], delay=0.3, start=0.25, end=0.3}]')
+              '{action="reorder", keys=["control"], robots=[4], delay=0.3, start=0.25, end=0.45}]')
     # 2 s: the run's last 300 steps outlast the 1.3 s hold (with 100 steps, a fast machine ended first).
     report = _run(tmp_path, "lockstep", 2.0, faults)
     rec = Recording(tmp_path)
@@ -267,7 +269,8 @@ def test_zenoh_reorder_in_lockstep(tmp_path: Path) -> None:
     # acts on it, and 100 arrives after it.
     assert _timeouts(rec)[2] == 1 and _rejected(rec, 2) == {"old_step": 1}
     assert reordered["robot/2/perception"] == 1
-    # Held controls of robot 4 are overtaken by the next ones: as many arrive late as were held.
+    # Held telemetry batches of robot 4 (10 steps each: 4 of them start in the window, which ends before robot 2's
+    # hold stalls the run at step 100) are overtaken by the next ones: as many arrive late as were held.
     assert 1 <= reordered["robot/4/control"] == held - 1
     assert _missing(tmp_path) == {}, "nothing lost, only late"
 

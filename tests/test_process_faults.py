@@ -22,6 +22,7 @@ import psutil
 import pytest
 from mcap.reader import make_reader
 
+from formation.agent.runtime import TELEMETRY_BATCH
 from formation.bus import schemas
 from formation.bus.recording import Recording, RecordingError
 from formation.bus.scenario import read_scenario
@@ -77,7 +78,9 @@ def test_a_killed_agent_is_restarted_and_rejoins_lockstep(tmp_path: Path) -> Non
     assert steps[-1] == rec.scenario.steps, "it acts again up to the last step"
     stats = next(r.message for r in rec.messages(["plant/stats"]))
     r3 = stats.robots[2]
-    assert r3.missed >= rejoin - last - 2 and all(r.missed == 0 for i, r in enumerate(stats.robots) if i != 2)
+    # The control gap is the kill's plus the telemetry still waiting in the killed agent's batch (its commands went).
+    assert r3.missed >= rejoin - last - 2 - (TELEMETRY_BATCH - 1)
+    assert all(r.missed == 0 for i, r in enumerate(stats.robots) if i != 2)
     live = [r.message.live_agents for r in rec.messages(["plant/status"]) if r.message.state == "running"]
     assert any(3 not in x for x in live) and live[-1] == [1, 2, 3, 4, 5], "lockstep went on without it, then with it"
     frames = [r.message for t in rec.topics if t.startswith("can/") for r in rec.messages([t])]

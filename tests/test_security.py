@@ -121,7 +121,7 @@ def test_certs_command_writes_private_files_and_the_acl(tmp_path: Path) -> None:
     acl = load_config(out / "plant.json5")["access_control"]
     assert acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
-    assert rules["agent-2-put"]["key_exprs"] == ["formation/bench1/robot/2/control", "formation/bench1/robot/2/status",
+    assert rules["agent-2-put"]["key_exprs"] == ["formation/bench1/robot/2/controls", "formation/bench1/robot/2/status",
                                                  "formation/bench1/faults/agent/2", "formation/bench1/can/*/202"]
     assert {"id": "agent-2", "cert_common_names": ["agent-2"], "usernames": ["agent-2"]} in acl["subjects"]
 
@@ -178,8 +178,8 @@ def test_agent_reaches_only_its_own_keys(tmp_path: Path) -> None:
         agent.declare_subscriber(KEYS.perception(2), other)
         perceptions = [router.declare_publisher(KEYS.perception(i)) for i in (1, 2)]
         attempts = {key: agent.declare_publisher(key) for key in [
-            KEYS.control(1), KEYS.can("can0") + "/201",  # its own
-            KEYS.control(2), KEYS.can("can0") + "/202", KEYS.perception(2), KEYS.truth,
+            KEYS.controls(1), KEYS.can("can0") + "/201",  # its own
+            KEYS.controls(2), KEYS.control(1), KEYS.can("can0") + "/202", KEYS.perception(2), KEYS.truth,
             KEYS.plant_status]}  # not its own: a forged "finished" would stop every agent
         time.sleep(0.5)  # declarations reach the router
 
@@ -192,11 +192,11 @@ def test_agent_reaches_only_its_own_keys(tmp_path: Path) -> None:
                 time.sleep(0.01)
 
         burst()
-        assert _wait(lambda: recorder.got(KEYS.control(1)) == 10 and drivers.got(KEYS.can("can0") + "/201") == 10
+        assert _wait(lambda: recorder.got(KEYS.controls(1)) == 10 and drivers.got(KEYS.can("can0") + "/201") == 10
                      and own.got(KEYS.perception(1)) == 10, 3.0), (recorder.keys[-5:], drivers.keys, own.keys[-3:])
         time.sleep(0.3)
     assert recorder.got(KEYS.can("can0") + "/201") == 10
-    for key in [KEYS.control(2), KEYS.can("can0") + "/202", KEYS.truth, KEYS.plant_status]:
+    for key in [KEYS.controls(2), KEYS.control(1), KEYS.can("can0") + "/202", KEYS.truth, KEYS.plant_status]:
         assert recorder.got(key) == 0, f"{key} got through to the recorder"
     assert recorder.got(KEYS.perception(2)) == 10, "only the plant's own perceptions"
     assert drivers.got(KEYS.can("can0") + "/202") == 0, "robot 2's driver never saw robot 1's frame"
