@@ -65,7 +65,7 @@ LINK_COLOR_LEVELS = 32       # link colours are quantized to this many steps (sh
 CIRCLE_POINTS = 48
 VIEW_BATCH = 1000            # truths whose views one numpy pass makes, after a run (bounded memory)
 
-# matplotlib's tab10, the robot colours of the figures (tools.plots) for up to 10 robots
+# matplotlib's tab10, the robot colours of the figures (tools.logs.plots) for up to 10 robots
 _TAB10 = ["1f77b4", "ff7f0e", "2ca02c", "d62728", "9467bd", "8c564b", "e377c2", "7f7f7f", "bcbd22", "17becf"]
 
 
@@ -105,7 +105,7 @@ class VizLyapunov(schemas.Message):
 
     step: schemas.Step
     t: schemas.Real
-    W: Annotated[schemas.Real, msgspec.Meta(description="W_trans, J (tools.metrics.lyapunov at this step)")]
+    W: Annotated[schemas.Real, msgspec.Meta(description="W_trans, J (tools.logs.metrics.lyapunov at this step)")]
 
 
 @cache

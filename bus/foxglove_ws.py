@@ -4,8 +4,8 @@ The Foxglove and Lichtblick apps decode JSON, not msgpack, on a WebSocket connec
 every message goes out JSON-encoded with a JSON Schema the app's parser takes: the
 ``viz/*`` channels as the recording has them (bus.foxglove), the project's own messages
 (robot/<id>/status, plant/truth, ...) in the schema derived from their declaration
-(:func:`formation.bus.foxglove.message_schema`). ``formation run --live`` (tools/live.py) and
-``formation replay --foxglove`` (tools/playback.py) serve through :class:`WsChannels`.
+(:func:`formation.bus.foxglove.message_schema`). ``formation run --live`` (tools/foxglove/live.py) and
+``formation replay --foxglove`` (tools/foxglove/playback.py) serve through :class:`WsChannels`.
 """
 
 from __future__ import annotations

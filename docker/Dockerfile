@@ -7,7 +7,7 @@
 # The build context is either the repository (the project is installed from source, its
 # dependencies from the package index) or a wheelhouse holding a formation wheel and all
 # its dependencies (`pip wheel -w DIR .`), installed offline with no network at all; the
-# CI build (tools/containers.py) uses the latter with --network none.
+# CI build (tools/launch/containers.py) uses the latter with --network none.
 ARG BASE=python:3.11-slim
 FROM ${BASE}
 

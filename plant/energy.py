@@ -1,6 +1,6 @@
 """Energy of a group: the translational Lyapunov function W_trans and the formation-link errors.
 
-One implementation for a whole recorded series (``tools.metrics``) and for a single step
+One implementation for a whole recorded series (``tools.logs.metrics``) and for a single step
 (the recorder's live ``viz/lyapunov`` channel): every function takes positions of shape
 (T, N, 2), T = 1 for one step. :class:`Lyapunov` prepares the scenario's constants once,
 which is what a per-step caller wants; :func:`lyapunov` is the one-shot form.

@@ -60,7 +60,7 @@ def paper_sims(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def endpoint() -> Iterator[str]:
     """A Zenoh router (the plant's role in a run) on a free loopback port, for a test module's clients."""
     from formation.bus.session import open_session, router_options
-    from formation.tools.launcher import free_port
+    from formation.tools.launch.launcher import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = open_session(router_options(ep))

@@ -27,8 +27,8 @@ from formation.bus.recording import Recording
 from formation.bus.scenario import read_scenario
 from formation.bus.session import client_options, open_session
 from formation.tools.cli import main
-from formation.tools.launcher import Launcher
-from formation.tools.timeseries import load_series
+from formation.tools.launch.launcher import Launcher
+from formation.tools.logs.timeseries import load_series
 
 from conftest import SCENARIOS
 

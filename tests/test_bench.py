@@ -24,7 +24,7 @@ from formation.plant import sensing
 from formation.plant.energy import Lyapunov, linked_pairs
 from formation.plant.world import World
 from formation.tools.cli import main
-from formation.tools.report import analyse
+from formation.tools.logs.report import analyse
 from formation.tools.sim import run_sim
 
 from conftest import SCENARIOS

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from formation.tools.cli import main
-from formation.tools.metrics import report_keys
+from formation.tools.logs.metrics import report_keys
 
 from conftest import ROOT, SCENARIOS
 
@@ -91,7 +91,7 @@ def test_the_processes_of_a_run_do_not_import_scipy() -> None:
     """Every agent, plant and recorder imports its modules at start, all at once; scipy's k-d tree
     (0.3 s to import, 40 % of an agent's) is needed only for fleets beyond plant.sensing.DENSE_LIMIT."""
     code = ("import sys, formation.tools.cli, formation.agent.runtime, formation.plant.runtime, "
-            "formation.bus.recorder, formation.tools.launcher; "
+            "formation.bus.recorder, formation.tools.launch.launcher; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
@@ -133,7 +133,7 @@ def test_piped_tables_are_lines_to_grep(tmp_path: Path) -> None:
 
 def test_one_line_per_can_channel_and_only_what_was_lost() -> None:
     from formation.bus.schemas import ChannelLoad, PlantStats
-    from formation.tools.report import can_lines
+    from formation.tools.logs.report import can_lines
 
     def load(receiver: str, frames: int, **drops: int) -> ChannelLoad:
         return ChannelLoad(channel="can0", transport="Zenoh transport on formation/x/can/can0 via a session",

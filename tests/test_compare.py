@@ -9,8 +9,8 @@ import pytest
 
 from formation.bus.scenario import parse_scenario
 from formation.tools.cli import main
-from formation.tools.compare import compare_runs
-from formation.tools.report import analyse, report_dict
+from formation.tools.logs.compare import compare_runs
+from formation.tools.logs.report import analyse, report_dict
 from formation.tools.sim import run_sim
 
 from conftest import make_scenario, scenario_data

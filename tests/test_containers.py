@@ -2,7 +2,7 @@
 
 No engine runs here and no registry is reachable, so the ``engine`` fixture apt-installs
 Debian's docker.io, docker-compose, debootstrap and runc when they are missing, starts a
-private dockerd (tools/containers.py: its own socket and directories under /var/tmp, no
+private dockerd (tools/launch/containers.py: its own socket and directories under /var/tmp, no
 bridge, no iptables), imports a debootstrapped bookworm base image and builds
 docker/Dockerfile on it, offline, from a wheelhouse filled by the host's pip. Tests that
 need it skip when that cannot be done and fail instead under
@@ -26,11 +26,11 @@ import psutil
 import pytest
 
 from formation.bus.recording import Recording
-from formation.tools import containers
+from formation.tools.launch import containers
 from formation.tools.cli import main
-from formation.tools.containers import ContainerError, Dockerd
-from formation.tools.launcher import CONTAINER_LABEL
-from formation.tools.timeseries import load_series
+from formation.tools.launch.containers import ContainerError, Dockerd
+from formation.tools.launch.launcher import CONTAINER_LABEL
+from formation.tools.logs.timeseries import load_series
 
 from conftest import ROOT, SCENARIOS
 
@@ -209,7 +209,7 @@ def test_ctrl_c_stops_every_container(docker_env: Dockerd, tmp_path: Path) -> No
 def test_dask_compose_cluster_runs_a_sweep(docker_env: Dockerd, tmp_path: Path, request: pytest.FixtureRequest) -> None:
     """docker/dask.yml: a scheduler and two workers in containers run formation sweep --scheduler, the same rows
     as in-process; down removes them."""
-    from formation.tools.launcher import free_port
+    from formation.tools.launch.launcher import free_port
 
     port = free_port()
     env = {"FORMATION_IMAGE": IMAGE, "DASK_PORT": str(port), "DASK_DASHBOARD": f"127.0.0.1:{free_port()}"}

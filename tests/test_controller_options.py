@@ -10,9 +10,9 @@ import pytest
 from formation.agent.controller import ControllerConfig, ControllerState, control_step
 from formation.bus.scenario import read_scenario
 from formation.plant.world import World
-from formation.tools.batch import run_worlds
-from formation.tools.metrics import compute_report
-from formation.tools.outcomes import minimum_kind, result_of
+from formation.tools.sweeps.batch import run_worlds
+from formation.tools.logs.metrics import compute_report
+from formation.tools.sweeps.outcomes import minimum_kind, result_of
 
 from conftest import SCENARIOS
 

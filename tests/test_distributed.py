@@ -20,8 +20,8 @@ from formation.bus.recording import Recording
 from formation.bus.zenoh_can import frame_times
 from formation.plant.runtime import LOCKSTEP_BUS_LOAD
 from formation.tools.cli import main
-from formation.tools.report import kept_up
-from formation.tools.timeseries import load_series
+from formation.tools.logs.report import kept_up
+from formation.tools.logs.timeseries import load_series
 
 from conftest import SCENARIOS, leftover_children
 
@@ -149,7 +149,7 @@ def test_realtime_reaches_the_sim_outcome(name: str, paper_sims: dict[str, Path]
     steps = rec.scenario.steps
     # The paper's outcome needs the 5 ms loop that the gains are tuned for. A machine that
     # cannot keep it (the plant late, or the agents' commands missing their step, at more than
-    # 10 % of the steps: tools.report.kept_up) runs the loop with steps of delay, and then the
+    # 10 % of the steps: tools.logs.report.kept_up) runs the loop with steps of delay, and then the
     # outcome can honestly differ: seen in CI on a slow machine, flocking `not_settled` with
     # 61 % of the plant's steps overrun and the agents 7 ms behind. There the outcome is
     # reported, not compared (and the report says so); everything else still is.
@@ -184,7 +184,7 @@ def test_a_crashed_agent_is_reported_with_its_log_and_nothing_is_left(tmp_path: 
     import threading
 
     from formation.bus.scenario import read_scenario
-    from formation.tools.launcher import ChildFailed, Launcher
+    from formation.tools.launch.launcher import ChildFailed, Launcher
 
     path = SCENARIOS / "formation.toml"
     sc, _ = read_scenario(path, ["duration=30"])

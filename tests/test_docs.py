@@ -49,7 +49,7 @@ ELSEWHERE: list[tuple[str, str]] = [
     ("formation plant * --run bench1 *", "tests/test_hosts.py::test_lockstep_across_hosts_equals_sim"),
     ("formation agent * --run bench1 *", "tests/test_hosts.py::test_lockstep_across_hosts_equals_sim"),
     ("formation record --run bench1 *", "tests/test_hosts.py::test_lockstep_across_hosts_equals_sim"),
-    ("python -m formation.tools.netns *", "tests/test_hosts.py::test_hosts_clean_up_after_an_exception_and_on_sigterm"),
+    ("python -m formation.tools.launch.netns *", "tests/test_hosts.py::test_hosts_clean_up_after_an_exception_and_on_sigterm"),
     ("ip netns exec *", "tests/test_hosts.py::test_lockstep_across_hosts_equals_sim"),
     ("ip -n * link set dev eth0 *", "tests/test_hosts.py::test_link_cut_realtime_safe_stop_watchdog_and_resume"),
     ("sleep 1", "tests/test_hosts.py::test_link_cut_realtime_safe_stop_watchdog_and_resume"),

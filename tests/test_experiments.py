@@ -10,9 +10,9 @@ import pytest
 
 from formation.bus.can_frames import FORCE_SCALE
 from formation.tools.cli import main
-from formation.tools.plots import heading_spread, relative_headings, snapshot_places
-from formation.tools.report import Analysis, analyse
-from formation.tools.timeseries import RunSeries
+from formation.tools.logs.plots import heading_spread, relative_headings, snapshot_places
+from formation.tools.logs.report import Analysis, analyse
+from formation.tools.logs.timeseries import RunSeries
 
 from conftest import SCENARIOS
 

@@ -27,8 +27,8 @@ from formation.bus.publisher import NumberedPublisher
 from formation.bus.recording import Recording
 from formation.plant.motor import DriverBank
 from formation.tools.cli import main
-from formation.tools.info import recording_info
-from formation.tools.timeseries import load_series
+from formation.tools.logs.info import recording_info
+from formation.tools.logs.timeseries import load_series
 
 from conftest import SCENARIOS, make_scenario
 

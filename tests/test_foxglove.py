@@ -20,10 +20,10 @@ from formation.bus import checks, schemas
 from formation.bus.recorder import RecorderNode, RecorderOptions
 from formation.bus.recording import TRUTH_TOPIC, Recorder, Recording
 from formation.bus.session import ZenohOptions
-from formation.tools.metrics import lyapunov
-from formation.tools.report import analyse
+from formation.tools.logs.metrics import lyapunov
+from formation.tools.logs.report import analyse
 from formation.tools.sim import run_sim
-from formation.tools.timeseries import load_series
+from formation.tools.logs.timeseries import load_series
 
 from conftest import ROOT, make_scenario
 
@@ -281,7 +281,7 @@ def test_recorder_process_writes_the_same_views(obstacle_run: Path, tmp_path: Pa
 
 def test_log_tools_read_a_recording_with_viz_channels(obstacle_run: Path, tmp_path: Path, capsys) -> None:
     from formation.tools.cli import main
-    from formation.tools.info import recording_info
+    from formation.tools.logs.info import recording_info
     info = recording_info(obstacle_run)
     by_topic = {c["topic"]: c for c in info["channels"]}
     assert by_topic[fx.TRANSFORMS_TOPIC]["schema"] == fx.FRAME_TRANSFORMS

@@ -26,8 +26,8 @@ from jsonschema import Draft202012Validator
 from formation.bus.foxglove import FOXGLOVE_SCHEMA_FILES, WORLD_TOPIC, foxglove_schema
 from formation.bus.foxglove_ws import parse_address, ws_url
 from formation.bus.recording import Recording
-from formation.tools.launcher import free_port
-from formation.tools.layout import foxglove_layout, layout_topics, leaves
+from formation.tools.launch.launcher import free_port
+from formation.tools.foxglove.layout import foxglove_layout, layout_topics, leaves
 
 from conftest import ROOT, SCENARIOS
 from test_foxglove_app import _check, _harness, _unavailable, parser  # noqa: F401 - parser is a fixture

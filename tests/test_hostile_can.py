@@ -33,9 +33,9 @@ from formation.bus.session import client_options, open_session
 from formation.bus.zenoh_can import RX_BACKLOG, RX_LAG, TX_BACKLOG, Wire, ZenohCanBus, arbitration_key, encode_frame
 from formation.plant.motor import DriverBank
 from formation.tools.cli import main
-from formation.tools.info import recording_info
-from formation.tools.report import analyse, notes
-from formation.tools.timeseries import load_series
+from formation.tools.logs.info import recording_info
+from formation.tools.logs.report import analyse, notes
+from formation.tools.logs.timeseries import load_series
 
 from conftest import SCENARIOS
 
@@ -255,7 +255,7 @@ def _steps_per_s(truth_ns: np.ndarray, start: float, end: float) -> float:
 @pytest.mark.distributed
 def test_a_flood_from_another_node_during_a_lockstep_run(tmp_path: Path) -> None:
     from formation.bus.scenario import read_scenario
-    from formation.tools.launcher import Launcher
+    from formation.tools.launch.launcher import Launcher
 
     # Long enough that the flood (started at step 100) has reached the recorder well before the end: frames still
     # queued in Zenoh when the plant's router closes are lost uncounted (docs/can.md, Limits).

@@ -24,7 +24,7 @@ from formation.bus.recording import Recording
 from formation.bus.scenario import ScenarioError, apply_override, parse_scenario, read_scenario
 from formation.bus.session import client_options, fetch_scenario, open_session, router_options
 from formation.tools.cli import main
-from formation.tools.launcher import ChildFailed, Launcher, free_port
+from formation.tools.launch.launcher import ChildFailed, Launcher, free_port
 
 from conftest import SCENARIOS, leftover_children, scenario_data
 

@@ -24,8 +24,8 @@ import pytest
 
 from formation.bus.recording import Record, Recording
 from formation.tools.cli import main
-from formation.tools.netns import Hosts, namespaces, unavailable
-from formation.tools.timeseries import load_series
+from formation.tools.launch.netns import Hosts, namespaces, unavailable
+from formation.tools.logs.timeseries import load_series
 
 from conftest import SCENARIOS, leftover_children
 
@@ -289,7 +289,7 @@ def test_hosts_clean_up_after_an_exception_and_on_sigterm() -> None:
     assert sleeper.poll() is not None
     assert not [n for n in namespaces() if n.startswith(hosts.tag)]
 
-    code = ("import time\nfrom formation.tools.netns import Hosts\nwith Hosts(['a', 'b']) as h:\n"
+    code = ("import time\nfrom formation.tools.launch.netns import Hosts\nwith Hosts(['a', 'b']) as h:\n"
             "    p = h.popen('b', ['sleep', '60'])\n    print(h.tag, p.pid, flush=True)\n    time.sleep(60)\n")
     owner = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:

@@ -17,8 +17,8 @@ from formation.bus.can_frames import (DriverStatus, Fault, WheelCommand, databas
 from formation.bus.recording import TRUTH_TOPIC, Recorder, Recording
 from formation.bus.schemas import CanFrame
 from formation.tools.cli import main
-from formation.tools.export import SUFFIXES, export_can
-from formation.tools.info import info_table, recording_info
+from formation.tools.logs.export import SUFFIXES, export_can
+from formation.tools.logs.info import info_table, recording_info
 from formation.tools.sim import run_sim
 
 from conftest import SCENARIOS, make_scenario
@@ -257,7 +257,7 @@ def test_a_realtime_run_that_overran_says_so_and_one_that_kept_up_does_not(tmp_p
     import msgspec
 
     from formation.bus import schemas
-    from formation.tools.report import OVERRUN_NOTE, analyse, notes
+    from formation.tools.logs.report import OVERRUN_NOTE, analyse, notes
 
     run_sim(make_scenario("formation", duration=0.5), tmp_path / "run.mcap")
     report = analyse(tmp_path).report

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from formation.tools import sim
-from formation.tools.metrics import LYAPUNOV_RISE_TOLERANCE, lyapunov_rises
-from formation.tools.report import analyse
+from formation.tools.logs.metrics import LYAPUNOV_RISE_TOLERANCE, lyapunov_rises
+from formation.tools.logs.report import analyse
 from formation.tools.sim import run_sim
 
 from conftest import make_scenario

@@ -20,7 +20,7 @@ from formation.bus.can_frames import WheelCommand, decode_frame
 from formation.bus.keys import Keys
 from formation.bus.session import client_options, open_session, router_options
 from formation.plant.runtime import Plant, PlantOptions
-from formation.tools.launcher import free_port
+from formation.tools.launch.launcher import free_port
 
 from conftest import make_scenario
 

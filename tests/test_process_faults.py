@@ -27,8 +27,8 @@ from formation.bus import schemas
 from formation.bus.recording import Recording, RecordingError
 from formation.bus.scenario import read_scenario
 from formation.tools.cli import main
-from formation.tools.launcher import Launcher
-from formation.tools.process_faults import PLANT_LOST_EXIT, parse_fault
+from formation.tools.launch.launcher import Launcher
+from formation.tools.launch.process_faults import PLANT_LOST_EXIT, parse_fault
 
 from conftest import SCENARIOS, leftover_children
 

@@ -23,8 +23,8 @@ from formation.bus.can_frames import DBC_PATH
 from formation.bus.recording import CONFIG_ATTACHMENT, DBC_ATTACHMENT, Recording, RecordingError
 from formation.bus.scenario import read_scenario
 from formation.tools.cli import main
-from formation.tools.info import recording_info
-from formation.tools.launcher import ChildFailed, Launcher
+from formation.tools.logs.info import recording_info
+from formation.tools.launch.launcher import ChildFailed, Launcher
 
 from conftest import SCENARIOS
 
@@ -255,7 +255,7 @@ def test_sigterm_ends_a_recorder_that_cannot_keep_up(tmp_path: Path) -> None:
     import subprocess
     import sys
 
-    from formation.tools.launcher import free_port
+    from formation.tools.launch.launcher import free_port
 
     run, endpoint, out = "flood-sigterm", f"tcp/127.0.0.1:{free_port()}", tmp_path / "run.mcap"
     flood = subprocess.Popen([sys.executable, "-m", "formation.tools.bench", "_flood", endpoint, run, "2000000", "20",

@@ -29,8 +29,8 @@ from formation.bus.schemas import SCHEMAS, CanFrame, decode, encode
 from formation.bus.session import client_options, open_session
 from formation.bus.zenoh_can import ZenohCanBus
 from formation.tools.cli import main
-from formation.tools.launcher import free_port
-from formation.tools.replay import ReplayOptions, Selection, load_plan, parse_robots, prepare, replay
+from formation.tools.launch.launcher import free_port
+from formation.tools.logs.replay import ReplayOptions, Selection, load_plan, parse_robots, prepare, replay
 from formation.tools.sim import run_sim
 
 from conftest import make_scenario

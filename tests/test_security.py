@@ -25,8 +25,8 @@ from formation.bus.recording import Recording
 from formation.bus.security import RunSecurity, load_config, write_config, write_run_security
 from formation.bus.session import client_options, open_session, router_options
 from formation.tools.cli import main
-from formation.tools.launcher import free_port
-from formation.tools.timeseries import load_series
+from formation.tools.launch.launcher import free_port
+from formation.tools.logs.timeseries import load_series
 
 from conftest import SCENARIOS
 

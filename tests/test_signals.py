@@ -14,7 +14,7 @@ import sys
 
 CHILD = """
 import sys, threading
-from formation.tools.signals import stop_on_signals
+from formation.tools.launch.signals import stop_on_signals
 stop = threading.Event()
 stop_on_signals(stop)
 print("ready", flush=True)
@@ -26,7 +26,7 @@ print("stopped", flush=True)
 
 NESTED = """
 import signal, threading
-from formation.tools.signals import stop_on_signals
+from formation.tools.launch.signals import stop_on_signals
 stop = threading.Event()
 stop_on_signals(stop)
 handler = signal.getsignal(signal.SIGTERM)

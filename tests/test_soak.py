@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from formation.tools.cli import main
-from formation.tools.soak import Sample, judge_latency, judge_processes
+from formation.tools.launch.soak import Sample, judge_latency, judge_processes
 
 from conftest import SCENARIOS
 

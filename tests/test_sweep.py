@@ -14,14 +14,14 @@ import pytest
 
 from formation.bus.scenario import read_scenario
 from formation.plant.worlds import Worlds
-from formation.tools.batch import run_worlds
+from formation.tools.sweeps.batch import run_worlds
 from formation.tools.cli import main
-from formation.tools.launcher import free_port
-from formation.tools.metrics import compute_report
-from formation.tools.outcomes import minimum_kind, result_of, summary, wilson
-from formation.tools.report import analyse, report_dict
+from formation.tools.launch.launcher import free_port
+from formation.tools.logs.metrics import compute_report
+from formation.tools.sweeps.outcomes import minimum_kind, result_of, summary, wilson
+from formation.tools.logs.report import analyse, report_dict
 from formation.tools.sim import run_sim
-from formation.tools.sweep import chunks, parse_grid, sweep
+from formation.tools.sweeps.sweep import chunks, parse_grid, sweep
 
 from conftest import SCENARIOS, leftover_children
 
@@ -94,7 +94,7 @@ def test_summary_lists_failed_seeds_by_kind() -> None:
 
 
 def test_seeds_are_bounded() -> None:
-    from formation.tools.sweep import MAX_SEEDS, parse_seeds
+    from formation.tools.sweeps.sweep import MAX_SEEDS, parse_seeds
 
     assert len(parse_seeds(f"0-{MAX_SEEDS - 1}")) == MAX_SEEDS
     with pytest.raises(ValueError, match="seeds in one sweep"):
@@ -105,7 +105,7 @@ def test_seeds_are_bounded() -> None:
 
 def test_long_runs_make_smaller_chunks(monkeypatch: pytest.MonkeyPatch) -> None:
     """A chunk holds at most CHUNK_BYTES of series: long runs go in fewer worlds per batch, with the same rows."""
-    import formation.tools.sweep as sw
+    import formation.tools.sweeps.sweep as sw
 
     sizes = []
     real = sw.run_chunk

@@ -1,7 +1,7 @@
 """SocketCAN for real: python-can's ``socketcan`` interface on a ``vcan0`` inside user-mode Linux.
 
 The host kernel may have no CAN at all, so the tests marked ``vcan`` run only inside a UML
-guest (``FORMATION_INSIDE_UML=1``, set by ``formation.tools.uml``) and are skipped
+guest (``FORMATION_INSIDE_UML=1``, set by ``formation.tools.launch.uml``) and are skipped
 elsewhere. On the host, ``test_socketcan_tests_pass_inside_uml`` boots UML and runs them
 there, so the plain test command covers them. It skips when UML cannot run here, and fails
 instead when ``FORMATION_REQUIRE_VCAN=1`` (CI sets it, so this path is never silently lost).
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from formation.tools import uml
+from formation.tools.launch import uml
 
 ROOT = Path(__file__).resolve().parent.parent
 INSIDE_UML = os.environ.get("FORMATION_INSIDE_UML") == "1"
@@ -218,7 +218,7 @@ def test_lockstep_run_on_vcan0_equals_sim(tmp_path: Path, capsys: pytest.Capture
     from formation.bus.can_frames import decode_frame
     from formation.bus.recording import Recording
     from formation.tools.cli import main
-    from formation.tools.timeseries import load_series
+    from formation.tools.logs.timeseries import load_series
 
     scenario = str(ROOT / "scenarios" / "formation.toml")
     start = time.monotonic()

@@ -20,7 +20,7 @@ from formation.bus.can_frames import describe_frame
 from formation.bus.recording import Recorder, Recording, perception_topic
 from formation.tools.cli import main
 from formation.tools.sim import run_sim
-from formation.tools.verify import verify_recording
+from formation.tools.logs.verify import verify_recording
 
 from conftest import SCENARIOS, make_scenario
 

@@ -1,0 +1,169 @@
+"""Bench item ``scale``: in-process ``formation sim`` of large lattices against a bare numpy pass."""
+
+from __future__ import annotations
+
+import os
+import resource
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+from .common import BenchBase, DT, Figure, SCENARIO, _json_line, _python, _trim_profile
+
+
+def lattice_scenario(robots: int, steps: int, kind: str = "square"):
+    """The shipped lattice scenario with ``robots`` robots, ``steps`` steps long."""
+    from ...bus.scenario import read_scenario
+
+    sc, _ = read_scenario(SCENARIO, [f"formation.lattice.count={robots}", f"formation.lattice.kind=\"{kind}\"",
+                                     f"duration={steps * DT!r}"])
+    return sc
+
+
+def bare_pass(pos: np.ndarray, i: np.ndarray, j: np.ndarray, steps: int, dt: float = DT) -> float:
+    """Steps/s of the least any numpy step must do for these robots and edges: gather, distance, force, sum, update."""
+    n = len(pos)
+    state = np.zeros((n, 5))
+    state[:, :2] = pos
+    d0 = np.ones(len(i))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        x, y = state[:, 0].copy(), state[:, 1].copy()
+        dx, dy = x.take(j) - x.take(i), y.take(j) - y.take(i)
+        dist = np.sqrt(dx * dx + dy * dy)
+        f = np.tanh(dist - d0) / dist
+        fx = np.bincount(i, weights=f * dx, minlength=n)
+        fy = np.bincount(i, weights=f * dy, minlength=n)
+        state[:, 3] += dt * np.sqrt(fx * fx + fy * fy)
+        state[:, :2] += (dt * 1e-3) * np.stack([fx, fy], axis=1)
+    return steps / (time.perf_counter() - t0)
+
+
+def _maxrss_mb() -> float:
+    """Peak resident set size of this process so far, MB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _rss_mb() -> float:
+    """Resident set size of this process now, MB."""
+    return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def scale_run(robots: int, steps: int, repeats: int = 3, profile_steps: int = 0) -> dict:
+    """In this (fresh) process: steps/s and peak RSS of ``formation sim`` with nothing recorded, and the bare pass.
+
+    ``repeats`` runs of ``steps`` steps each, alternating with the bare pass of the same
+    length, so that both see the same moments of a shared machine; the medians count.
+    """
+    from ...bus.can_frames import database
+    from ...plant.world import World
+    from ..sim import run_sim
+
+    import tracemalloc
+
+    database()
+    sc = lattice_scenario(robots, steps)
+    run_sim(lattice_scenario(robots, 2), None, record="none")  # warm: first-call costs out of the timing
+    base_rss = _rss_mb()
+    tracemalloc.start()  # what numpy and Python allocate during a short run (slower: not timed)
+    run_sim(lattice_scenario(robots, 5), None, record="none")
+    traced_peak = tracemalloc.get_traced_memory()[1] / 2**20
+    tracemalloc.stop()
+    world = World(sc)
+    p = world.sense()
+    pos = world.state[:, :2].copy()
+    sim_rates, bare_rates, walls, rebuilds = [], [], [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        final = run_sim(sc, None, record="none")
+        walls.append(time.perf_counter() - t0)
+        sim_rates.append((sc.steps + 1) / walls[-1])
+        rebuilds.append(final.search.rebuilds)
+        bare_rates.append(bare_pass(pos, p.nb_owner, p.nb_robot, sc.steps + 1))
+    peak_rss = _maxrss_mb()
+    out = {"robots": robots, "steps": sc.steps + 1, "repeats": repeats, "wall_s": float(np.median(walls)),
+           "steps_per_s": float(np.median(sim_rates)), "steps_per_s_all": sim_rates,
+           "bare_steps_per_s": float(np.median(bare_rates)), "bare_steps_per_s_all": bare_rates,
+           "edges": int(len(p.nb_owner)), "rss_base_mb": base_rss, "rss_peak_mb": peak_rss,
+           "traced_peak_mb": traced_peak,
+           "neighbour_rebuilds": rebuilds[-1], "profile": None}
+    if profile_steps:
+        import cProfile
+        import io
+        import pstats
+
+        prof = cProfile.Profile()
+        small = lattice_scenario(robots, profile_steps)
+        prof.enable()
+        run_sim(small, None, record="none")
+        prof.disable()
+        text = io.StringIO()
+        pstats.Stats(prof, stream=text).sort_stats("tottime").print_stats(14)
+        out["profile"] = _trim_profile(text.getvalue())
+    return out
+
+
+def fit_exponent(n: list[int], seconds_per_step: list[float]) -> float | None:
+    """b of cost ~ N^b, least squares in log-log (None with fewer than two sizes)."""
+    if len(n) < 2:
+        return None
+    return float(np.polyfit(np.log(n), np.log(seconds_per_step), 1)[0])
+
+
+class ScaleBench(BenchBase):
+    """The suite with item scale."""
+
+    def item_scale(self) -> None:
+        sizes = sorted(self.sizes)
+        repeats = self._steps(5, 3)
+        steps = {n: self._steps(*((400, 100) if n <= 100 else (200, 50) if n <= 1000 else (40, 10))) for n in sizes}
+        runs = []
+        for n in sizes:
+            self.progress("scale", f"formation sim, {n} robots, {repeats} x {steps[n]} steps")
+            prof = 20 if n == sizes[-1] else 0
+            proc = subprocess.run(_python("_scale", str(n), str(steps[n]), str(repeats), str(prof)),
+                                  capture_output=True, text=True, timeout=3600)
+            if proc.returncode != 0:
+                raise RuntimeError(f"scale {n}: {proc.stderr[-800:]}")
+            runs.append(_json_line(proc.stdout))
+        goals = {1000: 1000.0, 10000: 200.0}
+        small = runs[0]
+        for r in runs:
+            n = r["robots"]
+            goal = goals.get(n)
+            self.figures.append(Figure(
+                "scale", f"sim steps/s, {n} robots", r["steps_per_s"], "steps/s",
+                "bare numpy pass, same robots and edges", r["bare_steps_per_s"],
+                goal=f">= {goal:.0f} steps/s ({goal * DT:.0f}x real time)" if goal else None,
+                met=(r["steps_per_s"] >= goal) if goal else None,
+                detail={k: r[k] for k in ("steps", "repeats", "wall_s", "edges", "steps_per_s_all",
+                                          "bare_steps_per_s_all", "neighbour_rebuilds")} | {
+                    "real_time_factor": r["steps_per_s"] * DT}))
+            per_robot = (1.0 / r["steps_per_s"]) / n
+            per_robot_small = (1.0 / small["steps_per_s"]) / small["robots"]
+            self.figures.append(Figure(
+                "scale", f"cost per robot-step, {n} robots", per_robot * 1e6, "us",
+                f"cost per robot-step, {small['robots']} robots", per_robot_small * 1e6))
+            self.figures.append(Figure(
+                "scale", f"peak RSS, {n} robots", r["rss_peak_mb"], "MB",
+                "RSS after imports and a 2-step warm-up, same process", r["rss_base_mb"],
+                detail={"increment_mb": r["rss_peak_mb"] - r["rss_base_mb"],
+                        "traced_peak_mb": r["traced_peak_mb"], "dense_matrix_mb": 8.0 * n * n / 2**20}))
+        ns = [r["robots"] for r in runs]
+        b = fit_exponent(ns, [1.0 / r["steps_per_s"] for r in runs])
+        b_bare = fit_exponent(ns, [1.0 / r["bare_steps_per_s"] for r in runs])
+        if b is not None:
+            self.figures.append(Figure("scale", f"cost exponent b (time/step ~ N^b), N = {ns[0]}..{ns[-1]}", b, "",
+                                       "same fit of the bare numpy pass", b_bare,
+                                       goal="<= ~1 (O(N log N) at most)", met=b < 1.2))
+        if len(runs) > 2:  # the asymptotic growth, past the fixed per-step overhead of small fleets
+            last = runs[-2:]
+            b2 = fit_exponent([r["robots"] for r in last], [1.0 / r["steps_per_s"] for r in last])
+            b2_bare = fit_exponent([r["robots"] for r in last], [1.0 / r["bare_steps_per_s"] for r in last])
+            self.figures.append(Figure("scale", f"cost exponent b, N = {last[0]['robots']}..{last[1]['robots']}",
+                                       b2, "", "same fit of the bare numpy pass", b2_bare,
+                                       goal="<= ~1 (O(N log N) at most)", met=b2 is not None and b2 < 1.2))
+        self.extra["scale"] = {"runs": runs, "profile": runs[-1].get("profile")}

@@ -1,0 +1,1 @@
+"""Sweeps: many seeded runs of one scenario in batches, their outcome classes and figures."""
