@@ -247,6 +247,13 @@ def sequence(attachment: bytes | None) -> int | None:
     return seq
 
 
+def records_fit(seq: int, n: int) -> None:
+    """Raise MessageError unless the numbers ``seq`` .. ``seq + n - 1`` of a batch's ``n`` records all fit MCAP's uint32."""
+    if seq + n - 1 > SEQUENCE_MAX:
+        raise MessageError("bad_sequence", f"a batch of {n} records from sequence number {seq} goes beyond "
+                                           f"{SEQUENCE_MAX} (MCAP's uint32)")
+
+
 def agent_of_token(key: str, lim: Limits) -> int | None:
     """The robot of a liveliness token ``.../alive/agent/<id>``; None for other roles; MessageError for a bad id."""
     role, name = key.rsplit("/", 2)[-2:]

@@ -430,6 +430,8 @@ class RecorderNode:
                 lim = self.limits
                 assert lim is not None  # subscribed only once the scenario is known
                 msg = checks.receive(data, cls, lim, topic=topic)
+                if cls is schemas.ControlBatch and seq is not None:
+                    checks.records_fit(seq, len(msg.controls))  # before any of them is written
             except schemas.MessageError as err:
                 self._quarantine(rec, where, err, data, att, recv_ns, pub_ns)
                 return

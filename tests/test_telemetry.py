@@ -15,7 +15,9 @@ from formation.bus import checks, schemas
 from formation.bus.checks import CONTROL_BATCH
 from formation.bus.keys import Keys
 from formation.bus.publisher import NumberedPublisher, sequence_of
-from formation.bus.recording import Recording
+from formation.bus.recorder import QUARANTINE_TOPIC, RecorderNode, RecorderOptions
+from formation.bus.recording import Recorder, Recording
+from formation.bus.scenario import read_scenario
 from formation.bus.session import client_options, open_session
 from formation.tools.cli import main
 
@@ -102,6 +104,26 @@ def test_a_batch_that_is_not_one_is_refused_with_what_is_wrong(change: dict, kin
         checks.receive(_batch(), schemas.ControlBatch, LIM, topic="robot/2/controls")
     assert err.value.kind == "wrong_robot"
     assert checks.receive(_batch(), schemas.ControlBatch, LIM, topic="robot/3/controls").stamps == [10, 20]
+
+
+def test_the_recorder_writes_a_batch_per_step_or_refuses_it_whole(tmp_path: Path) -> None:
+    """Entries numbered from the batch's number on; a batch whose last number MCAP cannot hold is quarantined as it
+    came, none of its entries written."""
+    sc, _ = read_scenario(SCENARIOS / "formation.toml")
+    node = RecorderNode(RecorderOptions(run="telemetry", out=tmp_path / "run.mcap", zenoh=client_options()))
+    node.limits = checks.Limits.of(sc)
+    key = Keys("telemetry").controls(3)
+    with Recorder(tmp_path / "run.mcap", sc) as rec:
+        node._take(rec, ("zenoh", key, _batch(), 1_000, (900, (7).to_bytes(8, "little"))))
+        last = (checks.SEQUENCE_MAX - 1).to_bytes(8, "little")  # 2 entries fit, 3 do not
+        node._take(rec, ("zenoh", key, _batch(controls=[_control(s) for s in (3, 4, 5)], stamps=[30, 40, 50]),
+                         2_000, (1_900, last)))
+    with open(tmp_path / "run.mcap", "rb") as f:
+        got = [(ch.topic, m.sequence, m.publish_time, m.log_time) for _, ch, m in make_reader(f).iter_messages()]
+    assert got[:2] == [("robot/3/control", 7, 10, 1_000), ("robot/3/control", 8, 20, 1_000)]
+    assert [t for t, *_ in got[2:]] == [QUARANTINE_TOPIC]
+    assert node.counts == {"robot/3/control": 2} and node.rejections.counts == {"bad_sequence": 1}
+    assert node._last_seq == {"robot/3/control": 8} and node.gaps == {"robot/3/control": 0}
 
 
 @pytest.mark.distributed
