@@ -264,10 +264,17 @@ def agent_of_token(key: str, lim: Limits) -> int | None:
     return int(name)
 
 
-def plausible_ahead(elapsed: float, dt: float, *, margin: int = 50, speed: float = 20.0) -> int:
-    """Most steps a run can have advanced in ``elapsed`` s: ``speed`` x real time plus ``margin`` steps.
+def plausible_ahead(elapsed: float, dt: float, *, margin: int = 50, speed: float = 20.0, grace: float = 1.0) -> int:
+    """Most steps a run can have advanced in ``elapsed`` s: ``margin`` steps, 2x real time for the
+    first ``grace`` s, ``speed`` x real time after that.
 
-    Lockstep runs a few times faster than real time at most (docs/bench.md); a perception further
-    ahead than this is not the plant's and is rejected, so it cannot make every later one look old.
+    A plant runs faster than real time only in lockstep, and there only once it stopped waiting
+    for this agent: its liveliness token gone, which takes a Zenoh lease (1 s at the shortest,
+    tools/launch/process_faults.py), and lockstep runs a few times faster than real time at most
+    (docs/bench.md). Within ``grace`` s a realtime plant goes at real time (2x leaves room for a
+    short lockstep timeout). A perception further ahead than this is not the plant's and is
+    rejected, so it cannot make every later one look old: an agent kept busy for a tenth of a
+    second (by a flood of garbage, on a loaded machine) is not open to a step far in the future.
     """
-    return margin + int(math.ceil(speed * max(elapsed, 0.0) / dt))
+    e = max(elapsed, 0.0)
+    return margin + int(math.ceil((2.0 * min(e, grace) + speed * max(e - grace, 0.0)) / dt))

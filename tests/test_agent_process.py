@@ -13,7 +13,7 @@ import sys
 import time
 
 
-from formation.bus import schemas
+from formation.bus import checks, schemas
 from formation.bus.can_bus import open_can_bus
 from formation.bus.can_frames import WheelCommand, decode_frame
 from formation.bus.keys import Keys
@@ -135,8 +135,10 @@ def test_agent_follows_safe_stops_and_resumes() -> None:
         resumed = plant.commands(0.2)
         assert any(c.enable for c in resumed) and "running" in plant.states()[len(states):]
         # The last step: no perception is due after it, so no safe stop. A jump that far is plausible
-        # only after a while (bus.checks.plausible_ahead: at most 20x real time): wait for it.
-        plant.commands((plant.sc.steps - plant.step) * plant.sc.dt / 20 + 0.2)  # its safe-stop frames
+        # only after a while (bus.checks.plausible_ahead): wait for it.
+        jump = plant.sc.steps - plant.step
+        wait = next(w / 10 for w in range(1000) if checks.plausible_ahead(w / 10, plant.sc.dt) >= jump)
+        plant.commands(wait + 0.2)  # its safe-stop frames
         before = [c.step for c in resumed if c.enable][-1]
         plant.step = plant.sc.steps
         plant.publish()

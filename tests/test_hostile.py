@@ -250,7 +250,16 @@ def test_an_agent_starved_by_garbage_safe_stops() -> None:
 def test_the_step_bound_allows_what_a_run_can_do() -> None:
     sc = make_scenario("formation")
     assert checks.plausible_ahead(0.0, sc.dt) == 50
+    assert checks.plausible_ahead(0.5, sc.dt) >= 50 + 0.5 / sc.dt, "a realtime run, half a second later"
     assert checks.plausible_ahead(2.0, sc.dt) >= 2.0 / sc.dt * 10, "a lockstep run 10x real time after a 2 s gap"
+
+
+def test_the_step_bound_refuses_a_far_step_soon_after() -> None:
+    """An agent kept busy a tenth of a second (a flood of garbage on a loaded machine: seen, 0.12 s)
+    takes no step from the end of the run; the attack of the run fixture sends one."""
+    sc = make_scenario("formation")
+    assert checks.plausible_ahead(0.12, sc.dt) < 100
+    assert checks.plausible_ahead(0.99, sc.dt) < sc.steps / 4
 
 
 def test_a_process_description_of_no_use_is_ignored() -> None:
