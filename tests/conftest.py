@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import copy
+import fcntl
+import os
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
@@ -43,16 +45,23 @@ PAPER_SCENARIOS = ("formation", "flocking", "obstacle")
 
 @pytest.fixture(scope="session")
 def paper_sims(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """``formation sim`` of the paper's three scenarios as shipped (report and plots), once per session.
+    """``formation sim`` of the paper's three scenarios as shipped (report and plots), once per run.
 
     Read only: the experiments check them, the distributed tests compare their runs to them.
+    The first worker to need them makes them, under a lock, in the run's directory that both
+    workers share; the other waits and takes them (40 s of CPU, not twice).
     """
     from formation.tools.cli import main
 
-    out = {}
-    for name in PAPER_SCENARIOS:
-        out[name] = tmp_path_factory.mktemp(f"sim-{name}")
-        assert main(["sim", str(SCENARIOS / f"{name}.toml"), "-o", str(out[name]), "-q"]) == 0
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # this run's, above each worker's popen-gwN
+    out = {name: root / f"paper-sim-{name}" for name in PAPER_SCENARIOS}
+    with open(root / "paper-sims.lock", "a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        for name, where in out.items():
+            if not (where / "report.json").exists():
+                assert main(["sim", str(SCENARIOS / f"{name}.toml"), "-o", str(where), "-q"]) == 0
     return out
 
 
@@ -100,6 +109,8 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line(
         "markers", "container: builds the project image and runs containers on a private dockerd "
         "(tests/test_containers.py); FORMATION_REQUIRE_CONTAINERS=1 makes it fail instead of skip")
+    config.addinivalue_line(
+        "markers", "quiet: timing-sensitive (realtime, deadlines, benches): runs last, with no other test beside it")
     config.addinivalue_line(
         "markers", "slow: more than ~5 s: starts processes, containers, a user-mode Linux kernel, or long "
         "simulations; `-m 'not slow'` is the quick loop (set in pytest_collection_modifyitems below)")
@@ -165,9 +176,9 @@ SLOW_FIXTURES = {
 def _is_slow(item: pytest.Item) -> bool:
     if any(item.get_closest_marker(name) for name in SLOW_MARKERS):
         return True
-    module, _, rest = item.nodeid.partition("::")
-    if {item.nodeid, f"{module}::{rest.split('[')[0]}", module} & SLOW_TESTS:
+    if _named(item, SLOW_TESTS):
         return True
+    module = item.nodeid.partition("::")[0]
     for key in SLOW_FIXTURES:
         where, _, fixture = key.rpartition("::")
         if fixture in getattr(item, "fixturenames", ()) and (
@@ -176,8 +187,88 @@ def _is_slow(item: pytest.Item) -> bool:
     return False
 
 
+# --- two workers, and the tests that want the machine to themselves ---------------------------
+# The suite runs on two pytest-xdist workers (pyproject: -n 2 --dist loadscope), one per core
+# of this machine kind, each taking whole modules: a module's fixtures are made once, its UML
+# guests or its container engine are one at a time. A quiet test measures or asserts timing that load changes
+# (realtime runs at 5 ms, deadlines of 2 s, benches): it holds the machine alone, through a
+# reader-writer lock on files the workers share, which every other test holds shared.
+# Names as in SLOW_TESTS; more are marked `quiet` where they are defined.
+QUIET_TESTS = {
+    "tests/test_distributed.py::test_realtime_reaches_the_sim_outcome",
+    "tests/test_bench.py::test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_round_trip",
+    "tests/test_bench.py::test_bench_live_quick_compares_realtime_with_and_without_a_live_view",
+    "tests/test_process_faults.py::test_a_stopped_agent_is_noticed_through_its_lease_and_resumes",
+    "tests/test_process_faults.py::test_sigterm_or_ctrl_c_ends_every_process_within_2_s_with_the_recording_finalized",
+    "tests/test_process_faults.py::test_sigkill_of_the_launcher_leaves_no_orphan",
+    # realtime runs whose assertions follow the clock: a safe stop within its watchdog, message counts
+    "tests/test_faults_injection.py::test_zenoh_drop_for_half_a_second_in_realtime_means_a_safe_stop_and_back",
+    "tests/test_hosts.py::test_link_cut_realtime_safe_stop_watchdog_and_resume",
+    "tests/test_soak.py::test_a_short_soak_writes_its_samples_verdict_and_figure",
+    "tests/test_foxglove_ws.py::test_live_view_of_a_running_fleet",
+    "tests/test_foxglove_ws.py::test_formation_live_attaches_to_a_running_fleet",
+    "tests/test_hostile.py::test_bad_tokens_in_realtime_do_not_crash_the_plant",
+    "tests/test_hostile_can.py::test_every_driver_status_equals_the_truth_of_its_step_in_realtime",
+}
+
+
+def _named(item: pytest.Item, names: set[str]) -> bool:
+    module, _, rest = item.nodeid.partition("::")
+    return bool({item.nodeid, f"{module}::{rest.split('[')[0]}", module} & names)
+
+
+# The modules that take longest, started first (--dist loadscope hands out whole modules in order).
+LONG_MODULES = ("tests/test_containers.py", "tests/test_vcan.py", "tests/test_distributed.py", "tests/test_docs.py",
+                "tests/test_hosts.py")
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Mark slow tests (above) so that `-m "not slow"` deselects them; runs before -m selects."""
+    """Mark slow and quiet tests (above); runs before -m selects. Then the order: the long modules
+    first, so that one worker takes each at once, and the quiet tests of a module after its others
+    (they wait for the machine)."""
     for item in items:
         if _is_slow(item):
             item.add_marker(pytest.mark.slow)
+        if _named(item, QUIET_TESTS):
+            item.add_marker(pytest.mark.quiet)
+
+    def rank(item: pytest.Item) -> tuple[int, int]:
+        module = item.nodeid.partition("::")[0]
+        return (LONG_MODULES.index(module) if module in LONG_MODULES else len(LONG_MODULES),
+                1 if item.get_closest_marker("quiet") else 0)
+
+    items.sort(key=rank)
+
+
+def _lock_files(config: pytest.Config) -> tuple[Path, Path] | None:
+    """The reader-writer lock's two files, shared by the workers of this run; None without xdist."""
+    if not hasattr(config, "workerinput"):
+        return None
+    where = config._tmp_path_factory.getbasetemp().parent  # the run's, above each worker's popen-gwN
+    return where / "quiet.turnstile", where / "quiet.machine"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    """Around a test's setup, call and teardown: the machine shared, or alone for a quiet test.
+
+    Writers first: a quiet test closes the turnstile, so no new test starts, then waits for the
+    running ones; another test passes the turnstile (shared) before it takes the machine (shared).
+    """
+    files = _lock_files(item.config)
+    if files is None:
+        yield
+        return
+    turnstile, machine = (open(f, "a+") for f in files)
+    try:
+        if item.get_closest_marker("quiet"):
+            fcntl.flock(turnstile, fcntl.LOCK_EX)
+            fcntl.flock(machine, fcntl.LOCK_EX)
+        else:
+            fcntl.flock(turnstile, fcntl.LOCK_SH)
+            fcntl.flock(machine, fcntl.LOCK_SH)
+            fcntl.flock(turnstile, fcntl.LOCK_UN)
+        yield
+    finally:
+        machine.close()
+        turnstile.close()

@@ -86,6 +86,7 @@ def test_the_figure_is_written(runs: dict[str, Path], tmp_path: Path, capsys: py
     assert main(["compare", str(runs["a"]), str(runs["gain"]), "-o", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
     text = capsys.readouterr().out
+    text = text.replace("\n", "")  # a long path wraps at the terminal width
     assert "max |dr| m" in text and "lyapunov_final" in text and "compare.png" in text
 
 

@@ -71,15 +71,31 @@ def test_a_stale_shared_memory_file_of_another_program_is_none_of_ours(tmp_path:
         stale.unlink()
 
 
+# How much of each paper scenario the lockstep run covers: V-A whole; V-B's first 20 s of its 80; V-C's
+# first 25 s of its 90, past 19.1 s, where the first robot comes within d_safe of the obstacle and its
+# repulsion acts (asserted below). Bit equality over a prefix is all the test claims: the outcome is
+# a function of the truth, and the whole runs are compared by the realtime tests and the experiments.
+LOCKSTEP_WINDOW = {"formation": None, "flocking": 20.0, "obstacle": 25.0}
+
+
 @pytest.mark.parametrize("name", ["formation", "flocking", "obstacle"])
 def test_lockstep_equals_sim(name: str, paper_sims: dict[str, Path], tmp_path: Path) -> None:
-    report = _run(name, tmp_path, "--mode", "lockstep")
+    window = LOCKSTEP_WINDOW[name]
+    report = _run(name, tmp_path, "--mode", "lockstep", *(["--set", f"duration={window}"] if window else []))
     _no_children_left()
     a, b = _truth(tmp_path), _truth(paper_sims[name])
-    assert a.shape == b.shape, "every step recorded"
+    assert len(a) == Recording(tmp_path).scenario.steps + 1, "every step recorded"
+    b = b[:len(a)]  # the sim's first steps: a shorter run is the same run, stopped earlier
+    assert a.shape == b.shape
     assert np.abs(a[..., :2] - b[..., :2]).max() <= 1e-9
     assert np.array_equal(a, b), f"not bit-identical: max diff {np.abs(a - b).max():g}"
-    assert report["outcome"] == json.loads((paper_sims[name] / "report.json").read_text())["outcome"]
+    if window is None:
+        assert report["outcome"] == json.loads((paper_sims[name] / "report.json").read_text())["outcome"]
+    if name == "obstacle":  # robot centre to obstacle surface, as the perception's projection has it
+        sc = Recording(tmp_path).scenario
+        (ox, oy), radius = sc.obstacles[0].center, sc.obstacles[0].radius
+        gap = np.hypot(a[..., 0] - ox, a[..., 1] - oy) - radius
+        assert gap.min() < sc.gains.d_safe, "the window reaches the obstacle's repulsion"
     rec = Recording(tmp_path)
     assert any(t.startswith("can/") for t in rec.topics), "CAN frames are recorded"
     stats = [r.message for r in rec.messages(["plant/stats"])]

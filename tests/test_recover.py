@@ -77,8 +77,15 @@ def test_a_damaged_chunk_is_skipped_and_the_copy_goes_on(finished: Path, tmp_pat
     got = _messages(tmp_path / "out.mcap")
     assert set(got) <= set(_messages(finished))
     assert not [m for m in got if mid.message_start_time < m[1] < mid.message_end_time]
-    for c in chunks[2:-1]:  # the complete chunks between the damage and the cut are kept (4 s: 4 chunks here)
-        assert [m for m in got if c.message_start_time < m[1] < c.message_end_time], c.chunk_start_offset
+    # The complete chunks between the damage and the cut are kept (4 s: 4 chunks here, or more where the
+    # flush clock, 0.5 s of wall time, found the machine slow): every message of their times but those
+    # at the times of the damaged and the cut chunk (a time at a chunk's edge can be in both).
+    def during(t: int, c) -> bool:
+        return c.message_start_time <= t <= c.message_end_time
+
+    between = [m for m in _messages(finished) if any(during(m[1], c) for c in chunks[2:-1])
+               and not during(m[1], mid) and not during(m[1], last)]
+    assert (between or len(chunks) == 3) and set(between) <= set(got)
 
 
 def test_cli(finished: Path, tmp_path: Path) -> None:

@@ -222,9 +222,8 @@ def dask_cluster(tmp_path: Path):
             client.wait_for_workers(2, timeout=60)
         yield address
     finally:
-        for p in reversed(procs):
+        for p in reversed(procs):  # the workers first, while their scheduler is there to let them go at once
             p.terminate()
-        for p in procs:
             try:
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:

@@ -27,7 +27,7 @@ INSIDE_UML = os.environ.get("FORMATION_INSIDE_UML") == "1"
 REQUIRE_VCAN = os.environ.get("FORMATION_REQUIRE_VCAN") == "1"
 CHANNEL = "vcan0"
 VCAN_TESTS = 6  # the tests marked vcan below; all must pass inside UML
-UML_DURATION = 10.0  # s of V-A in lockstep inside UML: 2,001 steps, about 50 s (the whole 20 s took 100 s)
+UML_DURATION = 2.0  # s of V-A in lockstep inside UML: 401 steps, enough for bit equality (10 s took about 50 s)
 FRAMES = 200
 
 inside = pytest.mark.skipif(not INSIDE_UML, reason="runs inside UML (FORMATION_INSIDE_UML=1), "
@@ -51,7 +51,7 @@ def _require_uml() -> None:
 def test_socketcan_tests_pass_inside_uml() -> None:
     """Boot UML and run this file's vcan tests against a real vcan0 there: all pass, none skip."""
     _require_uml()
-    argv = [sys.executable, "-m", "pytest", "-q", "-m", "vcan", "-p", "no:cacheprovider",
+    argv = [sys.executable, "-m", "pytest", "-q", "-n", "0", "-m", "vcan", "-p", "no:cacheprovider",
             "tests/test_vcan.py"]
     start = time.monotonic()
     result = uml.run_in_uml(argv, cwd=ROOT, timeout=900,
