@@ -230,13 +230,18 @@ def test_zenoh_delays_and_duplicates_in_lockstep_cost_time_only(tmp_path: Path) 
     assert main(["sim", str(SCENARIOS / "formation.toml"), "-o", str(tmp_path / "sim"), "-q", "--no-plots",
                  "--set", "duration=1.0"]) == 0
     rec = Recording(tmp_path / "run")
-    assert report["faults_injected"] == {"zenoh.delay": 5, "zenoh.duplicate": 9}
     by_target = Counter()
     for e in _events(rec):
         for target in e.target.split(","):
             by_target[e.kind, target] += 1
+    # Robot 5's telemetry goes ten steps to a batch, or fewer when the batch is 0.1 s old: while the plant
+    # waits 0.2 s for robot 3 (steps 100-104) each step's batch goes alone. The window (steps 100-102) holds
+    # the first steps of 3 batches, or of 2 where the batch before had begun earlier and took step 100.
+    batches = by_target["zenoh.duplicate", "robot/5/controls"]
+    assert batches in (2, 3), by_target
+    assert report["faults_injected"] == {"zenoh.delay": 5, "zenoh.duplicate": 6 + batches}
     assert by_target == {("zenoh.delay", "robot/3/perception"): 5, ("zenoh.duplicate", "robot/2/perception"): 3,
-                         ("zenoh.duplicate", "plant/truth"): 3, ("zenoh.duplicate", "robot/5/controls"): 3}
+                         ("zenoh.duplicate", "plant/truth"): 3, ("zenoh.duplicate", "robot/5/controls"): batches}
     a, b = load_series(rec), load_series(Recording(tmp_path / "sim"))
     assert np.array_equal(np.stack([a.x, a.y, a.theta, a.f1, a.f2]), np.stack([b.x, b.y, b.theta, b.f1, b.f2]))
     stats = _stats(rec)
