@@ -1,9 +1,10 @@
-"""The control kernel (agent.kernel) compiled ahead of time into an extension module, built once and cached.
+"""The compiled kernels (agent.kernel: the control law; plant.kernel: dynamics and sensing) ahead of time in one
+extension module, built once and cached.
 
 A process loads the module like any extension, in milliseconds and without importing
 numba (which alone takes 0.3 s, and its JIT another 0.5 s to load cached code: too much
 for each of a fleet's agents at start-up). The first process that finds no module for
-the kernel's source builds it with ``numba.pycc`` (about 10 s, said on stderr), under a
+the kernel's source builds it with ``numba.pycc`` (about 15 s, said on stderr), under a
 file lock, so that agents started together build it once; the launcher and ``formation
 sim`` build it before anything starts. A module is loaded only if its bytes match the digest
 written beside it when it was built (a cut file would crash the loader): else it is built again. Where it cannot be built (no C compiler, a numba
@@ -38,8 +39,12 @@ from types import ModuleType, SimpleNamespace
 from . import controller
 
 log = logging.getLogger("formation.kernel")
-ENTRY_POINTS = ("edge_errors", "control", "law", "wheels", "translation_first")
-_SOURCE = Path(__file__).with_name("kernel.py")
+# The kernel modules (package-relative) and their entry points, all in one extension module.
+KERNELS = {"..agent.kernel": ("edge_errors", "pick_linked", "put_linked", "control", "law",
+                               "wheels", "translation_first"),
+           "..plant.kernel": ("rk4", "moved_sq", "verlet_inside", "select", "gather_rows")}
+ENTRY_POINTS = tuple(e for entries in KERNELS.values() for e in entries)
+_SOURCES = (Path(__file__).with_name("kernel.py"), Path(__file__).parent.parent / "plant" / "kernel.py")
 
 
 class KernelBuildError(RuntimeError):
@@ -57,8 +62,10 @@ def cache_dir() -> Path:
 
 @functools.cache  # the source and the installed versions do not change while a process runs
 def module_name() -> str:
-    """The module's name: a digest of the kernel's source, its array layout and the toolchain that builds it."""
-    h = hashlib.sha256(_SOURCE.read_bytes())
+    """The module's name: a digest of the kernels' sources, their array layout and the toolchain that builds it."""
+    h = hashlib.sha256()
+    for source in _SOURCES:
+        h.update(source.read_bytes())
     layout = [getattr(controller, k) for k in sorted(dir(controller)) if k.isupper() and not k.startswith("_")]
     h.update(repr(layout).encode())
     h.update(f"{sys.version}|{platform.machine()}|numba {version('numba')}|numpy {version('numpy')}".encode())
@@ -79,14 +86,12 @@ def _build(path: Path) -> None:
         warnings.simplefilter("ignore")
         from numba.pycc import CC
 
-    from . import kernel
-
     name = path.name.split(".")[0]
     with tempfile.TemporaryDirectory(dir=path.parent, prefix=".build-") as tmp:
         cc = CC(name)
         cc.output_dir = tmp
         cc.verbose = False
-        for entry in ENTRY_POINTS:
+        for kernel, entry in _entries():
             cc.export(entry, kernel.SIGNATURES[entry])(getattr(kernel, entry))
         with warnings.catch_warnings():  # setuptools' own, about sys.path: nothing a user can act on
             warnings.simplefilter("ignore")
@@ -121,7 +126,7 @@ def build(path: Path | None = None) -> Path:
             fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be building it: wait, then take its module
             if not _intact(path):  # missing, or damaged: built (again)
                 t0 = time.monotonic()
-                print(f"formation: compiling the control kernel once (numba, about 10 s) into {path.parent}",
+                print(f"formation: compiling the control kernel once (numba, about 15 s) into {path.parent}",
                       file=sys.stderr, flush=True)
                 _build(path)
                 log.info("kernel: built %s in %.1f s", path.name, time.monotonic() - t0)
@@ -144,13 +149,17 @@ def _load_aot() -> ModuleType:
     return module
 
 
+def _entries() -> list[tuple[ModuleType, str]]:
+    """(kernel module, entry point name) of every entry point (importing the kernels imports numba)."""
+    return [(importlib.import_module(module, __package__), entry)
+            for module, entries in KERNELS.items() for entry in entries]
+
+
 def _load_jit() -> SimpleNamespace:
     from numba import njit
 
-    from . import kernel
-
     return SimpleNamespace(**{entry: njit(kernel.SIGNATURES[entry], cache=True)(getattr(kernel, entry))
-                              for entry in ENTRY_POINTS})
+                              for kernel, entry in _entries()})
 
 
 def _jit_marker() -> Path:

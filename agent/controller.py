@@ -95,6 +95,7 @@ class _Edges:
     n_extra: int
     ob_d: FloatArray          # of the obstacle edges: d_safe and K_obstacle of their owners
     ob_K: FloatArray
+    unlinked: int             # edges with K = 0 (their tanh(q) is not needed: control_step)
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,8 +140,9 @@ class ControllerConfig:
     lattice: LatticeLinks | None = None  # a lattice formation: d_ij, K_ij looked up per perceived pair
     lattice_rows: LatticeLinks | None = None  # the lattice slots of this batch's robots, row by row
     # The last neighbour list and its d_ij, K_ij (see neighbour_terms), kept while it is the same arrays,
-    # the same for the last candidate list of an EdgeSubset, and the last _Edges (see edges).
-    _last: list = field(default_factory=lambda: [None, None, None], repr=False, compare=False)
+    # the same for the last candidate list of an EdgeSubset, the last _Edges (see edges), and the scratch
+    # arrays of a step's edges (see scratch).
+    _last: list = field(default_factory=lambda: [None, None, None, None], repr=False, compare=False)
     derived: _Derived = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -185,10 +187,26 @@ class ControllerConfig:
             return last
         d, K = self.neighbour_terms(p.nb_owner, p.nb_robot, p.nb_subset)
         n_lead, ob = len(self.derived.lead), p.ob_owner
-        edges = _Edges(p.nb_owner, p.nb_robot, ob, d, K, n_lead, n_lead + len(ob), self.d_safe.take(ob),
-                       self.K_obstacle.take(ob))
+        ob_K = self.K_obstacle.take(ob)
+        unlinked = (len(K) - np.count_nonzero(K)) + (len(ob_K) - np.count_nonzero(ob_K))  # lead_K: none are 0
+        edges = _Edges(p.nb_owner, p.nb_robot, ob, d, K, n_lead, n_lead + len(ob), self.d_safe.take(ob), ob_K,
+                       int(unlinked))
         self._last[2] = edges
         return edges
+
+    def scratch(self, n: int, slot: int = 0) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Arrays for a step's n edges (diff (n, 2), dist, q), kept from step to step: no fresh pages each step.
+
+        ``slot`` 1 is a second set (tanh of the linked edges: control_step).
+        """
+        bufs = self._last[3]
+        if bufs is None:
+            bufs = self._last[3] = [None, None]  # two float sets
+        buf = bufs[slot]
+        if buf is None or len(buf[1]) < n:
+            cap = max(n, 16) + n // 4
+            buf = bufs[slot] = (np.empty((cap, 2)), np.empty(cap), np.empty(cap))
+        return buf[0][:n], buf[1][:n], buf[2][:n]
 
     def tiled(self, copies: int) -> "ControllerConfig":
         """The configuration of ``copies`` independent copies of this batch: row c*B + r is row r of copy c.
@@ -204,8 +222,8 @@ class ControllerConfig:
 
         per_row = {f.name: tile(getattr(self, f.name)) for f in fields(self)
                    if f.init and f.name != "robots" and isinstance(getattr(self, f.name), np.ndarray)}
-        return replace(self, robots=np.arange(copies * len(self.robots), dtype=np.intp), _last=[None, None, None],
-                       **per_row)
+        return replace(self, robots=np.arange(copies * len(self.robots), dtype=np.intp),
+                       _last=[None, None, None, None], **per_row)
 
     @classmethod
     def from_scenario(cls, sc: Scenario, robots: IntArray | None = None) -> "ControllerConfig":
@@ -328,10 +346,16 @@ def control_step(cfg: ControllerConfig, mem: ControllerState,
     edges = cfg.edges(p)
     dv = cfg.derived
     b, n = p.size, len(p.nb_owner) + edges.n_extra
-    diff, dist, q = np.empty((n, 2)), np.empty(n), np.empty(n)
+    diff, dist, q = cfg.scratch(n)  # only this step reads them
     k.edge_errors(p.state, p.nb_owner, p.nb_pos, edges.d, dv.lead, dv.lead_target, dv.lead_d,
                   p.ob_owner, p.ob_pos, edges.ob_d, diff, dist, q)
-    np.tanh(q, out=q)  # numpy's own, as the law always had it (see agent.kernel)
+    if edges.unlinked:  # tanh(q) of the edges with a gain only: the others' is never read (agent.kernel)
+        t = cfg.scratch(n - edges.unlinked + 1, 1)[2]  # one more: pick_linked writes before it counts
+        m = k.pick_linked(q, edges.K, dv.lead_K, edges.ob_K, t)
+        np.tanh(t[:m], out=t[:m])  # numpy's own, as the law always had it (see agent.kernel)
+        k.put_linked(q, edges.K, dv.lead_K, edges.ob_K, t)
+    else:
+        np.tanh(q, out=q)
     force, out, flags = np.empty((b, 2)), np.empty((OUTPUTS, b)), np.empty((FLAGS, b), dtype=bool)
     k.control(p.state, p.nb_owner, edges.K, dv.lead, dv.lead_K, p.ob_owner, edges.ob_K, diff, dist, q,
               mem.values, mem.tracking, dv.gains, cfg.use_ddphi, dv.translation_first, cfg.use_safety, cfg.use_escape,

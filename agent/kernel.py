@@ -57,7 +57,7 @@ def _minimum(a: float, b: float) -> float:
 def _wrap(a: float) -> float:
     """agent.controller.wrap_angle of one angle: pi - mod(pi - a, 2 pi), mod as numpy's (npy_divmod)."""
     x = _PI - a
-    m = np.fmod(x, _TWO_PI)
+    m = x if abs(x) < _TWO_PI else np.fmod(x, _TWO_PI)  # fmod(x, y) is x itself where |x| < |y| (NaN: not <)
     if m != 0.0:
         if m < 0.0:
             m += _TWO_PI
@@ -91,6 +91,18 @@ def _wheels(u: float, tau: float, L: float, lim: float, translation_first: bool)
     return _minimum(_maximum(w1, -lim), lim), _minimum(_maximum(w2, -lim), lim), saturated
 
 
+@njit(inline="always")
+def _edge(state, o, px, py, d, one_sided, k, diff, dist, q):
+    """Edge k from robot o to the point (px, py): its vector, length and error q (one-sided: min(|diff| - d, 0))."""
+    dx = px - state[o, 0]
+    dy = py - state[o, 1]
+    diff[k, 0] = dx
+    diff[k, 1] = dy
+    r = math.sqrt(dx * dx + dy * dy)
+    dist[k] = r
+    q[k] = _minimum(r - d, 0.0) if one_sided else r - d
+
+
 def edge_errors(state, nb_owner, nb_pos, nb_d, lead, lead_target, lead_d, ob_owner, ob_pos, ob_d,
                 diff, dist, q):
     """Per edge (neighbours, the leaders' targets, obstacles, in that order): its vector, length and error q.
@@ -102,14 +114,7 @@ def edge_errors(state, nb_owner, nb_pos, nb_d, lead, lead_target, lead_d, ob_own
         owner, pos, d = (nb_owner, nb_pos, nb_d) if group == 0 else (
             (lead, lead_target, lead_d) if group == 1 else (ob_owner, ob_pos, ob_d))
         for i in range(len(owner)):
-            o = owner[i]
-            dx = pos[i, 0] - state[o, 0]
-            dy = pos[i, 1] - state[o, 1]
-            diff[k, 0] = dx
-            diff[k, 1] = dy
-            r = math.sqrt(dx * dx + dy * dy)
-            dist[k] = r
-            q[k] = _minimum(r - d[i], 0.0) if group == 2 else r - d[i]
+            _edge(state, owner[i], pos[i, 0], pos[i, 1], d[i], group == 2, k, diff, dist, q)
             k += 1
 
 
@@ -265,6 +270,42 @@ def control(state, nb_owner, nb_K, lead, lead_K, ob_owner, ob_K, diff, dist, tan
         _law(j, state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags)
 
 
+def pick_linked(q, nb_K, lead_K, ob_K, t):
+    """The q of the edges with a gain (K != 0) into t, in edge order; how many. t has one element more.
+
+    Only their tanh(q) enters the law (see put_linked), so numpy's tanh runs on these alone.
+    Without a branch per edge: each q is written, the count advances where K != 0.
+    """
+    m = 0
+    e = 0
+    for group in range(3):
+        K = nb_K if group == 0 else (lead_K if group == 1 else ob_K)
+        for i in range(len(K)):
+            t[m] = q[e]
+            m += 1 if K[i] != 0.0 else 0
+            e += 1
+    return m
+
+
+def put_linked(q, nb_K, lead_K, ob_K, t):
+    """q of every edge as control reads it: tanh(q) from t (pick_linked's order) where K != 0, else 0 (NaN kept).
+
+    An edge with K = 0 adds K tanh(q) diff / |diff| = +-0 to F (or NaN, where tanh(q) or diff is
+    not finite), which leaves F as it was: 0 in place of tanh(q) gives the same F, bit for bit,
+    and so does a NaN q kept as it is; nothing else reads tanh(q) of such an edge.
+    """
+    m = 0
+    e = 0
+    for group in range(3):
+        K = nb_K if group == 0 else (lead_K if group == 1 else ob_K)
+        for i in range(len(K)):
+            x = q[e]
+            linked = K[i] != 0.0
+            q[e] = t[m] if linked else (0.0 if x == x else x)
+            m += 1 if linked else 0
+            e += 1
+
+
 def law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags):
     """The law of every robot of a batch from given synthesized forces (agent.controller.estimate_heading)."""
     _no_escape(out, flags)
@@ -289,6 +330,8 @@ SIGNATURES = {
     "edge_errors": _sig(_F2, _I1, _F2, _F1, _I1, _F2, _F1, _I1, _F2, _F1, _OF2, _OF1, _OF1),
     "control": _sig(_F2, _I1, _F1, _I1, _F1, _I1, _F1, _F2, _F1, _F1, _F2, _B1, _F2, _BOOL, _BOOL, _BOOL, _BOOL,
                     _FLOAT, _OF2, _OF2, _OB2),
+    "pick_linked": types.intp(_F1, _F1, _F1, _F1, _OF1),
+    "put_linked": _sig(_OF1, _F1, _F1, _F1, _F1),
     "law": _sig(_F2, _F2, _F2, _B1, _F2, _BOOL, _BOOL, _FLOAT, _OF2, _OB2),
     "wheels": _sig(_F1, _F1, _F1, _F1, _BOOL, _OF1, _OF1, _OB1),
     "translation_first": _sig(_F1, _F1, _F1, _F1, _OF1, _OF1),

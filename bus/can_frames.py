@@ -55,6 +55,11 @@ from numpy.typing import ArrayLike
 
 from ..agent.potential import FloatArray
 
+try:  # the ufunc np.clip ends in, without its three Python layers (as plant.motor)
+    from numpy._core.umath import clip as _clip
+except ImportError:  # numpy < 2
+    from numpy.core.umath import clip as _clip
+
 DBC_PATH = Path(__file__).with_name("formation.dbc")
 NODES = 64
 BAUDRATE = 500_000
@@ -375,13 +380,29 @@ def __getattr__(name: str) -> float:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def quantize_force(f: ArrayLike) -> FloatArray:
-    """The force f becomes on the wire (clip to +-FORCE_MAX, cantools encode + decode), bit for bit."""
+@functools.cache
+def _quantum() -> tuple[np.ndarray, np.ndarray, float, float]:
+    """offset and scale of F1 as 0-d float arrays (what numpy makes of them in arithmetic), -FORCE_MAX, FORCE_MAX."""
     conv = _message(COMMAND_BASE + 1).get_signal_by_name("F1").conversion
     top = _force_range()[1]
-    x = np.clip(np.asarray(f, dtype=np.float64), -top, top)
-    # cantools: raw = round((x - offset) / scale) with Python's round (half to even, as np.rint)
-    return np.asarray(np.rint((x - conv.offset) / conv.scale) * conv.scale + conv.offset)
+    return np.array(float(conv.offset)), np.array(float(conv.scale)), -top, top
+
+
+def quantize_force(f: ArrayLike) -> FloatArray:
+    """The force f becomes on the wire (clip to +-FORCE_MAX, cantools encode + decode), bit for bit."""
+    offset, scale, low, top = _quantum()
+    x = np.asarray(f, dtype=np.float64)
+    if x.ndim == 0:
+        x = np.clip(x, low, top)
+        return np.asarray(np.rint((x - offset) / scale) * scale + offset)
+    # cantools: raw = round((x - offset) / scale) with Python's round (half to even, as np.rint); in place
+    x = _clip(x, low, top)  # a new array
+    np.subtract(x, offset, out=x)
+    np.divide(x, scale, out=x)
+    np.rint(x, out=x)
+    np.multiply(x, scale, out=x)
+    np.add(x, offset, out=x)
+    return x
 
 
 def _crc8_table(poly: int) -> tuple[int, ...]:

@@ -13,6 +13,14 @@ from ..agent.potential import FloatArray, IntArray
 DENSE_LIMIT = 64  # below this many robots all pairs are cheaper than a k-d tree
 SKIN = 0.1  # share of the radius added to the cached candidate pairs of NeighbourSearch
 BANDS = 8  # bands of distance from the reach the candidates are kept in (NeighbourSearch)
+_NONE = np.zeros(0, dtype=bool)
+
+
+def _kernel():
+    """The compiled kernels (plant.kernel's with agent.kernel's, agent.compiled)."""
+    from ..agent import controller
+
+    return controller._kernel or controller.load_kernel()
 
 
 def close_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
@@ -131,9 +139,8 @@ class NeighbourSearch:
 
     def update(self, pos: FloatArray) -> bool:
         """Make the candidates valid for ``pos``; True if the tree was (re)built."""
-        if self._ref is not None and self._ref.shape == pos.shape:
-            moved = pos - self._ref
-            moved2 = float(np.max(moved[:, 0] ** 2 + moved[:, 1] ** 2))
+        if self._ref is not None and self._ref.shape == pos.shape and len(pos):
+            moved2 = _kernel().moved_sq(pos, self._ref)  # max over robots of dx^2 + dy^2 (NaN if any is)
             # 0.49, not 0.5: room for rounding in the tree's own distance test.
             if moved2 <= (0.49 * self.skin) ** 2:
                 self._moved = moved2 ** 0.5
@@ -153,18 +160,26 @@ class NeighbourSearch:
             bands = self._bands[reach] = _Bands.of(self._ref_d2, reach, self.skin, self._ci, self._cj)
         return bands
 
-    def within(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
-        """Ordered pairs (i, j) with |r_i - r_j| <= reach (<= radius), sorted; after :meth:`update`."""
+    def _inside(self, pos: FloatArray, reach: float, last: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Which candidates are within ``reach`` (<= radius) at ``pos``, and whether that is ``last``."""
         bands = self._bands_of(reach)
         # Rounding room: distances here are computed to ~1e-16 relative, the margin is 1e-9.
         k = bands.reaching(2.0 * self._moved + 1e-9 * (self.radius + self.skin))
-        inside = bands.inside.copy()
-        inside[bands.index[:k]] = _squared_distances(pos, bands.i[:k], bands.j[:k]) <= reach * reach
+        inside = np.empty_like(bands.inside)
+        # inside = the rebuild's, the first k of the bands checked again: dx^2 + dy^2 <= reach^2 (_squared_distances)
+        same = _kernel().verlet_inside(pos, bands.i, bands.j, bands.index, k, reach * reach, bands.inside, last, inside)
+        return inside, same
+
+    def within(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
+        """Ordered pairs (i, j) with |r_i - r_j| <= reach (<= radius), sorted; after :meth:`update`."""
         last = self._kept.get(reach)
-        if last is not None and np.array_equal(last[0], inside):
+        inside, same = self._inside(pos, reach, _NONE if last is None else last[0])
+        if same:
             return last[1], last[2]  # the same pairs as before: the same arrays (callers cache by them)
-        keep = np.flatnonzero(inside)
-        i, j = self._ci.take(keep), self._cj.take(keep)
+        count = int(np.count_nonzero(inside))
+        out = np.empty((3, count + 1), dtype=np.intp)  # one more: kernel.select writes before it counts
+        _kernel().select(inside, self._ci, self._cj, out[0], out[1], out[2])  # np.flatnonzero(inside), ci, cj by it
+        keep, i, j = out[0, :count], out[1, :count], out[2, :count]
         self._kept[reach] = (inside, i, j, EdgeSubset(self._ci, self._cj, keep))
         return i, j
 
@@ -196,6 +211,15 @@ class NeighbourSearch:
         return n > DENSE_LIMIT and math.isfinite(self.radius) and reach <= self.radius
 
 
+def _rows(pos: FloatArray, index: IntArray) -> FloatArray:
+    """pos[index] of an (N, 2) array, compiled for big fleets (numpy's take costs less below a few hundred rows)."""
+    if len(index) < 512:
+        return pos.take(index, axis=0)  # = pos[index], three times faster for (N, 2)
+    out = np.empty((len(index), 2))
+    _kernel().gather_rows(pos, index, out)
+    return out
+
+
 def obstacle_projections(pos: FloatArray, centers: FloatArray,
                          radii: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Projection of every robot onto every obstacle surface (N, M, 2) and its distance (N, M).
@@ -207,6 +231,17 @@ def obstacle_projections(pos: FloatArray, centers: FloatArray,
     unit = rel / np.where(dist > 0, dist, 1.0)[..., None]
     proj = centers[None, :, :] + radii[None, :, None] * unit
     return proj, np.abs(dist - radii[None, :])
+
+
+def obstacle_points(pos: FloatArray, radius: float, centers: FloatArray,
+                    radii: FloatArray) -> tuple[IntArray, IntArray, FloatArray]:
+    """The obstacle points each robot perceives: (robot, obstacle) with the projection within ``radius``, sorted,
+    and the projections."""
+    if len(centers):
+        proj, gap = obstacle_projections(pos, centers, radii)
+        ob_owner, ob_id = (gap <= radius).nonzero()  # intp, fresh
+        return ob_owner, ob_id, proj[ob_owner, ob_id]
+    return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp), np.zeros((0, 2))
 
 
 def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArray,
@@ -223,19 +258,13 @@ def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArr
     else:
         owner, nb = search.pairs(pos)
         subset = search.subset(radius) if search.covers(n, radius) else None
-    if len(centers):
-        proj, gap = obstacle_projections(pos, centers, radii)
-        ob_owner, ob_id = (gap <= radius).nonzero()  # intp, fresh
-        ob_pos = proj[ob_owner, ob_id]
-    else:
-        ob_owner, ob_id = np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
-        ob_pos = np.zeros((0, 2))
+    ob_owner, ob_id, ob_pos = obstacle_points(pos, radius, centers, radii)
     return PerceptionBatch(
         robots=np.arange(n, dtype=np.intp),
         state=state.copy(),
         nb_owner=owner,
         nb_robot=nb,
-        nb_pos=pos.take(nb, axis=0),  # = pos[nb], three times faster for (N, 2)
+        nb_pos=_rows(pos, nb),
         ob_owner=ob_owner,
         ob_obstacle=ob_id,
         ob_pos=ob_pos,

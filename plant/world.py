@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..agent import controller
 from ..agent.perception import PerceptionBatch
 from ..agent.potential import FloatArray
 from ..bus.scenario import Scenario
@@ -29,6 +30,7 @@ class World:
         self.state = np.zeros((sc.n, 5))
         self.state[:, :3] = sc.initial_poses()
         self.step_index = 0
+        controller.load_kernel()  # the compiled dynamics and sensing: now, not in the first step's deadline
 
     @property
     def time(self) -> float:

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import msgspec
 import numpy as np
 
+from ..agent import controller
 from ..agent.perception import PerceptionBatch
 from ..agent.potential import FloatArray, IntArray
 from ..bus.scenario import Scenario
@@ -45,6 +46,7 @@ class Worlds:
         for w, seed in enumerate(self.seeds):
             self.state[w * self.n:(w + 1) * self.n, :3] = msgspec.structs.replace(sc, seed=seed).initial_poses()
         self.step_index = 0
+        controller.load_kernel()  # the compiled dynamics and sensing: now, not in the first step's deadline
         self._dist: tuple[bytes, FloatArray] | None = None
 
     def _tile(self, per_robot: FloatArray) -> FloatArray:

@@ -65,6 +65,18 @@ def paper_sims(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return out
 
 
+@pytest.fixture(scope="module", params=["aot", "jit"])
+def kernel(request: pytest.FixtureRequest):
+    """The compiled kernels both ways agent.compiled can give them, put where every caller takes them."""
+    from formation.agent import compiled, controller
+
+    module = compiled._load_aot() if request.param == "aot" else compiled._load_jit()
+    saved = controller._kernel
+    controller._kernel = module
+    yield module
+    controller._kernel = saved
+
+
 @pytest.fixture(scope="module")
 def endpoint() -> Iterator[str]:
     """A Zenoh router (the plant's role in a run) on a free loopback port, for a test module's clients."""

@@ -42,6 +42,59 @@ def bare_pass(pos: np.ndarray, i: np.ndarray, j: np.ndarray, steps: int, dt: flo
     return steps / (time.perf_counter() - t0)
 
 
+_COMPILED_PASS = None
+
+
+def _compiled_pass():
+    """The two compiled loops of :func:`compiled_pass` (numba's JIT, here in the bench's own process)."""
+    global _COMPILED_PASS
+    if _COMPILED_PASS is None:
+        from numba import njit
+
+        @njit(cache=False, error_model="numpy")
+        def errors(state, i, j, d0, dx, dy, q):  # gather and distance per edge; q = |diff| - d0
+            for k in range(len(i)):
+                a, b = i[k], j[k]
+                x = state[b, 0] - state[a, 0]
+                y = state[b, 1] - state[a, 1]
+                dx[k], dy[k] = x, y
+                q[k] = np.sqrt(x * x + y * y) - d0[k]
+
+        @njit(cache=False, error_model="numpy")
+        def update(state, i, dx, dy, q, dt, force):  # force sum per robot, then the update
+            force[:] = 0.0
+            for k in range(len(i)):
+                s = q[k] / (dx[k] * dx[k] + dy[k] * dy[k]) ** 0.5
+                force[i[k], 0] += s * dx[k]
+                force[i[k], 1] += s * dy[k]
+            for r in range(len(state)):
+                fx, fy = force[r, 0], force[r, 1]
+                state[r, 3] += dt * np.sqrt(fx * fx + fy * fy)
+                state[r, 0] += (dt * 1e-3) * fx
+                state[r, 1] += (dt * 1e-3) * fy
+
+        _COMPILED_PASS = errors, update
+    return _COMPILED_PASS
+
+
+def compiled_pass(pos: np.ndarray, i: np.ndarray, j: np.ndarray, steps: int, dt: float = DT) -> float:
+    """Steps/s of :func:`bare_pass`'s minimum compiled: one loop over the edges (gather, distance), numpy's tanh
+    (the law's), one loop summing the forces and updating the robots; no temporaries. The sim's floor."""
+    errors, update = _compiled_pass()
+    n, e = len(pos), len(i)
+    state = np.zeros((n, 5))
+    state[:, :2] = pos
+    d0, dx, dy, q, force = np.ones(e), np.empty(e), np.empty(e), np.empty(e), np.empty((n, 2))
+    errors(state, i, j, d0, dx, dy, q)  # compiled before the clock starts
+    update(state.copy(), i, dx, dy, q, dt, force)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        errors(state, i, j, d0, dx, dy, q)
+        np.tanh(q, out=q)
+        update(state, i, dx, dy, q, dt, force)
+    return steps / (time.perf_counter() - t0)
+
+
 def _maxrss_mb() -> float:
     """Peak resident set size of this process so far, MB."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -53,7 +106,11 @@ def _rss_mb() -> float:
 
 
 def scale_run(robots: int, steps: int, repeats: int = 3, profile_steps: int = 0) -> dict:
-    """In this (fresh) process: steps/s and peak RSS of ``formation sim`` with nothing recorded, and the bare pass.
+    """In this (fresh) process: steps/s and peak RSS of ``formation sim`` with nothing recorded, and the bare passes.
+
+    The rate counts the steps after a run's first (its set-up, with the neighbour list and the
+    edge constants, is ``setup_s``); the baseline is the compiled minimum pass, and the numpy
+    pass the sim was measured against before (issue 19) is in the detail.
 
     ``repeats`` runs of ``steps`` steps each, alternating with the bare pass of the same
     length, so that both see the same moments of a shared machine; the medians count.
@@ -67,6 +124,8 @@ def scale_run(robots: int, steps: int, repeats: int = 3, profile_steps: int = 0)
     database()
     sc = lattice_scenario(robots, steps)
     run_sim(lattice_scenario(robots, 2), None, record="none")  # warm: first-call costs out of the timing
+    one = np.zeros(1, dtype=np.intp)
+    compiled_pass(np.array([[0.0, 0.0], [1.0, 0.0]]), one, one + 1, 1)  # the baseline's JIT, before base_rss
     base_rss = _rss_mb()
     tracemalloc.start()  # what numpy and Python allocate during a short run (slower: not timed)
     run_sim(lattice_scenario(robots, 5), None, record="none")
@@ -75,18 +134,24 @@ def scale_run(robots: int, steps: int, repeats: int = 3, profile_steps: int = 0)
     world = World(sc)
     p = world.sense()
     pos = world.state[:, :2].copy()
-    sim_rates, bare_rates, walls, rebuilds = [], [], [], []
+    sim_rates, bare_rates, numpy_rates, walls, setups, rebuilds = [], [], [], [], [], []
     for _ in range(repeats):
+        stamps: list[float] = []
         t0 = time.perf_counter()
-        final = run_sim(sc, None, record="none")
+        final = run_sim(sc, None, record="none", progress=lambda k: stamps.append(time.perf_counter()))
         walls.append(time.perf_counter() - t0)
-        sim_rates.append((sc.steps + 1) / walls[-1])
+        # the steps after the first: the run's set-up (world, neighbour list, edge constants) and first step apart
+        sim_rates.append(sc.steps / (stamps[-1] - stamps[0]))
+        setups.append(stamps[0] - t0)
         rebuilds.append(final.search.rebuilds)
-        bare_rates.append(bare_pass(pos, p.nb_owner, p.nb_robot, sc.steps + 1))
+        bare_rates.append(compiled_pass(pos, p.nb_owner, p.nb_robot, sc.steps + 1))
+        numpy_rates.append(bare_pass(pos, p.nb_owner, p.nb_robot, sc.steps + 1))
     peak_rss = _maxrss_mb()
     out = {"robots": robots, "steps": sc.steps + 1, "repeats": repeats, "wall_s": float(np.median(walls)),
+           "setup_s": float(np.median(setups)),
            "steps_per_s": float(np.median(sim_rates)), "steps_per_s_all": sim_rates,
            "bare_steps_per_s": float(np.median(bare_rates)), "bare_steps_per_s_all": bare_rates,
+           "numpy_pass_steps_per_s": float(np.median(numpy_rates)), "numpy_pass_steps_per_s_all": numpy_rates,
            "edges": int(len(p.nb_owner)), "rss_base_mb": base_rss, "rss_peak_mb": peak_rss,
            "traced_peak_mb": traced_peak,
            "neighbour_rebuilds": rebuilds[-1], "profile": None}
@@ -129,18 +194,19 @@ class ScaleBench(BenchBase):
             if proc.returncode != 0:
                 raise RuntimeError(f"scale {n}: {proc.stderr[-800:]}")
             runs.append(_json_line(proc.stdout))
-        goals = {1000: 1000.0, 10000: 200.0}
+        goals = {1000: 6000.0, 10000: 1000.0, 100000: 100.0}  # issue 19
         small = runs[0]
         for r in runs:
             n = r["robots"]
             goal = goals.get(n)
             self.figures.append(Figure(
                 "scale", f"sim steps/s, {n} robots", r["steps_per_s"], "steps/s",
-                "bare numpy pass, same robots and edges", r["bare_steps_per_s"],
+                "compiled minimum pass, same robots and edges", r["bare_steps_per_s"],
                 goal=f">= {goal:.0f} steps/s ({goal * DT:.0f}x real time)" if goal else None,
                 met=(r["steps_per_s"] >= goal) if goal else None,
-                detail={k: r[k] for k in ("steps", "repeats", "wall_s", "edges", "steps_per_s_all",
-                                          "bare_steps_per_s_all", "neighbour_rebuilds")} | {
+                detail={k: r.get(k) for k in ("steps", "repeats", "wall_s", "setup_s", "edges", "steps_per_s_all",
+                                          "bare_steps_per_s_all", "numpy_pass_steps_per_s",
+                                          "numpy_pass_steps_per_s_all", "neighbour_rebuilds")} | {
                     "real_time_factor": r["steps_per_s"] * DT}))
             per_robot = (1.0 / r["steps_per_s"]) / n
             per_robot_small = (1.0 / small["steps_per_s"]) / small["robots"]
@@ -148,8 +214,13 @@ class ScaleBench(BenchBase):
                 "scale", f"cost per robot-step, {n} robots", per_robot * 1e6, "us",
                 f"cost per robot-step, {small['robots']} robots", per_robot_small * 1e6))
             self.figures.append(Figure(
+                "scale", f"sim against the bare numpy pass, {n} robots", r["steps_per_s"], "steps/s",
+                "bare numpy pass, same robots and edges", r["numpy_pass_steps_per_s"],
+                goal="faster (ratio > 1)", met=r["steps_per_s"] > r["numpy_pass_steps_per_s"]))
+            self.figures.append(Figure(
                 "scale", f"peak RSS, {n} robots", r["rss_peak_mb"], "MB",
                 "RSS after imports and a 2-step warm-up, same process", r["rss_base_mb"],
+                goal="< 2048 MB" if n >= 100000 else None, met=(r["rss_peak_mb"] < 2048) if n >= 100000 else None,
                 detail={"increment_mb": r["rss_peak_mb"] - r["rss_base_mb"],
                         "traced_peak_mb": r["traced_peak_mb"], "dense_matrix_mb": 8.0 * n * n / 2**20}))
         ns = [r["robots"] for r in runs]
@@ -157,13 +228,13 @@ class ScaleBench(BenchBase):
         b_bare = fit_exponent(ns, [1.0 / r["bare_steps_per_s"] for r in runs])
         if b is not None:
             self.figures.append(Figure("scale", f"cost exponent b (time/step ~ N^b), N = {ns[0]}..{ns[-1]}", b, "",
-                                       "same fit of the bare numpy pass", b_bare,
+                                       "same fit of the compiled minimum pass", b_bare,
                                        goal="<= ~1 (O(N log N) at most)", met=b < 1.2))
         if len(runs) > 2:  # the asymptotic growth, past the fixed per-step overhead of small fleets
             last = runs[-2:]
             b2 = fit_exponent([r["robots"] for r in last], [1.0 / r["steps_per_s"] for r in last])
             b2_bare = fit_exponent([r["robots"] for r in last], [1.0 / r["bare_steps_per_s"] for r in last])
             self.figures.append(Figure("scale", f"cost exponent b, N = {last[0]['robots']}..{last[1]['robots']}",
-                                       b2, "", "same fit of the bare numpy pass", b2_bare,
+                                       b2, "", "same fit of the compiled minimum pass", b2_bare,
                                        goal="<= ~1 (O(N log N) at most)", met=b2 is not None and b2 < 1.2))
         self.extra["scale"] = {"runs": runs, "profile": runs[-1].get("profile")}

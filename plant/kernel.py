@@ -1,0 +1,118 @@
+"""The plant's per-step arithmetic compiled with numba: RK4 of Eq. 1 and the Verlet list's distance checks.
+
+Compiled into the same extension module as the control law (agent.kernel, agent.compiled
+builds both), so the plant process, ``formation sim`` and the batched sweep run this one
+code. Every value is what the numpy code it replaced gave, bit for bit: the same
+operations on the same numbers in the same order (products and sums one at a time, no
+fused multiply-add, libm's ``cos`` and ``sin``; tests/test_plant_bits.py and
+tests/test_plant_kernel.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import types
+
+_F1, _F2 = types.Array(types.float64, 1, "A", readonly=True), types.Array(types.float64, 2, "A", readonly=True)
+_I1 = types.Array(types.intp, 1, "A", readonly=True)
+_B1 = types.Array(types.boolean, 1, "A", readonly=True)
+_OF2, _OB1 = types.Array(types.float64, 2, "A"), types.Array(types.boolean, 1, "A")
+_OI1 = types.Array(types.intp, 1, "A")
+
+
+def rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
+    """plant.dynamics.step into ``out``: classical RK4 under held wheel forces, robot by robot.
+
+    Stage s's state is theta, v, omega of the start plus c_s times stage s-1's derivative
+    (omega, a, alpha); x and y enter no stage. The increments are (k1 + 2 k2 + 2 k3 + k4),
+    summed left to right, times dt / 6.
+    """
+    half, full, sixth = 0.5 * dt, dt, dt / 6.0
+    for i in range(len(state)):
+        u = f1[i] + f2[i]
+        tau = wheel_base[i] * (f1[i] - f2[i])
+        a = u / mass[i]
+        alpha = tau / inertia[i]
+        th, v, om = state[i, 2], state[i, 3], state[i, 4]
+        th2, v2, om2 = th + half * om, v + half * a, om + half * alpha
+        th3, v3, om3 = th + half * om2, v + half * a, om + half * alpha
+        th4, v4, om4 = th + full * om3, v + full * a, om + full * alpha
+        dx = v * math.cos(th) + (v2 * math.cos(th2)) * 2.0
+        dx = dx + (v3 * math.cos(th3)) * 2.0
+        dx = dx + v4 * math.cos(th4)
+        dy = v * math.sin(th) + (v2 * math.sin(th2)) * 2.0
+        dy = dy + (v3 * math.sin(th3)) * 2.0
+        dy = dy + v4 * math.sin(th4)
+        dth = ((om + om2 * 2.0) + om3 * 2.0) + om4
+        dv = ((a + a * 2.0) + a * 2.0) + a
+        dom = ((alpha + alpha * 2.0) + alpha * 2.0) + alpha
+        out[i, 0] = state[i, 0] + dx * sixth
+        out[i, 1] = state[i, 1] + dy * sixth
+        out[i, 2] = th + dth * sixth
+        out[i, 3] = v + dv * sixth
+        out[i, 4] = om + dom * sixth
+
+
+def moved_sq(pos, ref):
+    """The largest dx^2 + dy^2 of a robot from ``ref`` to ``pos`` (NaN if any is NaN, as numpy.max)."""
+    top = -math.inf
+    for r in range(len(pos)):
+        dx = pos[r, 0] - ref[r, 0]
+        dy = pos[r, 1] - ref[r, 1]
+        d2 = dx * dx + dy * dy
+        if d2 != d2:
+            return d2
+        if d2 > top:
+            top = d2
+    return top
+
+
+def verlet_inside(pos, i, j, index, count, reach_sq, base, last, out):
+    """``out`` = ``base`` with ``out[index[t]]`` = (|pos[j[t]] - pos[i[t]]|^2 <= reach_sq) for t < count;
+    whether ``out`` equals ``last`` (of the same length)."""
+    n = len(base)
+    for t in range(n):
+        out[t] = base[t]
+    for t in range(count):
+        dx = pos[j[t], 0] - pos[i[t], 0]
+        dy = pos[j[t], 1] - pos[i[t], 1]
+        out[index[t]] = dx * dx + dy * dy <= reach_sq
+    if len(last) != n:
+        return False
+    for t in range(n):
+        if out[t] != last[t]:
+            return False
+    return True
+
+
+def select(inside, ci, cj, keep, i, j):
+    """The candidates inside, in order: their indices into ``keep``, their pairs into ``i``, ``j``.
+
+    Written without a branch (each candidate is written, the count advances if it is inside):
+    the outputs need one element more than there are candidates inside.
+    """
+    m = 0
+    for t in range(len(inside)):
+        keep[m] = t
+        i[m] = ci[t]
+        j[m] = cj[t]
+        m += 1 if inside[t] else 0
+
+
+def gather_rows(pos, index, out):
+    """out[t] = pos[index[t]] of an (N, 2) array (numpy's pos.take(index, axis=0))."""
+    for t in range(len(index)):
+        r = index[t]
+        out[t, 0] = pos[r, 0]
+        out[t, 1] = pos[r, 1]
+
+
+# The entry points and the one set of argument types each is compiled for (agent.compiled).
+SIGNATURES = {
+    "rk4": types.void(_F2, _F1, _F1, types.float64, _F1, _F1, _F1, _OF2),
+    "moved_sq": types.float64(_F2, _F2),
+    "verlet_inside": types.boolean(_F2, _I1, _I1, _I1, types.intp, types.float64, _B1, _B1, _OB1),
+    "select": types.void(_B1, _I1, _I1, _OI1, _OI1, _OI1),
+    "gather_rows": types.void(_F2, _I1, _OF2),
+}

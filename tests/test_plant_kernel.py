@@ -1,0 +1,122 @@
+"""The plant's compiled kernels (plant.kernel) give the bits of a plain numpy reference on random inputs.
+
+The references are the numpy code the kernels replaced: RK4 of Eq. 1 as whole-array
+operations, the Verlet list's largest displacement and its distance test. Both ways of
+running the kernels (agent.compiled: the ahead-of-time module, numba's JIT) are checked,
+on random states and on the edge cases: no robot, one robot, robots at the same point,
+robots exactly at the sensing radius, NaN and infinite values.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from formation.plant import dynamics, sensing
+
+
+def reference_step(state, f1, f2, dt, mass, inertia, wheel_base):
+    """RK4 as numpy did it before plant.kernel: stage by stage over every robot at once."""
+    u, tau = f1 + f2, wheel_base * (f1 - f2)
+    a, alpha = u / mass, tau / inertia
+    th, v, om = state[:, 2], state[:, 3], state[:, 4]
+    stages = [(th, v, om)]
+    for c in (0.5 * dt, 0.5 * dt, dt):
+        stages.append((th + c * stages[-1][2], v + c * a, om + c * alpha))
+    k = [np.stack([vs * np.cos(ts), vs * np.sin(ts), oms, np.broadcast_to(a, vs.shape),
+                   np.broadcast_to(alpha, vs.shape)]) for ts, vs, oms in stages]
+    acc = k[0] + k[1] * 2.0
+    acc = acc + k[2] * 2.0
+    acc = acc + k[3]
+    return state + (acc * (dt / 6.0)).T
+
+
+def _bits(a: np.ndarray) -> bytes:
+    return np.ascontiguousarray(a).tobytes()
+
+
+finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
+odd = st.one_of(finite, st.sampled_from([0.0, -0.0, np.inf, -np.inf, -np.nan, 1e300, -1e-300, 5e-324]))
+
+
+@settings(max_examples=150, deadline=None)
+@given(n=st.integers(0, 40), data=st.data(), dt=st.sampled_from([0.005, 0.1, 1.7]),
+       special=st.booleans())
+def test_rk4_gives_the_bits_of_the_numpy_reference(kernel, n: int, data, dt: float, special: bool) -> None:
+    el = odd if special else finite
+    state = data.draw(hnp.arrays(np.float64, (n, 5), elements=el))
+    f1, f2 = (data.draw(hnp.arrays(np.float64, n, elements=el)) for _ in range(2))
+    mass, inertia, base = (data.draw(hnp.arrays(np.float64, n, elements=st.floats(0.05, 5.0))) for _ in range(3))
+    with np.errstate(all="ignore"):
+        want = reference_step(state, f1, f2, dt, mass, inertia, base)
+        got = dynamics.step(state, f1, f2, dt, mass, inertia, base)
+    assert got.shape == want.shape and got.dtype == want.dtype
+    if special:  # NaNs of several payloads: which one an operation returns is no result of the law's
+        want, got = np.where(np.isnan(want), np.nan, want), np.where(np.isnan(got), np.nan, got)
+    assert _bits(got) == _bits(want)
+
+
+def test_rk4_takes_any_layout_and_scalar_parameters(kernel) -> None:
+    rng = np.random.default_rng(4)
+    state = np.asfortranarray(rng.normal(size=(7, 5)))
+    f1, f2 = rng.normal(size=14)[::2], rng.normal(size=7)
+    want = reference_step(np.ascontiguousarray(state), f1.copy(), f2, 0.005, np.full(7, 1.5), np.full(7, 0.3),
+                          np.full(7, 0.5))
+    assert _bits(dynamics.step(state, f1, f2, 0.005, 1.5, 0.3, np.float64(0.5))) == _bits(want)
+
+
+@settings(max_examples=150, deadline=None)
+@given(n=st.integers(1, 30), data=st.data(), nan=st.booleans())
+def test_moved_sq_is_numpys_largest_displacement(kernel, n: int, data, nan: bool) -> None:
+    pos = data.draw(hnp.arrays(np.float64, (n, 2), elements=finite))
+    ref = data.draw(hnp.arrays(np.float64, (n, 2), elements=finite))
+    if nan:
+        pos[data.draw(st.integers(0, n - 1)), data.draw(st.integers(0, 1))] = np.nan
+    moved = pos - ref
+    want = float(np.max(moved[:, 0] ** 2 + moved[:, 1] ** 2))
+    got = kernel.moved_sq(pos, ref)
+    assert np.float64(got).tobytes() == np.float64(want).tobytes() or (np.isnan(got) and np.isnan(want))
+
+
+@settings(max_examples=200, deadline=None)
+@given(n=st.integers(1, 25), data=st.data(), reach=st.sampled_from([0.0, 0.5, 1.0, 2.0]))
+def test_verlet_inside_is_the_numpy_distance_test(kernel, n: int, data, reach: float) -> None:
+    # positions on a 0.5 grid: robots at the same point and exactly at the reach, besides random ones
+    grid = st.integers(-4, 4).map(lambda k: 0.5 * k)
+    pos = data.draw(hnp.arrays(np.float64, (n, 2), elements=st.one_of(grid, finite.map(lambda x: x / 300.0))))
+    pairs = [(a, b) for a in range(n) for b in range(n) if a != b]
+    ci = np.array([a for a, _ in pairs], dtype=np.intp)
+    cj = np.array([b for _, b in pairs], dtype=np.intp)
+    c = len(ci)
+    base = data.draw(hnp.arrays(np.bool_, c))
+    order = np.array(data.draw(st.permutations(range(c))), dtype=np.intp).reshape(-1)
+    count = data.draw(st.integers(0, c))
+    i, j = ci.take(order), cj.take(order)
+    want = base.copy()
+    want[order[:count]] = sensing._squared_distances(pos, i[:count], j[:count]) <= reach * reach
+    for last in (want.copy(), ~want, np.zeros(0, dtype=bool)):
+        out = np.empty(c, dtype=bool)
+        same = kernel.verlet_inside(pos, i, j, order, count, reach * reach, base, last, out)
+        assert np.array_equal(out, want)
+        assert same == (len(last) == c and np.array_equal(last, want))
+
+
+@pytest.mark.parametrize("n", [65, 300])
+def test_neighbour_search_equals_close_pairs_at_the_radius_and_at_one_point(kernel, n: int) -> None:
+    """Robots on a unit grid sensing 2.0 (pairs exactly at the radius), some at one point, moving a little."""
+    side = int(np.ceil(np.sqrt(n)))
+    g = np.arange(n)
+    pos = np.stack([g % side, g // side], axis=1).astype(float)
+    pos[1] = pos[0]
+    pos[5] = pos[0]
+    search = sensing.NeighbourSearch(2.0)
+    rng = np.random.default_rng(n)
+    for step in range(30):
+        i, j = search.pairs(pos)
+        want = sensing.close_pairs(pos, 2.0)
+        assert np.array_equal(i, want[0]) and np.array_equal(j, want[1]), step
+        pos = pos + rng.normal(scale=0.004, size=pos.shape) * (g % 3 == 0)[:, None]
+    assert search.rebuilds >= 1
