@@ -55,10 +55,10 @@ from numpy.typing import ArrayLike
 
 from ..agent.potential import FloatArray
 
-try:  # the ufunc np.clip ends in, without its three Python layers (as plant.motor)
-    from numpy._core.umath import clip as _clip
+try:  # the ufunc np.clip ends in, without its three Python layers (2 us a call); plant.motor's too
+    from numpy._core.umath import clip as fast_clip
 except ImportError:  # numpy < 2
-    from numpy.core.umath import clip as _clip
+    from numpy.core.umath import clip as fast_clip
 
 DBC_PATH = Path(__file__).with_name("formation.dbc")
 NODES = 64
@@ -396,7 +396,7 @@ def quantize_force(f: ArrayLike) -> FloatArray:
         x = np.clip(x, low, top)
         return np.asarray(np.rint((x - offset) / scale) * scale + offset)
     # cantools: raw = round((x - offset) / scale) with Python's round (half to even, as np.rint); in place
-    x = _clip(x, low, top)  # a new array
+    x = fast_clip(x, low, top)  # a new array
     np.subtract(x, offset, out=x)
     np.divide(x, scale, out=x)
     np.rint(x, out=x)

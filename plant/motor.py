@@ -26,20 +26,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..agent.potential import FloatArray
-from ..bus.can_frames import Fault, FrameError, WheelCommand, decode_frame, node_of, status_frame
+from ..bus.can_frames import Fault, FrameError, WheelCommand, decode_frame, fast_clip, node_of, status_frame
 from ..bus.rejections import Rejections
 
-
-try:  # the ufunc np.clip ends in, without its three Python layers (2 us a call)
-    from numpy._core.umath import clip as _clip
-except ImportError:  # numpy < 2
-    from numpy.core.umath import clip as _clip
 
 
 def apply(f1: FloatArray, f2: FloatArray, limit: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Applied wheel forces: the received ones, clipped to the driver's limit."""
     low = -limit
-    return _clip(f1, low, limit), _clip(f2, low, limit)
+    return fast_clip(f1, low, limit), fast_clip(f2, low, limit)
 
 
 _FAULT_OF_REJECTION: dict[str, Fault] = {
@@ -160,7 +155,7 @@ class DriverBank:
         code[1] = self.enable
         on = fresh & self.enable
         limit = self.force_limit
-        f1, f2 = _clip(np.where(on, self._forces, 0.0), -limit, limit)  # apply, to both wheels in one call
+        f1, f2 = fast_clip(np.where(on, self._forces, 0.0), -limit, limit)  # apply, to both wheels in one call
         beyond = np.abs(self._forces) > limit
         np.logical_or(beyond[0], beyond[1], out=code[2])
         faults = self.events | _FAULT_CODES.take(np.packbits(code, axis=0, bitorder="little")[0])

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import fcntl
-import os
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
@@ -44,7 +43,7 @@ PAPER_SCENARIOS = ("formation", "flocking", "obstacle")
 
 
 @pytest.fixture(scope="session")
-def paper_sims(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def paper_sims(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """``formation sim`` of the paper's three scenarios as shipped (report and plots), once per run.
 
     Read only: the experiments check them, the distributed tests compare their runs to them.
@@ -53,9 +52,7 @@ def paper_sims(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """
     from formation.tools.cli import main
 
-    root = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        root = root.parent  # this run's, above each worker's popen-gwN
+    root = _shared_dir(request.config) or tmp_path_factory.getbasetemp()
     out = {name: root / f"paper-sim-{name}" for name in PAPER_SCENARIOS}
     with open(root / "paper-sims.lock", "a+") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
@@ -122,7 +119,8 @@ def pytest_configure(config: pytest.Config) -> None:
         "markers", "container: builds the project image and runs containers on a private dockerd "
         "(tests/test_containers.py); FORMATION_REQUIRE_CONTAINERS=1 makes it fail instead of skip")
     config.addinivalue_line(
-        "markers", "quiet: timing-sensitive (realtime, deadlines, benches): runs last, with no other test beside it")
+        "markers", "quiet: timing-sensitive (realtime, deadlines, benches): runs after its module's other "
+        "tests, with no other test beside it")
     config.addinivalue_line(
         "markers", "slow: more than ~5 s: starts processes, containers, a user-mode Linux kernel, or long "
         "simulations; `-m 'not slow'` is the quick loop (set in pytest_collection_modifyitems below)")
@@ -205,7 +203,7 @@ def _is_slow(item: pytest.Item) -> bool:
 # guests or its container engine are one at a time. A quiet test measures or asserts timing that load changes
 # (realtime runs at 5 ms, deadlines of 2 s, benches): it holds the machine alone, through a
 # reader-writer lock on files the workers share, which every other test holds shared.
-# Names as in SLOW_TESTS; more are marked `quiet` where they are defined.
+# Names as in SLOW_TESTS.
 QUIET_TESTS = {
     "tests/test_distributed.py::test_realtime_reaches_the_sim_outcome",
     "tests/test_bench.py::test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_round_trip",
@@ -252,12 +250,17 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     items.sort(key=rank)
 
 
-def _lock_files(config: pytest.Config) -> tuple[Path, Path] | None:
-    """The reader-writer lock's two files, shared by the workers of this run; None without xdist."""
+def _shared_dir(config: pytest.Config) -> Path | None:
+    """The directory the workers of this run share (above each one's popen-gwN); None without xdist."""
     if not hasattr(config, "workerinput"):
         return None
-    where = config._tmp_path_factory.getbasetemp().parent  # the run's, above each worker's popen-gwN
-    return where / "quiet.turnstile", where / "quiet.machine"
+    return config._tmp_path_factory.getbasetemp().parent
+
+
+def _lock_files(config: pytest.Config) -> tuple[Path, Path] | None:
+    """The reader-writer lock's two files, shared by the workers of this run; None without xdist."""
+    where = _shared_dir(config)
+    return None if where is None else (where / "quiet.turnstile", where / "quiet.machine")
 
 
 @pytest.hookimpl(hookwrapper=True)

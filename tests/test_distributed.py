@@ -83,8 +83,9 @@ def test_lockstep_equals_sim(name: str, paper_sims: dict[str, Path], tmp_path: P
     window = LOCKSTEP_WINDOW[name]
     report = _run(name, tmp_path, "--mode", "lockstep", *(["--set", f"duration={window}"] if window else []))
     _no_children_left()
+    rec = Recording(tmp_path)
     a, b = _truth(tmp_path), _truth(paper_sims[name])
-    assert len(a) == Recording(tmp_path).scenario.steps + 1, "every step recorded"
+    assert len(a) == rec.scenario.steps + 1, "every step recorded"
     b = b[:len(a)]  # the sim's first steps: a shorter run is the same run, stopped earlier
     assert a.shape == b.shape
     assert np.abs(a[..., :2] - b[..., :2]).max() <= 1e-9
@@ -92,11 +93,10 @@ def test_lockstep_equals_sim(name: str, paper_sims: dict[str, Path], tmp_path: P
     if window is None:
         assert report["outcome"] == json.loads((paper_sims[name] / "report.json").read_text())["outcome"]
     if name == "obstacle":  # robot centre to obstacle surface, as the perception's projection has it
-        sc = Recording(tmp_path).scenario
+        sc = rec.scenario
         (ox, oy), radius = sc.obstacles[0].center, sc.obstacles[0].radius
         gap = np.hypot(a[..., 0] - ox, a[..., 1] - oy) - radius
         assert gap.min() < sc.gains.d_safe, "the window reaches the obstacle's repulsion"
-    rec = Recording(tmp_path)
     assert any(t.startswith("can/") for t in rec.topics), "CAN frames are recorded"
     stats = [r.message for r in rec.messages(["plant/stats"])]
     assert len(stats) == 1 and all(r.timeouts == 0 for r in stats[0].robots)

@@ -74,8 +74,8 @@ def test_a_damaged_chunk_is_skipped_and_the_copy_goes_on(finished: Path, tmp_pat
     r = recover(bad, tmp_path / "out.mcap")
     assert not r.complete and "cut off" in r.stopped and r.bytes_read > pos, "on past the damage, up to the cut"
     assert len(r.skipped) == 1 and f"chunk at byte {mid.chunk_start_offset}" in r.skipped[0]
-    got = _messages(tmp_path / "out.mcap")
-    assert set(got) <= set(_messages(finished))
+    got, want = _messages(tmp_path / "out.mcap"), _messages(finished)
+    assert set(got) <= set(want)
     assert not [m for m in got if mid.message_start_time < m[1] < mid.message_end_time]
     # The complete chunks between the damage and the cut are kept (4 s: 4 chunks here, or more where the
     # flush clock, 0.5 s of wall time, found the machine slow): every message of their times but those
@@ -83,7 +83,7 @@ def test_a_damaged_chunk_is_skipped_and_the_copy_goes_on(finished: Path, tmp_pat
     def during(t: int, c) -> bool:
         return c.message_start_time <= t <= c.message_end_time
 
-    between = [m for m in _messages(finished) if any(during(m[1], c) for c in chunks[2:-1])
+    between = [m for m in want if any(during(m[1], c) for c in chunks[2:-1])
                and not during(m[1], mid) and not during(m[1], last)]
     assert (between or len(chunks) == 3) and set(between) <= set(got)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import resource
 import subprocess
@@ -42,39 +43,34 @@ def bare_pass(pos: np.ndarray, i: np.ndarray, j: np.ndarray, steps: int, dt: flo
     return steps / (time.perf_counter() - t0)
 
 
-_COMPILED_PASS = None
-
-
+@functools.cache  # compiled once per process
 def _compiled_pass():
     """The two compiled loops of :func:`compiled_pass` (numba's JIT, here in the bench's own process)."""
-    global _COMPILED_PASS
-    if _COMPILED_PASS is None:
-        from numba import njit
+    from numba import njit
 
-        @njit(cache=False, error_model="numpy")
-        def errors(state, i, j, d0, dx, dy, q):  # gather and distance per edge; q = |diff| - d0
-            for k in range(len(i)):
-                a, b = i[k], j[k]
-                x = state[b, 0] - state[a, 0]
-                y = state[b, 1] - state[a, 1]
-                dx[k], dy[k] = x, y
-                q[k] = np.sqrt(x * x + y * y) - d0[k]
+    @njit(cache=False, error_model="numpy")
+    def errors(state, i, j, d0, dx, dy, q):  # gather and distance per edge; q = |diff| - d0
+        for k in range(len(i)):
+            a, b = i[k], j[k]
+            x = state[b, 0] - state[a, 0]
+            y = state[b, 1] - state[a, 1]
+            dx[k], dy[k] = x, y
+            q[k] = np.sqrt(x * x + y * y) - d0[k]
 
-        @njit(cache=False, error_model="numpy")
-        def update(state, i, dx, dy, q, dt, force):  # force sum per robot, then the update
-            force[:] = 0.0
-            for k in range(len(i)):
-                s = q[k] / (dx[k] * dx[k] + dy[k] * dy[k]) ** 0.5
-                force[i[k], 0] += s * dx[k]
-                force[i[k], 1] += s * dy[k]
-            for r in range(len(state)):
-                fx, fy = force[r, 0], force[r, 1]
-                state[r, 3] += dt * np.sqrt(fx * fx + fy * fy)
-                state[r, 0] += (dt * 1e-3) * fx
-                state[r, 1] += (dt * 1e-3) * fy
+    @njit(cache=False, error_model="numpy")
+    def update(state, i, dx, dy, q, dt, force):  # force sum per robot, then the update
+        force[:] = 0.0
+        for k in range(len(i)):
+            s = q[k] / (dx[k] * dx[k] + dy[k] * dy[k]) ** 0.5
+            force[i[k], 0] += s * dx[k]
+            force[i[k], 1] += s * dy[k]
+        for r in range(len(state)):
+            fx, fy = force[r, 0], force[r, 1]
+            state[r, 3] += dt * np.sqrt(fx * fx + fy * fy)
+            state[r, 0] += (dt * 1e-3) * fx
+            state[r, 1] += (dt * 1e-3) * fy
 
-        _COMPILED_PASS = errors, update
-    return _COMPILED_PASS
+    return errors, update
 
 
 def compiled_pass(pos: np.ndarray, i: np.ndarray, j: np.ndarray, steps: int, dt: float = DT) -> float:
