@@ -233,6 +233,19 @@ def test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_ro
     assert detail["pairs"] == 1 and detail["total_all"] == [cpu["total"]] and len(detail["ratio_all"]) == 1
 
 
+def test_every_profiled_method_exists() -> None:
+    """`formation bench --profile` wraps these by name: a renamed method made the profiled plant exit at start."""
+    import importlib
+
+    from formation.tools.bench.lockstep import PROFILE_TARGETS
+
+    for process, targets in PROFILE_TARGETS.items():
+        for target in targets.split(","):
+            module, _, qual = target.partition(":")
+            cls, _, meth = qual.partition(".")
+            assert callable(getattr(getattr(importlib.import_module(module), cls), meth, None)), (process, target)
+
+
 @pytest.mark.distributed
 def test_bench_live_quick_compares_realtime_with_and_without_a_live_view(tmp_path: Path) -> None:
     out = tmp_path / "bench.json"

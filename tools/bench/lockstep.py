@@ -178,7 +178,7 @@ def bare_driver(listen: str, run: str, robots: int, steps: int, mode: str, dt: f
 # What is profiled of each process: its per-step work, in every thread it runs on, not its boot.
 PROFILE_TARGETS = {
     "plant": "formation.plant.runtime:Plant._lockstep,formation.plant.runtime:Plant._realtime,"
-             "formation.plant.runtime:Plant._can_reader",
+             "formation.bus.zenoh_can:ZenohCanBus._on_sample",
     "agent-1": "formation.agent.runtime:Agent._newest_valid,formation.agent.program:RobotProgram.step,"
                "formation.agent.runtime:Agent._send,formation.bus.publisher:NumberedPublisher.put",
     "recorder": "formation.bus.recorder:RecorderNode._drain",
