@@ -227,16 +227,20 @@ def _runnable(text: str, ports: dict[str, str]) -> list[str]:
     return [exe, *argv[1:]]
 
 
-@pytest.mark.distributed
-def test_every_command_runs(tmp_path: Path) -> None:
-    """The README's tour and every other documented command not run elsewhere, in order, in one directory."""
+# The README's tour and the recording guide build on each other's runs (runs/c, runs/d): one chain, one directory.
+TOUR = ("README.md", "docs/recording.md")
+
+
+def _run_in_order(tmp_path: Path, commands: list[Command]) -> int:
+    """Run ``commands`` in order in ``tmp_path`` (scenarios/ and docs/ linked in); how many ran. Fails naming each
+    command that exited otherwise than documented."""
     for name in ("scenarios", "docs"):
         (tmp_path / name).symlink_to(ROOT / name)
     ports: dict[str, str] = {}
     env = {**os.environ, "COLUMNS": "160"}
     failed = []
     ran = 0
-    for c in COMMANDS:
+    for c in commands:
         if elsewhere(c) is not None:
             continue
         want = next((code for pattern, code in EXIT if fnmatch.fnmatchcase(_normal(c.text), pattern)), 0)
@@ -247,11 +251,29 @@ def test_every_command_runs(tmp_path: Path) -> None:
             failed.append(f"{c.where()}\n  ran {shlex.join(argv[1:])}: exit {r.returncode}, "
                           f"want {want}\n  {(r.stderr or r.stdout).strip()[-800:]}")
     assert not failed, "\n".join(failed)
+    return ran
+
+
+@pytest.mark.distributed
+def test_every_command_of_the_tour_runs(tmp_path: Path) -> None:
+    """The README's tour and the recording guide's commands, in order, in one directory."""
+    ran = _run_in_order(tmp_path, [c for c in COMMANDS if c.file in TOUR])
     assert ran >= 20
     # What the tour says it makes, it made.
     for made in ("runs/c/run.mcap", "runs/c/report.json", "runs/c/plots/trajectories.png", "runs/d/run.mcap",
-                 "runs/d/frames.log", "runs/d/figs/trajectories.png", "runs/diff.png", "creds/plant.json5"):
+                 "runs/d/frames.log", "runs/d/figs/trajectories.png", "runs/diff.png"):
         assert (tmp_path / made).exists(), made
+
+
+@pytest.mark.distributed
+class TestTheOtherDocuments:
+    """A class of its own, so that pytest-xdist's loadscope gives it to the other worker than the tour."""
+
+    def test_every_command_runs(self, tmp_path: Path) -> None:
+        """Every other document's commands, in document order, in one directory (none builds on the tour's runs)."""
+        ran = _run_in_order(tmp_path, [c for c in COMMANDS if c.file not in TOUR])
+        assert ran >= 8
+        assert (tmp_path / "creds/plant.json5").exists()
 
 
 def test_every_link_and_named_document_exists() -> None:
