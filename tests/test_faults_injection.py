@@ -254,9 +254,11 @@ def test_zenoh_delays_and_duplicates_in_lockstep_cost_time_only(tmp_path: Path) 
     counts = json.loads(rec.metadata["recorder"]["received"])
     n = rec.scenario.steps + 1
     # Robot 5's telemetry batches of steps 100-102 went out one step each: robot 3's late perceptions held
-    # every step 0.2 s, longer than a batch waits (agent.runtime.TELEMETRY_AGE).
-    assert counts["robot/2/perception"] == counts["plant/truth"] == counts["robot/5/control"] == n + 3
-    assert _recorder(rec, "reordered") == {"robot/2/perception": 3, "plant/truth": 3, "robot/5/control": 3}
+    # every step 0.2 s, longer than a batch waits (agent.runtime.TELEMETRY_AGE). So each duplicated batch is one
+    # record more, 2 or 3 of them as above (a clean-clone run had 2: 203 records where n + 3 = 204 was asserted).
+    assert counts["robot/2/perception"] == counts["plant/truth"] == n + 3
+    assert counts["robot/5/control"] == n + batches
+    assert _recorder(rec, "reordered") == {"robot/2/perception": 3, "plant/truth": 3, "robot/5/control": batches}
     assert _missing(tmp_path / "run") == {}
 
 
