@@ -31,6 +31,7 @@ DOC_FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 _BLOCK = re.compile(r"^```sh\n(.*?)^```", re.S | re.M)
 _SPLIT = re.compile(r"\s(?:&&|;|&)(?:\s|$)|;\s")
 
+VXCAN_TEST = "tests/test_vcan.py::test_the_vxcan_recipe_joins_a_namespace_of_its_own_to_vcan0"
 # Commands run by another test (fnmatch patterns on the command as written, first match wins).
 ELSEWHERE: list[tuple[str, str]] = [
     ("python3 -m venv .venv", ".ci/run"),
@@ -66,15 +67,15 @@ ELSEWHERE: list[tuple[str, str]] = [
     ("formation sweep * --scheduler *", "tests/test_sweep.py::test_dask_sweep_equals_in_process"),
     ("dask scheduler *", "tests/test_sweep.py::test_dask_sweep_equals_in_process"),
     ("dask worker *", "tests/test_sweep.py::test_dask_sweep_equals_in_process"),
-    # docs/hosts-and-containers.md, a container's own vxcan end of the host's vcan0: needs root, a kernel with CAN
-    # (vcan, vxcan, can-gw) and a container engine on the host; this machine kind's kernel has no CAN.
-    ("modprobe vxcan*", "not run: a kernel with CAN and a container engine"),
-    ("modprobe can-gw *", "not run: a kernel with CAN and a container engine"),
-    ("pid=$(docker inspect *", "not run: a kernel with CAN and a container engine"),
-    ("ip link add vxcan-* type vxcan *", "not run: a kernel with CAN and a container engine"),
-    ("ip link set vxcan-* up", "not run: a kernel with CAN and a container engine"),
-    ("nsenter -t $pid -n ip link set vcan0 up", "not run: a kernel with CAN and a container engine"),
-    ("cangw *", "not run: a kernel with CAN and a container engine"),
+    # docs/hosts-and-containers.md, a container's own vxcan end of the host's vcan0: inside user-mode Linux, a process
+    # in a network namespace of its own standing in for the container (this machine kind's kernel has no CAN).
+    ("modprobe vxcan*", VXCAN_TEST),
+    ("modprobe can-gw *", VXCAN_TEST),
+    ("pid=$(docker inspect *", VXCAN_TEST),
+    ("ip link add vxcan-* type vxcan *", VXCAN_TEST),
+    ("ip link set vxcan-* up", VXCAN_TEST),
+    ("nsenter -t $pid -n ip link set vcan0 up", VXCAN_TEST),
+    ("cangw *", VXCAN_TEST),
 ]
 NOT_RUN = "not run: "
 # A documented exit status other than 0.

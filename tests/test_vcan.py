@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 INSIDE_UML = os.environ.get("FORMATION_INSIDE_UML") == "1"
 REQUIRE_VCAN = os.environ.get("FORMATION_REQUIRE_VCAN") == "1"
 CHANNEL = "vcan0"
-VCAN_TESTS = 6  # the tests marked vcan below; all must pass inside UML
+VCAN_TESTS = 7  # the tests marked vcan below; all must pass inside UML
 UML_DURATION = 2.0  # s of V-A in lockstep inside UML: 401 steps, enough for bit equality (10 s took about 50 s)
 FRAMES = 200
 
@@ -250,3 +250,77 @@ def test_lockstep_run_on_vcan0_equals_sim(tmp_path: Path, capsys: pytest.Capture
     with capsys.disabled():
         print(f"\nlockstep V-A ({UML_DURATION} s, {rec.scenario.steps + 1} steps) on {CHANNEL} in UML: {took:.1f} s, "
               f"{len(frames)} frames")
+
+
+VXCAN_DOC = ROOT / "docs" / "hosts-and-containers.md"
+DOCKER_PID = "pid=$(docker inspect -f '{{.State.Pid}}' CONTAINER)"
+# In the network namespace (the container's): its vcan0 sends a WheelCommand-sized frame, then waits for the host's.
+CONTAINER_SIDE = """
+import json, sys, can
+seen = []
+with can.Bus(interface="socketcan", channel="vcan0") as bus:
+    bus.send(can.Message(arbitration_id=0x203, data=bytes(range(8)), is_extended_id=False))
+    while (m := bus.recv(timeout=10)) is not None:
+        seen.append(m.arbitration_id)
+        if m.arbitration_id == 0x183:
+            break
+    while (m := bus.recv(timeout=0.3)) is not None:
+        seen.append(m.arbitration_id)
+print(json.dumps(seen))
+"""
+
+
+def _vxcan_recipe() -> str:
+    """The documented per-container commands: the ``sh`` block of docs/hosts-and-containers.md that makes a vxcan."""
+    blocks = re.findall(r"^```sh\n(.*?)^```", VXCAN_DOC.read_text(), re.S | re.M)
+    return next(b for b in blocks if "type vxcan" in b)
+
+
+@pytest.mark.vcan
+@inside
+def test_the_vxcan_recipe_joins_a_namespace_of_its_own_to_vcan0(tmp_path: Path) -> None:
+    """docs/hosts-and-containers.md's commands for a container in a network namespace of its own, run as written,
+    with a process in a namespace of its own standing in for the container (its pid for docker inspect's): a frame
+    from inside reaches the host's vcan0, one from the host reaches inside, and inside hears its own once more
+    through the host, as the document says."""
+    import json
+    import shutil
+
+    import can
+
+    if shutil.which("cangw") is None:
+        pytest.fail("no cangw in the guest: apt-get install can-utils (the vxcan recipe of "
+                    "docs/hosts-and-containers.md needs it)")
+    recipe = _vxcan_recipe()
+    assert DOCKER_PID in recipe, "the recipe's docker inspect line changed: update DOCKER_PID"
+    # The guest's modprobe loads the UML kernel's modules (tools.launch.uml registers it with the kernel).
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    (bindir / "modprobe").symlink_to(Path("/proc/sys/kernel/modprobe").read_text().strip())
+    env = {**os.environ, "PATH": f"{bindir}:{os.environ['PATH']}"}
+    holder = subprocess.Popen(["unshare", "--net", "sleep", "120"])  # the container: a namespace of its own
+    try:
+        deadline = time.monotonic() + 10
+        while os.readlink(f"/proc/{holder.pid}/ns/net") == os.readlink("/proc/self/ns/net"):
+            assert time.monotonic() < deadline, "unshare --net made no namespace"
+            time.sleep(0.01)
+        script = recipe.replace(DOCKER_PID, f"pid={holder.pid}")
+        done = subprocess.run(["bash", "-euo", "pipefail", "-c", script], env=env, capture_output=True, text=True,
+                              timeout=60)
+        assert done.returncode == 0, done.stderr
+        with can.Bus(interface="socketcan", channel=CHANNEL) as host:
+            inside = subprocess.Popen(["nsenter", "-t", str(holder.pid), "-n", sys.executable, "-c", CONTAINER_SIDE],
+                                      stdout=subprocess.PIPE, text=True)
+            got = host.recv(timeout=10)
+            assert got is not None and got.arbitration_id == 0x203 and bytes(got.data) == bytes(range(8))
+            host.send(can.Message(arbitration_id=0x183, data=b"\x07" * 8, is_extended_id=False))
+            out, _ = inside.communicate(timeout=20)
+        assert inside.returncode == 0
+        seen = json.loads(out)
+        assert 0x183 in seen and seen.count(0x203) == 1, seen  # the host's frame, and its own back once
+    finally:
+        holder.kill()
+        holder.wait()
+        subprocess.run(["ip", "link", "del", "vxcan-a3"], capture_output=True)  # both ends, and the rules on it
+        subprocess.run(["cangw", "-F"], capture_output=True)
+    assert sorted(os.listdir("/sys/class/net")) == ["lo", CHANNEL]
