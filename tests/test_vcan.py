@@ -53,9 +53,13 @@ def test_socketcan_tests_pass_inside_uml() -> None:
     _require_uml()
     argv = [sys.executable, "-m", "pytest", "-q", "-n", "0", "-m", "vcan", "-p", "no:cacheprovider",
             "tests/test_vcan.py"]
+    from formation.agent import compiled
+
+    compiled.prepare()  # the guest loads the host's kernel module: built inside UML, the run took 118-152 s, not 48-60
     start = time.monotonic()
     result = uml.run_in_uml(argv, cwd=ROOT, timeout=900,
-                            env={"FORMATION_INSIDE_UML": "1", "PYTHONDONTWRITEBYTECODE": "1"})
+                            env={"FORMATION_INSIDE_UML": "1", "PYTHONDONTWRITEBYTECODE": "1",
+                                 "FORMATION_CACHE_DIR": str(compiled.cache_dir())})
     took = time.monotonic() - start
     print(f"UML run of the vcan tests: {took:.1f} s\n{result.output}")
     assert result.returncode == 0, result.output
