@@ -372,11 +372,11 @@ def test_certs_and_compose_say_the_digest(tmp_path: Path, capsys: pytest.Capture
     assert (tmp_path / "c.yml").read_text().count("--scenario-digest=${FORMATION_SCENARIO_DIGEST:-}") == 6
 
 
-@pytest.mark.distributed
-def test_a_live_run_takes_the_plants_scenario_past_a_hostile_queryable(tmp_path: Path) -> None:
-    """``formation run`` (lockstep, 1 s) with a queryable answering another scenario, started before the plant."""
+def _run_past_a_hostile_queryable(out: Path) -> list[str]:
+    """One ``formation run`` (lockstep, 1 s) beside a queryable answering another scenario, started before the plant:
+    everything as the plant's scenario says; the children that saw the hostile reply (and rejected it)."""
     sc, _ = read_scenario(FORMATION, ["duration=1"])
-    launcher = Launcher(FORMATION, sc, ["duration=1"], tmp_path / "run", mode="lockstep", can="zenoh:can0")
+    launcher = Launcher(FORMATION, sc, ["duration=1"], out, mode="lockstep", can="zenoh:can0")
     evil, _ = read_scenario(FORMATION, ["duration=1", 'name="evil"', "gains.k_p=0.5"])
     evil_json = json.dumps(evil.to_dict()).encode()
     hostile = _Hostile(launcher.endpoint, launcher.run_id, [evil_json], late=[evil_json])
@@ -389,14 +389,26 @@ def test_a_live_run_takes_the_plants_scenario_past_a_hostile_queryable(tmp_path:
         hostile.close()
     assert launcher.recorder.proc.returncode == 0 and launcher.plant.proc.returncode == 0
     assert hostile.asked >= 1, "the hostile queryable was asked"
-    rec = Recording(tmp_path / "run" / "run.mcap")
+    rec = Recording(out / "run.mcap")
     assert rec.scenario.to_dict() == sc.to_dict(), "the recorder took the plant's scenario"
     logs = {c.name: c.log.read_text() for c in launcher.children}
     for name in ("recorder", *(f"agent-{i}" for i in range(1, sc.n + 1))):
         assert launcher.children[[c.name for c in launcher.children].index(name)].proc.returncode == 0, logs[name]
     rejected = [name for name, text in logs.items() if "rejected (digest): scenario 'evil'" in text]
-    assert rejected, "the hostile reply reached some child and was rejected"
     for name in rejected:
         assert f"took scenario 'formation' (sha256 {sc.digest()})" in logs[name], logs[name]
     statuses = [r.message for r in rec.messages(["robot/1/status"])]
     assert statuses and statuses[-1].step == sc.steps, "agent 1 acted on the plant's scenario to the last step"
+    return rejected
+
+
+@pytest.mark.distributed
+def test_a_live_run_takes_the_plants_scenario_past_a_hostile_queryable(tmp_path: Path) -> None:
+    """``formation run`` with a hostile queryable: the plant's scenario is taken, and the hostile reply did reach
+    a child, which rejected it. Whose reply a child gets first is a race (both queryables answer at once): on a
+    busy clean-clone run all six children once got the plant's first, so a run without a rejection is run again,
+    up to three times."""
+    for attempt in range(3):
+        if _run_past_a_hostile_queryable(tmp_path / f"run-{attempt}"):
+            return
+    pytest.fail("in three runs no child got the hostile reply before the plant's: the hostile path was not exercised")
