@@ -206,6 +206,7 @@ def _is_slow(item: pytest.Item) -> bool:
 # Names as in SLOW_TESTS.
 QUIET_TESTS = {
     "tests/test_distributed.py::test_realtime_reaches_the_sim_outcome",
+    "tests/test_bench.py::test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_round_trip",
     "tests/test_bench.py::test_bench_live_quick_compares_realtime_with_and_without_a_live_view",
     "tests/test_process_faults.py::test_a_stopped_agent_is_noticed_through_its_lease_and_resumes",
     "tests/test_process_faults.py::test_sigterm_or_ctrl_c_ends_every_process_within_2_s_with_the_recording_finalized",
@@ -213,6 +214,7 @@ QUIET_TESTS = {
     # realtime runs whose assertions follow the clock: a safe stop within its watchdog, message counts
     "tests/test_faults_injection.py::test_zenoh_drop_for_half_a_second_in_realtime_means_a_safe_stop_and_back",
     "tests/test_hosts.py::test_link_cut_realtime_safe_stop_watchdog_and_resume",
+    "tests/test_soak.py::test_a_short_soak_writes_its_samples_verdict_and_figure",
     "tests/test_foxglove_ws.py::test_live_view_of_a_running_fleet",
     "tests/test_foxglove_ws.py::test_formation_live_attaches_to_a_running_fleet",
     "tests/test_hostile.py::test_bad_tokens_in_realtime_do_not_crash_the_plant",

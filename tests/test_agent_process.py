@@ -121,8 +121,12 @@ def test_agent_follows_safe_stops_and_resumes() -> None:
             time.sleep(0.05)
         cmds: list[WheelCommand] = []
         for _ in range(20):  # it answers each perception with one enabled command for that step
-            plant.publish()
-            cmds += plant.commands(0.05)
+            # The next perception only once this one is answered: an agent busy past the next (its first step,
+            # a loaded machine) takes the newest of those waiting, and then skips a step (seen: 1, 2, 3, ... on a
+            # busy clean-clone run).
+            step, deadline = plant.publish().step, time.monotonic() + 5
+            while not any(c.enable and c.step == step for c in cmds) and time.monotonic() < deadline:
+                cmds += plant.commands(0.05)
         answered = [c for c in cmds if c.enable]
         assert [c.step for c in answered] == list(range(len(answered))) and len(answered) >= 18
         assert any(abs(c.f1) > 0 for c in answered)
