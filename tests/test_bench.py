@@ -235,15 +235,13 @@ def test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_ro
 
 def test_every_profiled_method_exists() -> None:
     """`formation bench --profile` wraps these by name: a renamed method made the profiled plant exit at start."""
-    import importlib
-
     from formation.tools.bench.lockstep import PROFILE_TARGETS
+    from formation.tools.bench.profiled import resolve
 
     for process, targets in PROFILE_TARGETS.items():
         for target in targets.split(","):
-            module, _, qual = target.partition(":")
-            cls, _, meth = qual.partition(".")
-            assert callable(getattr(getattr(importlib.import_module(module), cls), meth, None)), (process, target)
+            cls, meth = resolve(target)
+            assert callable(getattr(cls, meth, None)), (process, target)
 
 
 @pytest.mark.distributed

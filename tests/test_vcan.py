@@ -276,8 +276,9 @@ print(json.dumps(seen))
 
 def _vxcan_recipe() -> str:
     """The documented per-container commands: the ``sh`` block of docs/hosts-and-containers.md that makes a vxcan."""
-    blocks = re.findall(r"^```sh\n(.*?)^```", VXCAN_DOC.read_text(), re.S | re.M)
-    return next(b for b in blocks if "type vxcan" in b)
+    from test_docs import _BLOCK  # what test_docs takes for a document's sh block
+
+    return next(b for b in _BLOCK.findall(VXCAN_DOC.read_text()) if "type vxcan" in b)
 
 
 @pytest.mark.vcan

@@ -13,6 +13,15 @@ from collections.abc import Callable
 from ..cli import main
 
 
+def resolve(target: str) -> tuple[type, str]:
+    """The class and method name of a target ``module:Class.method`` (AttributeError if it has no such class)."""
+    import importlib
+
+    module, _, qual = target.partition(":")
+    cls_name, _, meth = qual.partition(".")
+    return getattr(importlib.import_module(module), cls_name), meth
+
+
 def profiled(out: str, targets: str, args: list[str]) -> int:
     """Run ``formation ARGS`` with the methods ``targets`` ("module:Class.method,...") under cProfile.
 
@@ -20,7 +29,6 @@ def profiled(out: str, targets: str, args: list[str]) -> int:
     is the steady-state work of the process and not its imports and DBC parsing.
     """
     import cProfile
-    import importlib
     import pstats
 
     local = threading.local()
@@ -46,9 +54,7 @@ def profiled(out: str, targets: str, args: list[str]) -> int:
         return inner
 
     for target in targets.split(","):
-        module, _, qual = target.partition(":")
-        cls_name, _, meth = qual.partition(".")
-        cls = getattr(importlib.import_module(module), cls_name)
+        cls, meth = resolve(target)
         setattr(cls, meth, wrap(getattr(cls, meth)))
 
     try:
