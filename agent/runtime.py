@@ -203,7 +203,11 @@ class Agent:
         bus = injector = None
         try:
             log.info("robot %d: starting in run %s, connecting to %s", self.id, o.run, ", ".join(o.zenoh.connect))
-            self._session = session = open_session(o.zenoh)
+            try:
+                self._session = session = open_session(o.zenoh, o.stop)
+            except InterruptedError:  # SIGTERM or Ctrl-C while connecting: nothing to clean up
+                log.info("robot %d: stopped while connecting", self.id)
+                return 0
             self._status_pub = NumberedPublisher(session, self.keys.agent_status(self.id))
             info = InfoServer(session, self.keys, "agent", self.id,
                               describe("agent", self.id, options=o, zenoh_options=o.zenoh))

@@ -202,7 +202,11 @@ class RecorderNode:
         session = bus = None
         try:
             log.info("recorder: starting in run %s, connecting to %s", o.run, ", ".join(o.zenoh.connect))
-            self._session = session = open_session(o.zenoh)
+            try:
+                self._session = session = open_session(o.zenoh, o.stop)
+            except InterruptedError:  # SIGTERM or Ctrl-C while connecting: no run, no file
+                log.info("recorder: stopped while connecting")
+                return 0
             me = describe("recorder", "recorder", options=o, zenoh_options=o.zenoh, output=str(o.out))
             info = InfoServer(session, self.keys, "recorder", "recorder", me)
             try:

@@ -12,7 +12,7 @@ import json
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -74,9 +74,29 @@ def build_config(opts: ZenohOptions) -> zenoh.Config:
     return conf
 
 
-def open_session(opts: ZenohOptions) -> zenoh.Session:
-    """Open a session; the caller closes it (use ``with`` or ``finally``)."""
-    return zenoh.open(build_config(opts))
+CONNECT_SLICE_MS = 250  # a client stopped while it connects notices within this
+
+
+def open_session(opts: ZenohOptions, stop: threading.Event | None = None) -> zenoh.Session:
+    """Open a session; the caller closes it (use ``with`` or ``finally``).
+
+    A client waits up to its connect timeout for its router. With ``stop`` it tries in slices
+    of ``CONNECT_SLICE_MS`` and raises InterruptedError once ``stop`` is set (SIGTERM or
+    Ctrl-C): one blocking open cannot be interrupted, and a process stopped while its plant is
+    gone would otherwise hold on for the whole timeout (zenoh.ZError when that passes).
+    """
+    if stop is None or opts.mode != "client":
+        return zenoh.open(build_config(opts))
+    deadline = time.monotonic() + opts.connect_timeout_ms / 1000
+    while True:
+        if stop.is_set():
+            raise InterruptedError("stopped while connecting")
+        left_ms = max(1, int((deadline - time.monotonic()) * 1000))
+        try:
+            return zenoh.open(build_config(replace(opts, connect_timeout_ms=min(CONNECT_SLICE_MS, left_ms))))
+        except zenoh.ZError:
+            if time.monotonic() >= deadline:
+                raise
 
 
 def file_endpoints(config_file: Path | None, which: str, mode: str) -> tuple[str, ...]:

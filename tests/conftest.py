@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import fcntl
+import subprocess
+import time
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
@@ -88,6 +90,38 @@ def endpoint() -> Iterator[str]:
         router.close()
 
 
+def fleet_processes(launcher: subprocess.Popen, agents: int, deadline: float, run_dir: Path | None = None) -> list:
+    """The processes of a ``formation run`` started as ``launcher``, once every one has started: the fork
+    server, the plant, the recorder and each agent, by the names they take (what ps and top show).
+    With ``run_dir``, once every agent's log also says it is running (mid-run, not at start-up)."""
+    import psutil
+
+    while run_dir is not None and not all(
+            "-> running" in _text(run_dir / "logs" / f"agent-{i}.log") for i in range(1, agents + 1)):
+        assert time.monotonic() < deadline and launcher.poll() is None, "not every agent is running"
+        time.sleep(0.1)
+
+    want = sorted(["forkserver", "plant", "recorder", *(f"agent-{i}" for i in range(1, agents + 1))])
+    while True:
+        names, procs = [], psutil.Process(launcher.pid).children(recursive=True)
+        for p in procs:
+            try:
+                names.append(p.name())  # a child just forked has the fork server's name until it takes its own
+            except psutil.NoSuchProcess:
+                pass
+        if sorted(names) == want:
+            return procs
+        assert time.monotonic() < deadline and launcher.poll() is None, f"not every process started: {names}"
+        time.sleep(0.1)
+
+
+def _text(path: Path) -> str:
+    try:
+        return path.read_text(errors="replace")
+    except OSError:
+        return ""
+
+
 def leftover_children() -> list:
     """This test process's live children, except multiprocessing's resource tracker.
 
@@ -141,6 +175,8 @@ SLOW_TESTS = {
     "tests/test_vcan.py::test_uml_timeout_kills_uml_and_cleans_up",  # 5.2 s
     # long fuzz and property runs
     "tests/test_fuzz.py",  # 42 s
+    # a fork server (its imports) and the commands forked from it
+    "tests/test_forkserver.py",  # 8 s
     "tests/test_can_frames.py::test_quantize_force_equals_the_cantools_round_trip_bit_for_bit",  # 6.1 s
     # the paper's scenarios beyond the shared paper_sims (see SLOW_FIXTURES)
     "tests/test_experiments.py::test_local_minimum_is_reported",  # 4.7 s

@@ -223,7 +223,9 @@ def test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_ro
     assert result["errors"] == {}
     figures = {f["name"]: f for f in result["figures"]}
     assert set(figures) == {"lockstep steps/s, 2 agents", "lockstep CPU per step, all processes, 2 agents",
-                            "start-up, launcher to first step, 2 agents"}
+                            "start-up, launcher to first step, 2 agents",
+                            "start-up, launcher to first step, 2 agents forked",
+                            "CPU of a 1 s run, start to exit, all processes, 2 agents forked"}
     for f in figures.values():
         assert f["value"] > 0 and f["baseline"] > 0 and f["ratio"] > 0, f
     cpu = figures["lockstep CPU per step, all processes, 2 agents"]["detail"]["by_process"]
@@ -231,6 +233,10 @@ def test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_ro
     assert 0.5 < figures["start-up, launcher to first step, 2 agents"]["value"] < 60
     detail = figures["lockstep CPU per step, all processes, 2 agents"]["detail"]
     assert detail["pairs"] == 1 and detail["total_all"] == [cpu["total"]] and len(detail["ratio_all"]) == 1
+    # Forked from the fork server, the run's processes skip their imports: less CPU than fresh interpreters
+    # (measured 0.38x for 5 agents), whatever the machine's load does to the times.
+    whole = figures["CPU of a 1 s run, start to exit, all processes, 2 agents forked"]
+    assert whole["value"] < whole["baseline"], whole
 
 
 def test_every_profiled_method_exists() -> None:

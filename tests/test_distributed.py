@@ -23,7 +23,7 @@ from formation.tools.cli import main
 from formation.tools.logs.report import kept_up
 from formation.tools.logs.timeseries import load_series
 
-from conftest import SCENARIOS, leftover_children
+from conftest import SCENARIOS, fleet_processes, leftover_children
 
 pytestmark = pytest.mark.distributed
 
@@ -241,11 +241,8 @@ def test_ctrl_c_stops_every_process_and_finalizes_the_recording(tmp_path: Path) 
         while not (tmp_path / "run.mcap").exists() or (tmp_path / "run.mcap").stat().st_size < 200_000:
             assert time.monotonic() < deadline and proc.poll() is None, "run did not start"
             time.sleep(0.2)
-        # The agents start once the plant says the recorder is subscribed: wait for all seven.
-        while len(group := [p.pid for p in psutil.Process(proc.pid).children(recursive=True)]) < 7:
-            assert time.monotonic() < deadline and proc.poll() is None, "not every process started"
-            time.sleep(0.1)
-        assert len(group) == 7  # plant, recorder, 5 agents
+        # The agents start once the plant says the recorder is subscribed.
+        group = [p.pid for p in fleet_processes(proc, 5, deadline, tmp_path)]
         os.killpg(proc.pid, signal.SIGINT)
         out, _ = proc.communicate(timeout=10)
     finally:

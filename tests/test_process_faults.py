@@ -30,7 +30,7 @@ from formation.tools.cli import main
 from formation.tools.launch.launcher import Launcher
 from formation.tools.launch.process_faults import PLANT_LOST_EXIT, parse_fault
 
-from conftest import SCENARIOS, leftover_children
+from conftest import SCENARIOS, fleet_processes, leftover_children
 
 pytestmark = pytest.mark.distributed
 FORMATION = SCENARIOS / "formation.toml"
@@ -164,12 +164,8 @@ def _start_launcher(out: Path) -> tuple[subprocess.Popen, list[psutil.Process]]:
     while not (out / "run.mcap").exists() or (out / "run.mcap").stat().st_size < 200_000:
         assert time.monotonic() < deadline and proc.poll() is None, "run did not start"
         time.sleep(0.1)
-    # The agents start once the plant says the recorder is subscribed: wait for all seven.
-    while len(children := psutil.Process(proc.pid).children(recursive=True)) < 7:  # plant, recorder, 5 agents
-        assert time.monotonic() < deadline and proc.poll() is None, "not every process started"
-        time.sleep(0.1)
-    assert len(children) == 7
-    return proc, children
+    # The agents start once the plant says the recorder is subscribed.
+    return proc, fleet_processes(proc, 5, deadline, out)
 
 
 def _gone_after(children: list[psutil.Process], since: float, limit: float = 5.0) -> float:

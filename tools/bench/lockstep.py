@@ -175,6 +175,17 @@ def bare_driver(listen: str, run: str, robots: int, steps: int, mode: str, dt: f
             "latency_ms": [{"p50": a, "p99": b, "max": c} for a, b, c in per_robot]}
 
 
+STARTUP_RUN = 1.0  # s of lockstep run time in the start-up pairs: start-up and shutdown dominate them
+
+
+def _children_cpu() -> float:
+    """CPU seconds of every child process this one has waited for, and of theirs (a fork server's children)."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 # What is profiled of each process: its per-step work, in every thread it runs on, not its boot.
 PROFILE_TARGETS = {
     "plant": "formation.plant.runtime:Plant._lockstep,formation.plant.runtime:Plant._realtime,"
@@ -200,6 +211,12 @@ class _ProfileSpawn:
                     PROFILE_TARGETS[name], *args]
         return [sys.executable, "-m", "formation.tools.cli", *args]
 
+    def start(self, name: str, args: list[str], log: Path, env: dict[str, str]):
+        """Child ``name`` started fresh (so that its profile sees only itself)."""
+        from ..launch.launcher import popen
+
+        return popen(self.argv(name, args), log, env)
+
     def stop(self, names: list[str], grace: float) -> None:
         """Nothing beyond the launcher's signals."""
 
@@ -222,10 +239,12 @@ class LockstepBench(BenchBase):
     """The suite with items lockstep, realtime."""
 
     def _launch(self, n: int, mode: str, duration: float, tag: str, profile: bool = False,
-                live: bool = False) -> dict:
+                live: bool = False, fresh: bool = False) -> dict:
         """One ``formation run`` of the lattice scenario with n agents; PlantStats and CPU of its processes.
 
         ``live``: with ``--live`` on a free port and a client subscribed to every channel (its counts in "live").
+        ``fresh``: every child a fresh interpreter instead of forked from the fork server (``--spawn fresh``).
+        "cpu_all_s" is the CPU of every process of the run from start to exit, start-up and shutdown included.
         """
         from ...bus.recording import STATS_TOPIC, TRUTH_TOPIC, Recording
         from ...bus.scenario import read_scenario
@@ -239,7 +258,7 @@ class LockstepBench(BenchBase):
         if profile:
             launcher.spawner = _ProfileSpawn(run_dir / "profiles", tuple(PROFILE_TARGETS))
         else:
-            launcher.spawner = ProcessSpawn()
+            launcher.spawner = ProcessSpawn(fresh=fresh, log=run_dir / "logs" / "forkserver.log")
         sampler = CpuSampler(lambda: {c.name: c.proc.pid for c in launcher.children})
         client_stop, counts, client = threading.Event(), {}, None
         if live:
@@ -248,7 +267,7 @@ class LockstepBench(BenchBase):
             launcher.serve_live("127.0.0.1", 0)
             client = threading.Thread(target=subscribe_all, args=(launcher.live_url, client_stop, counts),
                                       name="live-client", daemon=True)
-        t0, started = time.monotonic(), time.time()
+        t0, started, cpu0 = time.monotonic(), time.time(), _children_cpu()
         try:
             launcher.start()
             if client is not None:
@@ -259,7 +278,7 @@ class LockstepBench(BenchBase):
             launcher.stop_all()
             if client is not None and client.is_alive():
                 client.join(5)
-        wall = time.monotonic() - t0
+        wall, cpu_all = time.monotonic() - t0, _children_cpu() - cpu0
         stats = None
         recording = Recording(run_dir / "run.mcap")
         for r in recording.messages([STATS_TOPIC]):
@@ -268,7 +287,7 @@ class LockstepBench(BenchBase):
             raise RuntimeError(f"{run_dir}: no plant/stats in the recording")
         first = next(iter(recording.raw_messages([TRUTH_TOPIC])), None)
         out = {"stats": stats, "cpu_s": sampler.used(), "cpu_wall_s": sampler.t_end - sampler.t_start,
-               "wall_s": wall, "run_dir": str(run_dir),
+               "wall_s": wall, "cpu_all_s": cpu_all, "run_dir": str(run_dir),
                "startup_s": None if first is None else first[2].log_time / 1e9 - started, "live": counts}
         if profile:
             out["profiles"] = {name: _read_profile(path) for name, path in
@@ -351,12 +370,38 @@ class LockstepBench(BenchBase):
                     f"bare: {n} echo processes and the driver started to their first round trip",
                     float(np.median([bare["startup_s"] for bare in bares])), ratio_is="value / baseline",
                     detail={"startup_s_all": starts, "bare_startup_s_all": [bare["startup_s"] for bare in bares]}))
+            self._startup(n, pairs)
         if self.opts.profile:  # a run of its own: profiling slows what it watches
             n = self.agents[0]
             self.progress("lockstep", f"formation run --mode lockstep, {n} agents, plant and agent 1 under cProfile")
             run = self._launch(n, "lockstep", duration, "profile", profile=True)
             st = run["stats"]
             self.extra["lockstep"] = {"profiled_steps_per_s": st.steps / st.wall_s, "profiles": run["profiles"]}
+
+    def _startup(self, n: int, pairs: int) -> None:
+        """Short runs alternating: children forked from the fork server, and each a fresh interpreter."""
+        forked, fresh = [], []
+        for k in range(pairs):
+            of = f" ({k + 1} of {pairs})" if pairs > 1 else ""
+            self.progress("lockstep", f"start-up, {n} agents: forked, then fresh interpreters{of}")
+            forked.append(self._launch(n, "lockstep", STARTUP_RUN, f"startup-forked{k}"))
+            fresh.append(self._launch(n, "lockstep", STARTUP_RUN, f"startup-fresh{k}", fresh=True))
+        starts = [r["startup_s"] for r in forked if r["startup_s"] is not None]
+        fresh_starts = [r["startup_s"] for r in fresh if r["startup_s"] is not None]
+        if not starts or not fresh_starts:
+            return
+        self.figures.append(Figure(
+            "lockstep", f"start-up, launcher to first step, {n} agents forked", float(np.median(starts)), "s",
+            "the same, every process a fresh interpreter (--spawn fresh)", float(np.median(fresh_starts)),
+            detail={"startup_s_all": starts, "fresh_startup_s_all": fresh_starts, "pairs": pairs,
+                    "run_s": STARTUP_RUN}))
+        self.figures.append(Figure(
+            "lockstep", f"CPU of a {STARTUP_RUN:g} s run, start to exit, all processes, {n} agents forked",
+            float(np.median([r["cpu_all_s"] for r in forked])), "s",
+            "the same, every process a fresh interpreter (--spawn fresh)",
+            float(np.median([r["cpu_all_s"] for r in fresh])),
+            detail={"cpu_all_s": [r["cpu_all_s"] for r in forked], "fresh_cpu_all_s": [r["cpu_all_s"] for r in fresh],
+                    "wall_s": [r["wall_s"] for r in forked], "fresh_wall_s": [r["wall_s"] for r in fresh]}))
 
     def _realtime(self, n: int) -> dict:
         if n not in self._realtime_runs:

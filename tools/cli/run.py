@@ -205,7 +205,7 @@ def _run_ended(err: BaseException, run_dir: Path) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     """Run a scenario distributed: plant, recorder and one agent process per robot."""
     from ...bus.faults import stalls_lockstep
-    from ..launch.launcher import ChildFailed, Launcher, terminate_as_interrupt
+    from ..launch.launcher import ChildFailed, Launcher, ProcessSpawn, terminate_as_interrupt
     from ..launch.process_faults import with_cli_faults
 
     console = StdoutConsole()
@@ -226,6 +226,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             launcher.serve_live(*args.live)
         except OSError as err:
             raise UsageError(f"--live {args.live[0]}:{args.live[1]}: {err}") from None
+    if args.spawn == "fresh":
+        launcher.spawner = ProcessSpawn(fresh=True)
     if args.spawn == "container":
         launcher.use_containers(args.image)
         if not args.quiet:
@@ -409,9 +411,10 @@ def add_run(sub: argparse._SubParsersAction) -> None:
                         f"again every {RESEND:g} s, so the run equals formation sim however slow the machine")
     p.add_argument("--can", default="auto", help="CAN bus for the wheel-force frames (see formation agent --help)")
     _bitrate_arg(p)
-    p.add_argument("--spawn", choices=["process", "container"], default="process",
-                   help="process: each child a local process; container: each a 'docker run' of --image "
-                        "(host network, the run directory bind-mounted)")
+    p.add_argument("--spawn", choices=["process", "fresh", "container"], default="process",
+                   help="process: each child a local process, forked from a fork server that imported the "
+                        "project once; fresh: each a new Python interpreter (python -m formation.tools.cli); "
+                        "container: each a 'docker run' of --image (host network, the run directory bind-mounted)")
     p.add_argument("--image", default="formation:latest",
                    help="image for --spawn container, built from docker/Dockerfile (default formation:latest)")
     p.add_argument("-o", "--out", type=Path, help="run directory (default runs/<scenario>-<time>/)")

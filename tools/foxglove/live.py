@@ -78,7 +78,10 @@ class LiveView:
         try:
             import foxglove
 
-            session = open_session(o.zenoh)
+            try:
+                session = open_session(o.zenoh, o.stop)
+            except InterruptedError:
+                return 0
             try:
                 sc = fetch_scenario(session, self.keys, o.boot_timeout, o.stop, o.scenario_digest)
             except TimeoutError as err:

@@ -31,6 +31,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from subprocess import Popen
 
 from ...agent import compiled
 from ...bus import checks, schemas
@@ -40,6 +41,7 @@ from ...bus.scenario import Scenario
 from ...bus.security import RunSecurity, load_config, write_run_security
 from ...bus.session import client_options, open_session
 from ...plant import LOCKSTEP_PERCEPTION_TIMEOUT
+from .forkserver import ForkedProcess, ForkServer, ForkServerError
 from .process_faults import PLANT_LOSS_TIMEOUT, ProcessFaults, lease_settings, write_zenoh_config
 
 log = logging.getLogger(__name__)
@@ -98,7 +100,7 @@ class Child:
     """A started process with its log."""
 
     name: str
-    proc: subprocess.Popen
+    proc: Popen | ForkedProcess
     log: Path
 
     def tail(self, lines: int = 15) -> str:
@@ -153,20 +155,49 @@ class ChildFailed(RuntimeError):
 
 
 class ProcessSpawn:
-    """Children as local processes, ``python -m formation.tools.cli ...`` (the default)."""
+    """Children as local processes: forked from a warm fork server (the default), or each a fresh
+    ``python -m formation.tools.cli ...`` (``fresh=True``, ``formation run --spawn fresh``)."""
+
+    def __init__(self, fresh: bool = False, log: Path | None = None) -> None:
+        self.fresh = fresh
+        self.log = log  # the fork server's own output
+        self._server: ForkServer | None = None
 
     def prepare(self) -> None:
-        """Nothing to check before the first child."""
+        """Start the fork server (it imports what the children need while the launcher goes on)."""
+        if not self.fresh and self._server is None:
+            if self.log is not None:
+                self.log.parent.mkdir(parents=True, exist_ok=True)
+            self._server = ForkServer(self.log)
 
     def argv(self, name: str, args: list[str]) -> list[str]:
-        """The command line of child ``name``."""
+        """The command line of child ``name`` (as a fresh process; a forked one shows it as its title)."""
         return [sys.executable, "-m", "formation.tools.cli", *args]
+
+    def start(self, name: str, args: list[str], log: Path, env: dict[str, str]) -> Popen | ForkedProcess:
+        """Child ``name`` running ``formation <args>``, its output appended to ``log``."""
+        if self._server is None:
+            return popen(self.argv(name, args), log, env)
+        try:
+            return self._server.spawn(name, args, log, env)
+        except ForkServerError as err:
+            raise ChildFailed(str(err)) from None
 
     def stop(self, names: list[str], grace: float) -> None:
         """Nothing beyond the launcher's signals: each child is its own process."""
 
     def cleanup(self) -> None:
-        """Nothing outlives an exited child."""
+        """End the fork server (every child has exited by now)."""
+        if self._server is not None:
+            self._server.close()
+            self._server = None
+
+
+def popen(argv: list[str], log: Path, env: dict[str, str]) -> Popen:
+    """``argv`` started fresh, its output appended to ``log``, with SIGTERM when the launcher dies."""
+    with open(log, "ab") as f:
+        return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                preexec_fn=_die_with_parent, env=env)
 
 
 class ContainerSpawn:
@@ -208,6 +239,10 @@ class ContainerSpawn:
                 "--user", f"{os.getuid()}:{os.getgid()}", "-w", os.getcwd(), *volumes,
                 "-e", "PYTHONUNBUFFERED=1", self.image, *args]
 
+    def start(self, name: str, args: list[str], log: Path, env: dict[str, str]) -> Popen:
+        """The foreground ``docker run`` of child ``name``, its output appended to ``log``."""
+        return popen(self.argv(name, args), log, env)
+
     def stop(self, names: list[str], grace: float) -> None:
         """``docker stop`` (SIGTERM, SIGKILL after ``grace``) the containers of children still running."""
         if names:
@@ -245,7 +280,7 @@ class Launcher:
             self.endpoint = f"tls/127.0.0.1:{port}"
         self.children: list[Child] = []
         self.logs = run_dir / "logs"
-        self.spawner: ProcessSpawn | ContainerSpawn = ProcessSpawn()
+        self.spawner: ProcessSpawn | ContainerSpawn = ProcessSpawn(log=self.logs / "forkserver.log")
         # Process faults of the scenario, done while supervising; a run with a hung agent gets a short lease.
         self.faults = ProcessFaults(self, sc.faults.process) if sc.faults.process else None
         self.zenoh_settings = lease_settings(sc.faults.process)
@@ -290,10 +325,7 @@ class Launcher:
         with open(log, "ab" if append else "wb") as f:
             if append:
                 f.write(b"--- started again by the launcher (scenario process fault) ---\n")
-                f.flush()
-            proc = subprocess.Popen(self.spawner.argv(name, args), stdout=f,
-                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    preexec_fn=_die_with_parent, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        proc = self.spawner.start(name, args, log, {**os.environ, "PYTHONUNBUFFERED": "1"})
         child = Child(name, proc, log)
         self.children.append(child)
         return child
@@ -319,9 +351,9 @@ class Launcher:
             check_fleet(self.sc.n)  # before any child: 10^7 robots would otherwise be 10^7 processes
         except ValueError as err:
             raise ChildFailed(str(err)) from None
-        self.spawner.prepare()
         if isinstance(self.spawner, ProcessSpawn):  # containers bring their own (docker/Dockerfile)
             compiled.prepare()  # the agents' control law, built here once for all of them if it is not yet
+        self.spawner.prepare()
         sets = [a for s in self.overrides for a in ("--set", s)]
         common = ["--run", self.run_id, "--can", self.can, "--bitrate", str(self.bitrate)]
         digest = ["--scenario-digest", self.digest]
