@@ -33,8 +33,27 @@ handler = signal.getsignal(signal.SIGTERM)
 handler(signal.SIGTERM, None)
 with stop._cond:  # the lock the first handler holds inside Event.set when a second SIGTERM is handled
     handler(signal.SIGTERM, None)
-print(stop.is_set(), flush=True)
+print(stop.wait(5), flush=True)  # set once the handlers have returned and the lock is free
 """
+
+
+FIRST_INSIDE_WAIT = """
+import signal, threading
+from formation.tools.launch.signals import stop_on_signals
+stop = threading.Event()
+stop_on_signals(stop)
+handler = signal.getsignal(signal.SIGTERM)
+with stop._cond:  # the lock the main thread holds between the sleeps of stop.wait(), where a signal can land
+    handler(signal.SIGTERM, None)
+print(stop.wait(5), flush=True)
+"""
+
+
+def test_the_first_signal_handled_while_the_main_thread_holds_the_events_lock_stops_it() -> None:
+    """A handler that called ``stop.set()`` itself waited here for a lock its own thread held: the hang a
+    clean-clone CI run met once in 20 bursts."""
+    out = subprocess.run([sys.executable, "-c", FIRST_INSIDE_WAIT], capture_output=True, text=True, timeout=10)
+    assert out.stdout == "True\n", out.stderr
 
 
 def test_a_signal_handled_inside_the_first_ones_event_set_returns_at_once() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import queue
 import signal
 import threading
 from collections.abc import Iterable
@@ -14,16 +15,23 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 def stop_on_signals(stop: threading.Event, signals: Iterable[int] = STOP_SIGNALS) -> dict[int, Any]:
     """From now on the first of ``signals`` sets ``stop`` and later ones do nothing; returns the previous handlers.
 
-    Only the first one may call ``stop.set()``: Python runs a handler again inside a running one,
-    and ``Event.set`` holding its (non-reentrant) lock when that happens deadlocks the main thread.
-    Bursts are real: the kernel sends PR_SET_PDEATHSIG once for every thread of a dying parent.
+    The handler takes no lock: it puts the signal on a ``queue.SimpleQueue`` (whose ``put``
+    is reentrant, made for signal handlers), and a thread of its own sets ``stop``. A handler
+    runs in the main thread between any two bytecodes, also while that thread holds the
+    Event's lock (inside ``stop.wait`` or ``stop.set``), and ``Event.set`` there waited for
+    the lock its own thread held: a hang, about one process in twenty under a burst of
+    SIGTERMs. Bursts are real: the kernel sends PR_SET_PDEATHSIG once for every thread of a
+    dying parent.
     """
-    fired: list[int] = []
+    fired: queue.SimpleQueue[int] = queue.SimpleQueue()
+
+    def set_stop() -> None:
+        fired.get()
+        stop.set()
+
+    threading.Thread(target=set_stop, name="stop-on-signal", daemon=True).start()
 
     def handler(signum: int, _frame: FrameType | None) -> None:
-        if fired:
-            return
-        fired.append(signum)
-        stop.set()
+        fired.put(signum)
 
     return {sig: signal.signal(sig, handler) for sig in signals}
