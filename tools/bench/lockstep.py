@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..launch.forkserver import cli_argv
 from ..launch.signals import stop_on_signals
 
 from .common import (BenchBase, CHANNEL, Children, CpuSampler, DT, Figure, LOCKSTEP_CPU_GOAL, LOCKSTEP_CPU_GOAL_LARGE,
@@ -209,7 +210,7 @@ class _ProfileSpawn:
         if name in self.names:
             return [sys.executable, "-m", "formation.tools.bench.profiled", str(self.outdir / f"{name}.prof"),
                     PROFILE_TARGETS[name], *args]
-        return [sys.executable, "-m", "formation.tools.cli", *args]
+        return cli_argv(args)
 
     def start(self, name: str, args: list[str], log: Path, env: dict[str, str]):
         """Child ``name`` started fresh (so that its profile sees only itself)."""
@@ -257,8 +258,8 @@ class LockstepBench(BenchBase):
                             bitrate=bitrate_for(n))
         if profile:
             launcher.spawner = _ProfileSpawn(run_dir / "profiles", tuple(PROFILE_TARGETS))
-        else:
-            launcher.spawner = ProcessSpawn(fresh=fresh, log=run_dir / "logs" / "forkserver.log")
+        elif fresh:
+            launcher.spawner = ProcessSpawn(fresh=True)
         sampler = CpuSampler(lambda: {c.name: c.proc.pid for c in launcher.children})
         client_stop, counts, client = threading.Event(), {}, None
         if live:

@@ -242,13 +242,13 @@ class Dockerd:
 
     def start(self, timeout: float = 60.0) -> None:
         """Start the daemon and wait until it answers; ContainerError with its log if it does not."""
-        from .launcher import _die_with_parent
+        from .signals import die_with_parent
 
         for key_path in (True, False):
             with open(self.log, "ab") as log:
                 self.proc = subprocess.Popen(self._argv(key_path), stdout=log, stderr=subprocess.STDOUT,
                                              stdin=subprocess.DEVNULL, start_new_session=True,
-                                             preexec_fn=_die_with_parent)
+                                             preexec_fn=die_with_parent)
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline and self.proc.poll() is None and not self._ping():
                 time.sleep(0.1)

@@ -21,7 +21,6 @@ the socket has the server stop what is left (SIGTERM, SIGKILL after a grace) and
 
 from __future__ import annotations
 
-import ctypes
 import importlib
 import json
 import os
@@ -34,7 +33,8 @@ import threading
 import time
 from pathlib import Path
 
-PR_SET_PDEATHSIG = 1
+from .signals import die_with_parent, prctl
+
 PR_SET_NAME = 15
 # Imported (and warmed) once in the server, for every child; what `formation plant|agent|record|live` import.
 CLI = "formation.tools.cli"
@@ -45,11 +45,9 @@ REPLY_TIMEOUT = 10.0  # s for a fork's answer
 STOP_GRACE = 2.0  # s the server's leftover children get between SIGTERM and SIGKILL when the launcher goes
 
 
-def _prctl(option: int, arg: int | bytes) -> None:
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(option, arg, 0, 0, 0)
-    except OSError:
-        pass
+def cli_argv(args: list[str]) -> list[str]:
+    """``formation <args>`` as a fresh interpreter runs it: what a forked child shows as its command line."""
+    return [sys.executable, "-m", CLI, *args]
 
 
 class ForkServerError(RuntimeError):
@@ -75,14 +73,14 @@ def _preload() -> None:
         pass
     else:  # it finds the memory of the command line on its first call, before a child changes the environment
         setproctitle.setproctitle(setproctitle.getproctitle())
-    _prctl(PR_SET_NAME, b"forkserver")
+    prctl(PR_SET_NAME, b"forkserver")
     gc.collect()
     gc.freeze()  # what is here now is never collected: the children's collections do not touch (copy) its pages
 
 
 def _die_with(parent: int) -> None:
     """SIGTERM when ``parent`` dies; exit now if it died before this process asked (then no signal comes)."""
-    _prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    die_with_parent()
     if os.getppid() != parent:
         os._exit(128 + signal.SIGTERM)
 
@@ -104,7 +102,7 @@ def _child(request: dict, sock: socket.socket, wake: tuple[int, int], server: in
         os.dup2(null, 0)
         os.dup2(log, 1)
         os.dup2(log, 2)
-        os.closerange(3, os.sysconf("SC_OPEN_MAX") if os.sysconf("SC_OPEN_MAX") < 65536 else 65536)
+        os.closerange(3, min(os.sysconf("SC_OPEN_MAX"), 65536))
         # As `python -u`: every write reaches the log at once.
         sys.stdout = sys.__stdout__ = open(1, "w", buffering=1, encoding="utf-8", errors="backslashreplace",
                                            closefd=False)
@@ -115,10 +113,8 @@ def _child(request: dict, sock: socket.socket, wake: tuple[int, int], server: in
         os.environ.clear()
         os.environ.update(request["env"])
         os.chdir(request["cwd"])
-        argv = [sys.executable, "-m", CLI, *request["args"]]
-        sys.argv = argv[2:]
-        sys.argv[0] = "formation"
-        _set_title(request["name"], argv)
+        sys.argv = ["formation", *request["args"]]
+        _set_title(request["name"], cli_argv(request["args"]))
         cli = importlib.import_module(CLI)  # by name: the command line starts the launcher, which starts this
 
         try:
@@ -139,13 +135,13 @@ def _child(request: dict, sock: socket.socket, wake: tuple[int, int], server: in
 
 def _set_title(name: str, argv: list[str]) -> None:
     """What ps and top show: the command line a fresh start would have had, and the child's name as its comm."""
-    _prctl(PR_SET_NAME, name.encode()[:15])
+    prctl(PR_SET_NAME, name.encode()[:15])
     try:
         import setproctitle
     except ImportError:
         return
     setproctitle.setproctitle(" ".join(argv))
-    _prctl(PR_SET_NAME, name.encode()[:15])  # setproctitle sets the comm as well
+    prctl(PR_SET_NAME, name.encode()[:15])  # setproctitle sets the comm as well
 
 
 def _send(sock: socket.socket, msg: dict) -> None:
@@ -381,7 +377,7 @@ class ForkServer:
             reply = self._replies.pop(rid)
             if "error" in reply:
                 raise ForkServerError(f"{name}: {reply['error']}")
-            proc = ForkedProcess(self, reply["pid"], [sys.executable, "-m", CLI, *args])
+            proc = ForkedProcess(self, reply["pid"], cli_argv(args))
             self._procs[proc.pid] = proc
             if proc.pid in self._exits:
                 proc._ended(self._exits.pop(proc.pid))

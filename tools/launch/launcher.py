@@ -15,7 +15,6 @@ container the run started.
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import os
 import re
@@ -24,7 +23,6 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -41,12 +39,12 @@ from ...bus.scenario import Scenario
 from ...bus.security import RunSecurity, load_config, write_run_security
 from ...bus.session import client_options, open_session
 from ...plant import LOCKSTEP_PERCEPTION_TIMEOUT
-from .forkserver import ForkedProcess, ForkServer, ForkServerError
+from .forkserver import ForkedProcess, ForkServer, ForkServerError, cli_argv
 from .process_faults import PLANT_LOSS_TIMEOUT, ProcessFaults, lease_settings, write_zenoh_config
+from .signals import die_with_parent
 
 log = logging.getLogger(__name__)
 
-PR_SET_PDEATHSIG = 1
 RECORDER_GRACE = 15.0  # s the recorder may take to finalize after the plant ends
 # The recorder's niceness in realtime: the plant and the agents have deadlines, it has queues. Not in lockstep,
 # where the others take every cycle they can and a recorder at nice 10 fell so far behind that it did not
@@ -71,14 +69,6 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _die_with_parent() -> None:
-    """In the child, before exec: get SIGTERM when the launcher dies."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
 
 
 @contextmanager
@@ -172,7 +162,7 @@ class ProcessSpawn:
 
     def argv(self, name: str, args: list[str]) -> list[str]:
         """The command line of child ``name`` (as a fresh process; a forked one shows it as its title)."""
-        return [sys.executable, "-m", "formation.tools.cli", *args]
+        return cli_argv(args)
 
     def start(self, name: str, args: list[str], log: Path, env: dict[str, str]) -> Popen | ForkedProcess:
         """Child ``name`` running ``formation <args>``, its output appended to ``log``."""
@@ -197,7 +187,7 @@ def popen(argv: list[str], log: Path, env: dict[str, str]) -> Popen:
     """``argv`` started fresh, its output appended to ``log``, with SIGTERM when the launcher dies."""
     with open(log, "ab") as f:
         return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                preexec_fn=_die_with_parent, env=env)
+                                preexec_fn=die_with_parent, env=env)
 
 
 class ContainerSpawn:

@@ -25,7 +25,6 @@ Needs root (CAP_SYS_ADMIN and CAP_NET_ADMIN) and ``ip`` from iproute2.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import ipaddress
 import os
 import re
@@ -40,7 +39,7 @@ from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any
 
-from .signals import stop_on_signals
+from .signals import die_with_parent, stop_on_signals
 
 PREFIX = "fmh"
 NETNS_DIR = Path("/run/netns")
@@ -48,7 +47,6 @@ HOST_IFACE = "eth0"
 BRIDGE = "br0"
 _NAME = re.compile(r"^[A-Za-z0-9_]{1,20}$")
 _OWNED = re.compile(rf"^{PREFIX}-(\d+)-([0-9a-f]+)-")
-PR_SET_PDEATHSIG = 1
 
 
 class NetnsError(RuntimeError):
@@ -61,14 +59,6 @@ def _ip(*args: str) -> str:
     if r.returncode != 0:
         raise NetnsError(f"ip {' '.join(args)}: {r.stderr.strip() or f'exit {r.returncode}'}")
     return r.stdout
-
-
-def _die_with_parent() -> None:
-    """In the child, before exec: get SIGTERM when the process that started it dies (so no namespace is kept alive)."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
 
 
 def unavailable() -> str | None:
@@ -250,7 +240,7 @@ class Hosts:
 
     def popen(self, host: str, argv: Sequence[str], **kwargs: Any) -> subprocess.Popen:
         """Start ``argv`` on ``host``; it gets SIGTERM if this process dies and is stopped on :meth:`close`."""
-        kwargs.setdefault("preexec_fn", _die_with_parent)
+        kwargs.setdefault("preexec_fn", die_with_parent)  # so no namespace is kept alive
         proc = subprocess.Popen(self.exec_argv(host, argv), **kwargs)
         self.procs.append(proc)
         return proc

@@ -1,7 +1,9 @@
-"""Stopping a process on SIGTERM/SIGINT through a ``threading.Event``, safely when signals come in bursts."""
+"""Stopping a process on SIGTERM/SIGINT through a ``threading.Event``, safely when signals come in bursts; and
+SIGTERM from the kernel when a process's parent dies (PR_SET_PDEATHSIG)."""
 
 from __future__ import annotations
 
+import ctypes
 import queue
 import signal
 import threading
@@ -10,6 +12,20 @@ from types import FrameType
 from typing import Any
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+PR_SET_PDEATHSIG = 1
+
+
+def prctl(option: int, arg: int | bytes) -> None:
+    """Linux prctl(2) with one argument; nothing where libc has none."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(option, arg, 0, 0, 0)
+    except OSError:
+        pass
+
+
+def die_with_parent() -> None:
+    """SIGTERM to this process when its parent dies (in a child before exec: ``preexec_fn``)."""
+    prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def stop_on_signals(stop: threading.Event, signals: Iterable[int] = STOP_SIGNALS) -> dict[int, Any]:
