@@ -48,7 +48,8 @@ class Telemetry:
     taken in by the recorder; the recorder writes every entry as its own robot/<id>/control.
     A batch is sent when full, when its oldest entry is TELEMETRY_AGE s old, when a step does
     not follow the last (a controller started afresh) and when the agent stops; a SIGKILL loses
-    what waits, at most TELEMETRY_BATCH - 1 steps.
+    what waits, at most TELEMETRY_BATCH steps (a full batch when it lands between the last
+    step's command frame and the batch's put, or before Zenoh sent it).
     """
 
     def __init__(self, pub: NumberedPublisher | FaultyPublisher, robot_id: int, size: int = TELEMETRY_BATCH) -> None:

@@ -78,8 +78,9 @@ def test_a_killed_agent_is_restarted_and_rejoins_lockstep(tmp_path: Path) -> Non
     assert steps[-1] == rec.scenario.steps, "it acts again up to the last step"
     stats = next(r.message for r in rec.messages(["plant/stats"]))
     r3 = stats.robots[2]
-    # The control gap is the kill's plus the telemetry still waiting in the killed agent's batch (its commands went).
-    assert r3.missed >= rejoin - last - 2 - (TELEMETRY_BATCH - 1)
+    # The control gap is the kill's plus the telemetry the killed agent had not sent (its commands went): up to a
+    # full batch, when the kill lands between the batch's last command frame and its put (seen in CI: 10 steps).
+    assert r3.missed >= rejoin - last - 2 - TELEMETRY_BATCH
     assert all(r.missed == 0 for i, r in enumerate(stats.robots) if i != 2)
     live = [r.message.live_agents for r in rec.messages(["plant/status"]) if r.message.state == "running"]
     assert any(3 not in x for x in live) and live[-1] == [1, 2, 3, 4, 5], "lockstep went on without it, then with it"
