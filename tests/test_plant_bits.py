@@ -18,6 +18,7 @@ of results: ``python tests/test_plant_bits.py --write``.
 from __future__ import annotations
 
 import hashlib
+import math
 import sys
 from pathlib import Path
 
@@ -87,9 +88,13 @@ def _law(state: np.ndarray, goal: np.ndarray, k: int) -> tuple[np.ndarray, np.nd
     """Wheel forces that drive each robot towards its ``goal`` (every 7th step three times as hard)."""
     x, y, th, v, om = state.T
     dx, dy = goal[..., 0] - x, goal[..., 1] - y
-    err = np.arctan2(dy, dx) - th
-    u = 20.0 * np.hypot(dx, dy) * np.cos(err) - 4.0 * v
-    tau = 8.0 * np.sin(err) - 2.0 * om
+    # libm's scalar functions, not numpy's: numpy's float64 SIMD arctan2, sin and cos (AVX-512 CPUs) give other
+    # bits than on CPUs without it, and the reference is to be one for every machine. The plant's own calls are
+    # what is compared, on whichever path numpy takes.
+    err = np.array([math.atan2(b, a) for a, b in np.broadcast(dx, dy)]) - th
+    dist = np.array([math.hypot(a, b) for a, b in np.broadcast(dx, dy)])
+    u = 20.0 * dist * np.array([math.cos(e) for e in err]) - 4.0 * v
+    tau = 8.0 * np.array([math.sin(e) for e in err]) - 2.0 * om
     f1, f2 = 0.5 * (u + tau / 0.5), 0.5 * (u - tau / 0.5)
     if k % 7 == 3:
         f1, f2 = 3.0 * f1, 3.0 * f2
