@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -25,6 +26,28 @@ from .scenario import MAX_FILE_BYTES, Scenario, parse_scenario
 log = logging.getLogger("formation.session")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 Mode = Literal["router", "peer", "client"]
+# Zenoh's link protocols (zenoh 1.x locators are PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447, tls/[::1]:7447).
+PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+
+
+def check_endpoint(text: str) -> str:
+    """``text`` if it is a Zenoh endpoint (PROTOCOL/ADDRESS), else ValueError naming what is wrong.
+
+    Zenoh refuses a malformed one only when the session opens, and a client retries that
+    until its connect timeout: a typo would be a minute of silence instead of one error.
+    """
+    proto, sep, address = text.partition("/")
+    if not sep or not address.strip() or proto not in PROTOCOLS:
+        raise ValueError(f"Zenoh endpoint {text!r}: not PROTOCOL/ADDRESS with PROTOCOL one of {', '.join(PROTOCOLS)} "
+                         f"(e.g. {DEFAULT_ENDPOINT})")
+    if proto in ("tcp", "udp", "tls", "quic", "ws") and not re.fullmatch(r"(\[[0-9A-Fa-f:.]+\]|[^\s/:\[\]]+):\d{1,5}"
+                                                                       r"([#?]\S*)?", address):
+        raise ValueError(f"Zenoh endpoint {text!r}: {proto} needs HOST:PORT (e.g. {DEFAULT_ENDPOINT}, tcp/[::1]:7447)")
+    if proto in ("tcp", "udp", "tls", "quic", "ws"):
+        port = int(re.split(r"[#?]", address, maxsplit=1)[0].rsplit(":", 1)[1])
+        if port > 65535:  # 0 is one: a router listening there takes any free port
+            raise ValueError(f"Zenoh endpoint {text!r}: port {port} is not in 0..65535")
+    return text
 
 
 @dataclass(frozen=True)

@@ -47,6 +47,29 @@ def test_bitrate_niceness_and_views_on_stop_out_of_range_are_one_clear_error(tmp
     assert not out.exists()
 
 
+def test_a_malformed_zenoh_endpoint_is_one_clear_error_not_a_minute_of_retries(tmp_path: Path, capsys) -> None:
+    """Zenoh refuses a malformed endpoint only when the session opens, and a client retries until its timeout."""
+    import pytest
+
+    for argv, message in [
+        (["live", "--run", "r", "--connect", "10"], "argument --connect: Zenoh endpoint '10': not PROTOCOL/ADDRESS"),
+        (["agent", "--id", "1", "--connect", "tcp/127.0.0.1"], "Zenoh endpoint 'tcp/127.0.0.1': tcp needs HOST:PORT"),
+        (["plant", str(SCENARIOS / "formation.toml"), "--listen", "tpc/127.0.0.1:7447"],
+         "argument --listen: Zenoh endpoint 'tpc/127.0.0.1:7447': not PROTOCOL/ADDRESS with PROTOCOL one of tcp"),
+        (["replay", str(tmp_path), "--connect", "tcp/[::1]"], "Zenoh endpoint 'tcp/[::1]': tcp needs HOST:PORT"),
+        (["agent", "--id", "1", "--connect", "tcp/127.0.0.1:99999"], "port 99999 is not in 0..65535"),
+        (["live", "--run", "r", "--connect", "tls/[::1]:65536"], "port 65536 is not in 0..65535"),
+    ]:
+        with pytest.raises(SystemExit) as exit_:  # argparse's: before any session is opened
+            main(argv)
+        assert exit_.value.code == 2 and message in capsys.readouterr().err, argv
+    from formation.bus.session import check_endpoint
+
+    for good in ["tcp/127.0.0.1:7447", "tls/[::1]:7447", "tcp/[::]:0", "tcp/0.0.0.0:7447#iface=lo",
+                 "unixsock-stream//tmp/z.sock"]:
+        assert check_endpoint(good) == good
+
+
 def test_existing_run_is_not_overwritten(tmp_path: Path, capsys) -> None:
     run = tmp_path / "run"
     run.mkdir()

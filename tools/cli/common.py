@@ -97,6 +97,16 @@ def _finish(console: Console, analysis, run_dir: Path | None, plots: bool, quiet
         err_console.print(f"[yellow]note:[/] {escape(note)}")
 
 
+def _endpoint(text: str) -> str:
+    """An argparse type: a Zenoh endpoint (bus.session.check_endpoint), else one error naming what is wrong."""
+    from ...bus.session import check_endpoint
+
+    try:
+        return check_endpoint(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def _ws_address(text: str) -> tuple[str, int]:
     """An argparse type: a Foxglove WebSocket HOST:PORT (bus.foxglove_ws.parse_address)."""
     from ...bus.foxglove_ws import parse_address

@@ -14,7 +14,8 @@ from rich.markup import escape
 
 from ...bus.schemas import SCHEMAS, json_schema
 from ..launch.signals import stop_on_signals
-from .common import StdoutConsole, UsageError, err_console, _finish, _progress, _set_arg, _ws_address
+from .common import (StdoutConsole, UsageError, err_console, _endpoint, _finish, _progress, _set_arg,
+                     _ws_address)
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -324,9 +325,10 @@ def add_replay(sub: argparse._SubParsersAction) -> None:
                         help="publish under formation/NAME/ (default 'replay'; the recorded run's id only if given)")
     target.add_argument("--prefix", metavar="KEYEXPR", help="publish under this key prefix instead, e.g. bench/replay1")
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--connect", metavar="ENDPOINT", help="client of this Zenoh router (default: the "
-                                                             "--zenoh-config file's, else tcp/127.0.0.1:7447)")
-    where.add_argument("--listen", metavar="ENDPOINT", help="be the Zenoh router others connect to, on this endpoint")
+    where.add_argument("--connect", type=_endpoint, metavar="ENDPOINT",
+                       help="client of this Zenoh router (default: the --zenoh-config file's, else tcp/127.0.0.1:7447)")
+    where.add_argument("--listen", type=_endpoint, metavar="ENDPOINT",
+                       help="be the Zenoh router others connect to, on this endpoint")
     p.add_argument("--zenoh-config", type=Path, metavar="FILE",
                    help="JSON5 Zenoh config to start from; scouting and gossip stay off")
     p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S", help="s to wait for the router (10)")
