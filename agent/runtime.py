@@ -99,6 +99,7 @@ class AgentOptions:
     exit_with_plant: bool = True
     on_plant_loss: Literal["exit", "wait"] = "wait"  # plant gone: leave after plant_loss_timeout, or stay safe
     plant_loss_timeout: float = 2.0
+    rt_priority: int = 0  # the SCHED_FIFO priority the process runs at (tools.launch.priority); 0: normal
     stop: threading.Event = field(default_factory=threading.Event)
 
 

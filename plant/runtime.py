@@ -81,6 +81,7 @@ class PlantOptions:
     settle: float = 2.0   # s, at most, for the agents' Enable=0 frames after the run (see Plant._settle)
     first_answer: float = 2.0  # s, at most, realtime waits for every agent's answer to step 0 before its clock
     live_rate: float = LIVE_RATE  # Hz of run time the truth also goes to live/truth (formation live); 0: never
+    rt_priority: int = 0  # the SCHED_FIFO priority the process runs at (tools.launch.priority); 0: normal
     stop: threading.Event = field(default_factory=threading.Event)
 
 

@@ -156,7 +156,8 @@ def test_a_recorder_killed_with_sigkill_is_recovered_up_to_the_last_second(tmp_p
 @pytest.mark.parametrize("mode, views_on_stop", [("lockstep", 10_000), ("realtime", 100)])
 def test_a_recorder_stopped_with_sigterm_finalizes_its_file(mode: str, views_on_stop: int, tmp_path: Path) -> None:
     """Within its --views-on-stop the file gets its Foxglove views; beyond, it is finished without them, and
-    formation recover adds them. In realtime the recorder runs at nice 10, in lockstep at the others' priority."""
+    formation recover adds them. In realtime the recorder runs at nice 10 where the plant and the agents cannot be
+    put under SCHED_FIFO (with it they go first anyway: nice 0), in lockstep at the others' priority."""
     launcher = _launch(tmp_path, 20, mode)
     launcher.recorder_args = ["--views-on-stop", str(views_on_stop)]
     stopped = threading.Event()
@@ -186,7 +187,7 @@ def test_a_recorder_stopped_with_sigterm_finalizes_its_file(mode: str, views_on_
     finally:
         launcher.stop_all()
     assert launcher.recorder.proc.returncode == 0
-    assert niceness == [10 if mode == "realtime" else 0]
+    assert niceness == [10 if mode == "realtime" and not launcher.rt_priority else 0]
     assert took < 2.0, f"the recorder took {took:.2f} s to finish after SIGTERM"
     rec = Recording(tmp_path)  # finished: summary and index present
     assert rec.message_count and rec.message_count > 400
@@ -195,8 +196,9 @@ def test_a_recorder_stopped_with_sigterm_finalizes_its_file(mode: str, views_on_
     frames = rec.channel_counts()["capture/can/can0"] and rec.metadata["recorder"]["received"]
     frames = json.loads(frames)["can/can0"]
     # Past step 400: in lockstep each step's five commands and five DriverStatus frames. In realtime the recorder
-    # runs at nice 10 and takes in what had reached it by the SIGTERM, which on a busy machine is far behind the
-    # plant (clean-clone runs: 3,617 and 1,539 frames at step 400): that its frames are all kept is checked below.
+    # runs behind the plant and agents (SCHED_FIFO, or nice 10 without it) and takes in what had reached it by the
+    # SIGTERM, which on a busy machine is far behind the plant (clean-clone runs: 3,617 and 1,539 frames at step
+    # 400): that its frames are all kept is checked below.
     assert frames >= 10 * 400 if mode == "lockstep" else frames > 0
     if views_on_stop > truths:
         assert views == "written" and rec.channel_counts()["viz/robot/1/state"] == truths

@@ -28,9 +28,10 @@ def _helper(argv: list[str]) -> int:
     elif name == "_can-pair":  # inside UML: the kind asked for and the virtual baseline
         out = {args[0]: can_rate(args[0], int(args[1])), "virtual": can_rate("virtual", int(args[1]))}
     elif name == "_echo":
-        return echo(args[0], args[1], int(args[2]), int(args[3]))
+        return echo(args[0], args[1], int(args[2]), int(args[3]), int(args[4]))
     elif name == "_bare":
-        out = bare_driver(args[0], args[1], int(args[2]), int(args[3]), args[4], bitrate=int(args[5]))
+        out = bare_driver(args[0], args[1], int(args[2]), int(args[3]), args[4], bitrate=int(args[5]),
+                          rt_priority=int(args[6]))
     elif name == "_flood":
         out = flood(args[0], args[1], int(args[2]), int(args[3]), args[4])
     elif name == "_count":

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..launch.launcher import cpu_seconds
+
 
 ITEMS = ("lockstep", "realtime", "live", "recording", "scale", "can")
 
@@ -173,16 +175,6 @@ class Children:
             return "\n".join((self.logs / f"{name}.log").read_text(errors="replace").splitlines()[-lines:])
         except OSError:
             return ""
-
-
-def cpu_seconds(pid: int) -> float | None:
-    """User + system CPU time of a live process, from /proc (None once it is gone)."""
-    try:
-        text = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = text[text.rindex(")") + 2:].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 class CpuSampler:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..launch.forkserver import cli_argv
+from ..launch.priority import DEFAULT_RT_PRIORITY, realtime_permitted, set_realtime
 from ..launch.signals import stop_on_signals
 
 from .common import (BenchBase, CHANNEL, Children, CpuSampler, DT, Figure, LOCKSTEP_CPU_GOAL, LOCKSTEP_CPU_GOAL_LARGE,
@@ -37,8 +38,11 @@ def bitrate_for(n: int) -> int:
     return 500_000 if n <= 5 else 1_000_000
 
 
-def echo(connect: str, run: str, rid: int, bitrate: int = 500_000) -> int:
-    """An agent without a controller: every ping is answered with one message and one CAN frame."""
+def echo(connect: str, run: str, rid: int, bitrate: int = 500_000, rt_priority: int = 0) -> int:
+    """An agent without a controller: every ping is answered with one message and one CAN frame.
+
+    ``rt_priority``: under SCHED_FIFO as the runtime's agents are in realtime (0: normal priority).
+    """
     import can
 
     from ...bus.keys import Keys
@@ -48,6 +52,8 @@ def echo(connect: str, run: str, rid: int, bitrate: int = 500_000) -> int:
 
     stop = threading.Event()
     stop_on_signals(stop, [signal.SIGTERM])
+    if rt_priority:
+        set_realtime(rt_priority)  # before the session: its threads inherit it (permitted: the bench checked)
     keys = Keys(run)
     session = open_session(client_options(connect, timeout=60.0))
     bus = ZenohCanBus(CHANNEL, run=run, session=session, receive=False, bitrate=bitrate)  # as the agent's
@@ -83,7 +89,8 @@ def echo(connect: str, run: str, rid: int, bitrate: int = 500_000) -> int:
 
 
 def bare_driver(listen: str, run: str, robots: int, steps: int, mode: str, dt: float = DT,
-                timeout: float = 1.0, boot_timeout: float = 120.0, bitrate: int = 500_000) -> dict:
+                timeout: float = 1.0, boot_timeout: float = 120.0, bitrate: int = 500_000,
+                rt_priority: int = 0) -> dict:
     """The plant without a world: put one ping per step, collect N CAN frames; timing as the plant's."""
     from ...bus.keys import Keys
     from ...bus.session import open_session, router_options
@@ -92,6 +99,8 @@ def bare_driver(listen: str, run: str, robots: int, steps: int, mode: str, dt: f
 
     import zenoh
 
+    if rt_priority:
+        set_realtime(rt_priority)
     keys = Keys(run)
     session = open_session(router_options(listen))
     bus = ZenohCanBus(CHANNEL, run=run, session=session, bitrate=bitrate,
@@ -288,7 +297,7 @@ class LockstepBench(BenchBase):
             raise RuntimeError(f"{run_dir}: no plant/stats in the recording")
         first = next(iter(recording.raw_messages([TRUTH_TOPIC])), None)
         out = {"stats": stats, "cpu_s": sampler.used(), "cpu_wall_s": sampler.t_end - sampler.t_start,
-               "wall_s": wall, "cpu_all_s": cpu_all, "run_dir": str(run_dir),
+               "wall_s": wall, "cpu_all_s": cpu_all, "run_dir": str(run_dir), "rt_priority": launcher.rt_priority,
                "startup_s": None if first is None else first[2].log_time / 1e9 - started, "live": counts}
         if profile:
             out["profiles"] = {name: _read_profile(path) for name, path in
@@ -302,13 +311,15 @@ class LockstepBench(BenchBase):
         run = f"bench-{secrets.token_hex(4)}"
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         kids = Children(self.work / f"{tag}-{mode}-{n}")
+        # In realtime, the priority the runtime's plant and agents get (Launcher): a like-for-like baseline.
+        rt = str(DEFAULT_RT_PRIORITY if mode == "realtime" and realtime_permitted(DEFAULT_RT_PRIORITY) is None else 0)
         started = time.time()
         try:
             bitrate = str(bitrate_for(n))
-            driver = kids.start("driver", _python("_bare", endpoint, run, str(n), str(steps), mode, bitrate),
+            driver = kids.start("driver", _python("_bare", endpoint, run, str(n), str(steps), mode, bitrate, rt),
                                 stdout=subprocess.PIPE)
             for i in range(1, n + 1):
-                kids.start(f"echo-{i}", _python("_echo", endpoint, run, str(i), bitrate))
+                kids.start(f"echo-{i}", _python("_echo", endpoint, run, str(i), bitrate, rt))
             out, _ = driver.communicate(timeout=600)
             if driver.returncode != 0:
                 raise RuntimeError(f"bare {mode} {n}: driver failed:\n{kids.tail('driver')}")
@@ -323,6 +334,7 @@ class LockstepBench(BenchBase):
             except (RuntimeError, ValueError, KeyError):
                 pass
         result["startup_s"] = result["first_round_trip"] - started
+        result["rt_priority"] = int(rt)
         return result
 
     def item_lockstep(self) -> None:
@@ -446,6 +458,8 @@ class LockstepBench(BenchBase):
                 goal=miss_goal,
                 met=(share < 0.001) if n == 5 else (share < 0.01) if n == 10 else None,
                 detail={"missed": missed, "steps": st.steps, "bare_missed": bare["missed"], "bitrate": bitrate_for(n),
-                        "duration_s": duration, "cpu_ms_per_step": cpu_per_step(run["cpu_s"], st.steps),
+                        "duration_s": duration, "rt_priority": run["rt_priority"],
+                        "bare_rt_priority": bare["rt_priority"],
+                        "cpu_ms_per_step": cpu_per_step(run["cpu_s"], st.steps),
                         "bare_cpu_ms_per_step": cpu_per_step(bare["cpu_s"], bare["steps"]),
                         "can_frames_per_s": st.can[0].frames_per_s if st.can else None}))

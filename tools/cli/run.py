@@ -15,8 +15,8 @@ from rich.markup import escape
 
 from ...bus.scenario import check_digest, read_scenario
 from ..launch.signals import stop_on_signals
-from .common import (StdoutConsole, UsageError, err_console, _analysed, _finish, _progress, _run_dir, _set_arg,
-                     _ws_address)
+from .common import (StdoutConsole, UsageError, err_console, _analysed, _endpoint, _finish, _progress, _run_dir,
+                     _set_arg, _ws_address)
 
 
 def _setup_logging(verbose: bool = False) -> None:
@@ -52,7 +52,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
     opts = PlantOptions(scenario=sc, run=args.run, zenoh=_zenoh_options(args, "plant"), mode=args.mode,
                         can=args.can, bitrate=args.bitrate, watchdog=args.watchdog,
                         lockstep_timeout=args.lockstep_timeout, boot_timeout=args.boot_timeout,
-                        wait_for_recorder=args.wait_for_recorder, live_rate=args.live_rate)
+                        wait_for_recorder=args.wait_for_recorder, live_rate=args.live_rate,
+                        rt_priority=_realtime(args.rt_priority, "plant"))
     stop_on_signals(opts.stop)
     from ...bus.security import AclAudit, acl_enabled
 
@@ -114,9 +115,22 @@ def cmd_agent(args: argparse.Namespace) -> int:
                         bitrate=args.bitrate,
                         perception_timeout=args.perception_timeout, scenario=sc, boot_timeout=args.boot_timeout,
                         on_plant_loss=args.on_plant_loss, plant_loss_timeout=args.plant_loss_timeout,
-                        scenario_digest=_digest(args))
+                        scenario_digest=_digest(args), rt_priority=_realtime(args.rt_priority, f"agent {args.id}"))
     stop_on_signals(opts.stop)
     return Agent(opts).run()
+
+
+def _realtime(priority: int, who: str) -> int:
+    """SCHED_FIFO ``priority`` for this process (0: none); the priority it got, 0 with a warning if not permitted."""
+    from ..launch.priority import set_realtime
+
+    if not priority:
+        return 0
+    why = set_realtime(priority)  # before the session opens: Zenoh's threads inherit it
+    if why is None:
+        return priority
+    print(f"{who}: {why}; at normal priority", file=sys.stderr)
+    return 0
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -218,9 +232,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_fleet(sc.n, "formation run")
     if args.mode == "lockstep" and args.lockstep_timeout is None and (why := stalls_lockstep(sc)):
         raise UsageError(why)
+    if args.rt_priority and args.mode != "realtime":
+        raise UsageError("--rt-priority is for --mode realtime: lockstep has no deadlines, and a plant and agents "
+                         "under SCHED_FIFO would take the cycles the recorder needs to keep pace")
     run_dir = _run_dir(args.out, sc.name, args.force)
     launcher = Launcher(args.scenario, sc, overrides, run_dir, mode=args.mode, can=args.can, secure=args.secure,
-                        lockstep_timeout=args.lockstep_timeout, bitrate=args.bitrate)
+                        lockstep_timeout=args.lockstep_timeout, bitrate=args.bitrate, rt_priority=args.rt_priority)
     if args.live is not None:
         try:
             launcher.serve_live(*args.live)
@@ -234,9 +251,13 @@ def cmd_run(args: argparse.Namespace) -> int:
             console.print(f"every process in a container of [bold]{escape(args.image)}[/] (host network)")
     if not args.quiet:
         console.print(f"run [bold]{launcher.run_id}[/]: {sc.n} agents, {args.mode}, plant at {launcher.endpoint}")
+        if launcher.rt_priority:
+            console.print(f"plant and agents under SCHED_FIFO {launcher.rt_priority} (--rt-priority)")
         if launcher.security:
             console.print(f"secure: mutual TLS, a password per process, access control; keys in "
                           f"{launcher.security.outdir}")
+    if launcher.rt_note:
+        print(f"warning: {launcher.rt_note}", file=sys.stderr)
     if launcher.live_url is not None:
         from ...bus.foxglove_ws import app_url
 
@@ -386,11 +407,12 @@ def runtime_args(p: argparse.ArgumentParser, role: str) -> None:
     p.add_argument("--can", default="auto", help="CAN bus: auto (vcan0 if SocketCAN works, else the Zenoh "
                                                  "transport), socketcan:IFACE, zenoh:CHANNEL, virtual:CHANNEL")
     if role == "plant":
-        p.add_argument("--listen", help=f"Zenoh endpoint to listen on (default: the --zenoh-config file's, "
-                                        f"else {DEFAULT_ENDPOINT})")
+        p.add_argument("--listen", type=_endpoint,
+                       help=f"Zenoh endpoint to listen on (default: the --zenoh-config file's, "
+                            f"else {DEFAULT_ENDPOINT})")
     else:
-        p.add_argument("--connect", help=f"the plant's Zenoh endpoint (default: the --zenoh-config file's, "
-                                         f"else {DEFAULT_ENDPOINT})")
+        p.add_argument("--connect", type=_endpoint,
+                       help=f"the plant's Zenoh endpoint (default: the --zenoh-config file's, else {DEFAULT_ENDPOINT})")
     p.add_argument("--zenoh-config", type=Path, help="JSON5 Zenoh config to start from (TLS, access control); "
                                                      "multicast scouting and gossip stay off")
     _bitrate_arg(p)
@@ -411,6 +433,10 @@ def add_run(sub: argparse._SubParsersAction) -> None:
                         f"again every {RESEND:g} s, so the run equals formation sim however slow the machine")
     p.add_argument("--can", default="auto", help="CAN bus for the wheel-force frames (see formation agent --help)")
     _bitrate_arg(p)
+    _rt_priority_arg(p, None, "realtime: the plant's and the agents' Linux SCHED_FIFO priority (default 10; 0: "
+                              "normal priority), so that the rest of the machine cannot delay their 5 ms deadlines; "
+                              "needs root, CAP_SYS_NICE or ulimit -r N, else a warning and normal priority. Not for "
+                              "containers (--spawn container runs them at normal priority)")
     p.add_argument("--spawn", choices=["process", "fresh", "container"], default="process",
                    help="process: each child a local process, forked from a fork server that imported the "
                         "project once; fresh: each a new Python interpreter (python -m formation.tools.cli); "
@@ -487,6 +513,7 @@ def add_plant(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--live-rate", type=_rate, default=20.0, metavar="HZ",
                    help="truths per second of run time also put on live/truth for formation live (default 20; "
                         "0: none)")
+    _process_rt_priority_arg(p, "the plant's")
     runtime_args(p, "plant")
     p.set_defaults(func=cmd_plant)
 
@@ -505,8 +532,23 @@ def add_agent(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant-loss-timeout", type=float, default=2.0, metavar="S",
                    help="with --on-plant-loss exit: s in safe stop without the plant before exiting (2)")
     _digest_arg(p)
+    _process_rt_priority_arg(p, "the agent's")
     runtime_args(p, "agent")
     p.set_defaults(func=cmd_agent)
+
+
+def _rt_priority_arg(p: argparse.ArgumentParser, default: int | None, help: str) -> None:
+    """``--rt-priority N``: a SCHED_FIFO priority 1..99 (tools.launch.priority), 0 for normal priority."""
+    from ..launch.priority import MAX_RT_PRIORITY
+
+    p.add_argument("--rt-priority", type=_whole(0, MAX_RT_PRIORITY, "a SCHED_FIFO priority; 0 for none"),
+                   default=default, metavar="N", help=help)
+
+
+def _process_rt_priority_arg(p: argparse.ArgumentParser, whose: str) -> None:
+    _rt_priority_arg(p, 0, f"run {whose} threads under Linux SCHED_FIFO priority N (1..99; default 0: normal "
+                           "priority), so that the rest of the machine cannot delay its 5 ms deadlines; needs root, "
+                           "CAP_SYS_NICE or ulimit -r N, else a warning")
 
 
 def add_record(sub: argparse._SubParsersAction) -> None:
@@ -535,8 +577,8 @@ def add_live(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("live", help="serve a running fleet to Foxglove over its WebSocket protocol (3D scene, "
                                     "plots, agent states), as foxglove_bridge does for ROS")
     p.add_argument("--run", required=True, help="run id (formation run prints it)")
-    p.add_argument("--connect", help=f"the plant's Zenoh endpoint (default: the --zenoh-config file's, "
-                                     f"else {DEFAULT_ENDPOINT})")
+    p.add_argument("--connect", type=_endpoint,
+                   help=f"the plant's Zenoh endpoint (default: the --zenoh-config file's, else {DEFAULT_ENDPOINT})")
     p.add_argument("--zenoh-config", type=Path, help="JSON5 Zenoh config to start from (TLS, access control); "
                                                      "multicast scouting and gossip stay off")
     p.add_argument("--address", type=_ws_address, default=("127.0.0.1", 8765), metavar="HOST:PORT",

@@ -41,14 +41,18 @@ from ...bus.session import client_options, open_session
 from ...plant import LOCKSTEP_PERCEPTION_TIMEOUT
 from .forkserver import ForkedProcess, ForkServer, ForkServerError, cli_argv
 from .process_faults import PLANT_LOSS_TIMEOUT, ProcessFaults, lease_settings, write_zenoh_config
+from .priority import DEFAULT_RT_PRIORITY, realtime_permitted
 from .signals import die_with_parent
 
 log = logging.getLogger(__name__)
 
-RECORDER_GRACE = 15.0  # s the recorder may take to finalize after the plant ends
-# The recorder's niceness in realtime: the plant and the agents have deadlines, it has queues. Not in lockstep,
-# where the others take every cycle they can and a recorder at nice 10 fell so far behind that it did not
-# finish within 15 s of the plant (in user-mode Linux, one CPU).
+RECORDER_GRACE = 15.0  # s the recorder may take to finalize after the plant ends without using any CPU
+# ... and at most, while it is working (its CPU time still growing): a realtime run that overloaded the machine
+# (its plant and agents under SCHED_FIFO take the cores first) leaves the recorder minutes of backlog to write.
+RECORDER_MAX_GRACE = 600.0
+# The recorder's niceness in realtime without SCHED_FIFO: the plant and the agents have deadlines, it has
+# queues. Not in lockstep, where the others take every cycle they can and a recorder at nice 10 fell so far
+# behind that it did not finish within 15 s of the plant (in user-mode Linux, one CPU).
 RECORDER_NICE = 10
 BOOT_TIMEOUT = 60.0  # s the plant and recorder may take to come up before the agents start
 DEFAULT_IMAGE = "formation:latest"
@@ -62,6 +66,16 @@ def check_fleet(n: int, what: str = "a distributed run") -> None:
     if not 1 <= n <= MAX_AGENTS:
         raise ValueError(f"{what}: {n} robots; a distributed run has one agent process per robot, each a CAN "
                          f"node id, so 1..{MAX_AGENTS} robots (formation sim runs any number in one process)")
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a live local process, from /proc (None once it is gone)."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2:].split()  # after the command name, which may hold spaces
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def free_port() -> int:
@@ -251,7 +265,7 @@ class Launcher:
 
     def __init__(self, scenario_path: Path, sc: Scenario, overrides: list[str], run_dir: Path, *,
                  mode: str, can: str, secure: bool = False, lockstep_timeout: float | None = None,
-                 bitrate: int = BAUDRATE) -> None:
+                 bitrate: int = BAUDRATE, rt_priority: int | None = None) -> None:
         self.scenario_path = scenario_path
         self.sc = sc
         self.overrides = overrides
@@ -260,6 +274,20 @@ class Launcher:
         self.can = can
         self.bitrate = bitrate  # every process's: the Zenoh transport's emulated wire, the bus-load figures
         self.lockstep_timeout = lockstep_timeout
+        # Realtime: the plant and the agents under SCHED_FIFO (tools.launch.priority), if this machine lets us;
+        # lockstep has no deadlines, and FIFO processes taking every cycle would starve the recorder.
+        self.rt_priority = 0
+        self.rt_note: str | None = None  # why the realtime priority was wanted and not given
+        want = DEFAULT_RT_PRIORITY if rt_priority is None else rt_priority
+        if mode == "realtime" and want:
+            why = realtime_permitted(want)
+            if why is None:
+                self.rt_priority = want
+            else:
+                self.rt_note = f"{why}: the plant and the agents run at normal priority"
+        # The recorder's niceness: below the plant and agents when nothing else puts them first; with SCHED_FIFO
+        # they go first anyway, and at nice 10 a busy machine's other work would leave the recorder behind.
+        self.recorder_nice = RECORDER_NICE if mode == "realtime" and not self.rt_priority else 0
         self.digest = sc.digest()  # every child takes only this scenario from the plant
         self.run_id = f"{sc.name[:64 - RUN_ID_SUFFIX]}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
         port = free_port()
@@ -308,6 +336,9 @@ class Launcher:
         if scenarios != run_dir:
             mounts.append((scenarios, True))
         self.spawner = ContainerSpawn(image, self.run_id, mounts, docker)
+        # A container may not use SCHED_FIFO without CAP_SYS_NICE and a realtime budget of its cgroup: not given.
+        self.rt_priority = 0
+        self.recorder_nice = RECORDER_NICE if self.mode == "realtime" else 0
 
     def _spawn(self, name: str, args: list[str], append: bool = False) -> Child:
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -347,14 +378,15 @@ class Launcher:
         sets = [a for s in self.overrides for a in ("--set", s)]
         common = ["--run", self.run_id, "--can", self.can, "--bitrate", str(self.bitrate)]
         digest = ["--scenario-digest", self.digest]
-        self.plant = self._spawn("plant", ["plant", str(self.scenario_path), *sets, *common, "--listen",
+        rt = ["--rt-priority", str(self.rt_priority)] if self.rt_priority else []
+        self.plant = self._spawn("plant", ["plant", str(self.scenario_path), *sets, *common, *rt, "--listen",
                                            self.endpoint, "--mode", self.mode, "--wait-for-recorder",
                                            *(["--lockstep-timeout", str(self.lockstep_timeout)]
                                              if self.lockstep_timeout is not None else []),
                                            *self._config("plant")])
         self.recorder = self._spawn("recorder", ["record", *common, *digest, "--connect", self.endpoint,
                                                  "-o", str(self.run_dir / "run.mcap"),
-                                                 "--nice", str(RECORDER_NICE if self.mode == "realtime" else 0),
+                                                 "--nice", str(self.recorder_nice),
                                                  *self.recorder_args,
                                                  *self._config("recorder")])
         if self.live is not None:
@@ -371,7 +403,7 @@ class Launcher:
         # An agent without its plant safe-stops, then leaves: nothing of the run can resume it.
         loss = ["--on-plant-loss", "exit", "--plant-loss-timeout", str(PLANT_LOSS_TIMEOUT)]
         for i in range(1, self.sc.n + 1):
-            self.agent_args[i] = ["agent", "--id", str(i), *common, *digest, "--connect", self.endpoint, *timeout,
+            self.agent_args[i] = ["agent", "--id", str(i), *common, *rt, *digest, "--connect", self.endpoint, *timeout,
                                   *loss, *self._config(f"agent-{i}")]
             self._spawn(f"agent-{i}", self.agent_args[i])
 
@@ -438,9 +470,15 @@ class Launcher:
                 if self.plant.proc.poll() is not None:
                     if self.recorder.proc.poll() is not None:
                         break
-                    plant_ended = plant_ended or time.monotonic()
-                    if time.monotonic() - plant_ended > RECORDER_GRACE:
-                        raise ChildFailed(f"recorder did not finish within {RECORDER_GRACE:.0f} s of the plant; "
+                    if plant_ended is None:
+                        plant_ended = idle_since = time.monotonic()
+                        recorder_cpu = cpu_seconds(self.recorder.proc.pid)
+                    now, cpu = time.monotonic(), cpu_seconds(self.recorder.proc.pid)
+                    if cpu is not None and recorder_cpu is not None and cpu > recorder_cpu + 0.05:
+                        idle_since, recorder_cpu = now, cpu  # still writing what it was behind on
+                    if now - idle_since > RECORDER_GRACE or now - plant_ended > RECORDER_MAX_GRACE:
+                        raise ChildFailed(f"recorder did not finish within {now - plant_ended:.0f} s of the plant "
+                                          f"(the last {now - idle_since:.0f} s without using CPU); "
                                           f"see {self.recorder.log}")
                 time.sleep(0.05)
         finally:
