@@ -178,6 +178,7 @@ SLOW_TESTS = {
     # a fork server (its imports) and the commands forked from it
     "tests/test_forkserver.py",  # 8 s
     "tests/test_can_frames.py::test_quantize_force_equals_the_cantools_round_trip_bit_for_bit",  # 6.1 s
+    "tests/test_plant_bits.py::test_the_frozen_references_hold_on_a_cpu_without_avx512_too",  # 12 s
     # the paper's scenarios beyond the shared paper_sims (see SLOW_FIXTURES)
     "tests/test_experiments.py::test_local_minimum_is_reported",  # 4.7 s
     "tests/test_plant_bits.py::test_plant_loop_gives_the_reference_bits[lattice200]",  # 6.0 s

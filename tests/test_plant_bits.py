@@ -335,6 +335,26 @@ def test_edge_cases_give_the_reference_bits(reference: dict[str, np.ndarray]) ->
     assert np.array_equal(got, want), f"edge cases differing: {np.flatnonzero(got != want).tolist()}"
 
 
+NO_AVX512 = "X86_V4 AVX512_ICL AVX512_SPR"  # numpy's AVX-512 dispatch targets (numpy 2.x names)
+
+
+def test_the_frozen_references_hold_on_a_cpu_without_avx512_too() -> None:
+    """On an AVX-512 CPU numpy takes other SIMD paths for some float64 functions (arctan2, exp, log: other
+    bits), so a reference written on one kind of CPU could fail on the other. The references are checked again
+    here with numpy's AVX-512 dispatch turned off (on a CPU without it, the same run again)."""
+    import os
+    import subprocess
+
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": NO_AVX512}
+    probe = "from numpy._core._multiarray_umath import __cpu_features__ as f; print(f['X86_V4'], f['AVX512_ICL'])"
+    assert subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
+                          check=True).stdout.split() == ["False", "False"]
+    out = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-q", "-n", "0",
+                          "tests/test_plant_bits.py", "tests/test_control_reference.py", "-k", "not avx512"],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+
+
 if __name__ == "__main__":
     if sys.argv[1:] != ["--write"]:
         sys.exit("usage: python tests/test_plant_bits.py --write  (rewrites the reference)")
