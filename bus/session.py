@@ -28,6 +28,8 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 Mode = Literal["router", "peer", "client"]
 # Zenoh's link protocols (zenoh 1.x locators are PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447, tls/[::1]:7447).
 PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")  # ADDRESS is HOST:PORT, then optional #/? parameters
+_HOST_PORT = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[^\s/:\[\]]+):(\d{1,5})([#?]\S*)?")
 
 
 def check_endpoint(text: str) -> str:
@@ -40,11 +42,12 @@ def check_endpoint(text: str) -> str:
     if not sep or not address.strip() or proto not in PROTOCOLS:
         raise ValueError(f"Zenoh endpoint {text!r}: not PROTOCOL/ADDRESS with PROTOCOL one of {', '.join(PROTOCOLS)} "
                          f"(e.g. {DEFAULT_ENDPOINT})")
-    if proto in ("tcp", "udp", "tls", "quic", "ws") and not re.fullmatch(r"(\[[0-9A-Fa-f:.]+\]|[^\s/:\[\]]+):\d{1,5}"
-                                                                       r"([#?]\S*)?", address):
-        raise ValueError(f"Zenoh endpoint {text!r}: {proto} needs HOST:PORT (e.g. {DEFAULT_ENDPOINT}, tcp/[::1]:7447)")
-    if proto in ("tcp", "udp", "tls", "quic", "ws"):
-        port = int(re.split(r"[#?]", address, maxsplit=1)[0].rsplit(":", 1)[1])
+    if proto in HOST_PORT_PROTOCOLS:
+        host_port = _HOST_PORT.fullmatch(address)
+        if host_port is None:
+            raise ValueError(f"Zenoh endpoint {text!r}: {proto} needs HOST:PORT (e.g. {DEFAULT_ENDPOINT}, "
+                             f"tcp/[::1]:7447)")
+        port = int(host_port.group(2))
         if port > 65535:  # 0 is one: a router listening there takes any free port
             raise ValueError(f"Zenoh endpoint {text!r}: port {port} is not in 0..65535")
     return text

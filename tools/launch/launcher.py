@@ -285,9 +285,6 @@ class Launcher:
                 self.rt_priority = want
             else:
                 self.rt_note = f"{why}: the plant and the agents run at normal priority"
-        # The recorder's niceness: below the plant and agents when nothing else puts them first; with SCHED_FIFO
-        # they go first anyway, and at nice 10 a busy machine's other work would leave the recorder behind.
-        self.recorder_nice = RECORDER_NICE if mode == "realtime" and not self.rt_priority else 0
         self.digest = sc.digest()  # every child takes only this scenario from the plant
         self.run_id = f"{sc.name[:64 - RUN_ID_SUFFIX]}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
         port = free_port()
@@ -338,7 +335,12 @@ class Launcher:
         self.spawner = ContainerSpawn(image, self.run_id, mounts, docker)
         # A container may not use SCHED_FIFO without CAP_SYS_NICE and a realtime budget of its cgroup: not given.
         self.rt_priority = 0
-        self.recorder_nice = RECORDER_NICE if self.mode == "realtime" else 0
+
+    @property
+    def recorder_nice(self) -> int:
+        """The recorder's niceness: below the plant and agents when nothing else puts them first. With SCHED_FIFO
+        they go first anyway, and at nice 10 a busy machine's other work would leave the recorder behind."""
+        return RECORDER_NICE if self.mode == "realtime" and not self.rt_priority else 0
 
     def _spawn(self, name: str, args: list[str], append: bool = False) -> Child:
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -470,10 +472,10 @@ class Launcher:
                 if self.plant.proc.poll() is not None:
                     if self.recorder.proc.poll() is not None:
                         break
-                    if plant_ended is None:
-                        plant_ended = idle_since = time.monotonic()
-                        recorder_cpu = cpu_seconds(self.recorder.proc.pid)
                     now, cpu = time.monotonic(), cpu_seconds(self.recorder.proc.pid)
+                    if plant_ended is None:
+                        plant_ended = idle_since = now
+                        recorder_cpu = cpu
                     if cpu is not None and recorder_cpu is not None and cpu > recorder_cpu + 0.05:
                         idle_since, recorder_cpu = now, cpu  # still writing what it was behind on
                     if now - idle_since > RECORDER_GRACE or now - plant_ended > RECORDER_MAX_GRACE:
