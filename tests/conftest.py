@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import fcntl
+import signal
 import subprocess
 import time
 import tomllib
@@ -113,6 +114,24 @@ def fleet_processes(launcher: subprocess.Popen, agents: int, deadline: float, ru
             return procs
         assert time.monotonic() < deadline and launcher.poll() is None, f"not every process started: {names}"
         time.sleep(0.1)
+
+
+def stop_and_read(proc: subprocess.Popen, timeout: float = 10.0) -> str:
+    """SIGTERM a ``formation`` process started with text output piped, and its output once it has exited.
+
+    Still there after ``timeout`` s, it fails the test with every Python thread's stack, which
+    the process prints on SIGUSR1 (tools.launch.signals), instead of a bare timeout.
+    """
+    proc.terminate()
+    try:
+        return proc.communicate(timeout=timeout)[0]
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        proc.kill()
+        out = proc.communicate()[0]
+        pytest.fail(f"still running {timeout:.0f} s after SIGTERM; its output, then its threads' stacks:\n"
+                    f"{out[-12000:]}", pytrace=False)
 
 
 def _text(path: Path) -> str:

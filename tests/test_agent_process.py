@@ -21,7 +21,7 @@ from formation.bus.session import build_config, client_options, open_session, ro
 from formation.bus.wire import perception_messages
 from formation.plant.world import World
 
-from conftest import make_scenario
+from conftest import make_scenario, stop_and_read
 
 
 def _port() -> int:
@@ -153,8 +153,7 @@ def test_agent_follows_safe_stops_and_resumes() -> None:
         assert all((c.step, c.enable, c.f1, c.f2) == (before, False, 0, 0) for c in last[:answer]), last
         assert [(c.step, c.enable) for c in last[answer:]] == [(plant.sc.steps, True)]
         assert plant.states()[-1] == "running"
-        agent.terminate()
-        out, _ = agent.communicate(timeout=10)
+        out = stop_and_read(agent)
         assert agent.returncode == 0, out
         assert "safe_stop -> running" in out and "-> stopped" in out
     finally:
@@ -197,8 +196,7 @@ def test_a_waiting_agent_starts_afresh_with_a_restarted_plant() -> None:
         # Asked again (the loop's puts may arrive twice), it answers the same.
         assert {(c.f1, c.f2) for c in got} == {(float(quantize_force(fresh.f1)), float(quantize_force(fresh.f2)))}, \
             "with a fresh controller memory"
-        agent.terminate()
-        out, _ = agent.communicate(timeout=10)
+        out = stop_and_read(agent)
         assert agent.returncode == 0, out
         assert "plant's liveliness token is gone" in out and "a new run of it" in out, out
     finally:

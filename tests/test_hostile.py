@@ -37,7 +37,7 @@ from formation.tools.cli import main
 from formation.tools.launch.launcher import Launcher
 from formation.tools.logs.timeseries import load_series
 
-from conftest import SCENARIOS, make_scenario
+from conftest import SCENARIOS, make_scenario, stop_and_read
 from test_agent_process import FakePlant, _port
 
 SETS = ["duration=3"]
@@ -237,8 +237,7 @@ def test_an_agent_starved_by_garbage_safe_stops() -> None:
             frames += plant.commands(0.005)
         assert any(not c.enable for c in frames), "Enable=0 frames while the garbage went on"
         assert "safe_stop" in plant.states()
-        agent.terminate()
-        out, _ = agent.communicate(timeout=10)
+        out = stop_and_read(agent)
         assert agent.returncode == 0, out
     finally:
         if agent.poll() is None:

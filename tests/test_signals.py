@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 CHILD = """
 import sys, threading
@@ -82,3 +83,38 @@ def test_a_burst_of_sigterms_stops_the_process_every_time() -> None:
                 child.kill()
                 child.wait()
     assert hung == 0, f"{hung} of 20 hung"
+
+
+STUCK = """
+import ctypes, threading, time
+from formation.tools.launch.signals import stop_on_signals
+stop = threading.Event()
+stop_on_signals(stop)
+threading.Thread(target=lambda: stop.wait(30), name="waiter", daemon=True).start()
+print("ready", flush=True)
+libc = ctypes.CDLL(None)
+while not stop.is_set():
+    libc.usleep(50_000)  # a native call: the main thread is outside the interpreter nearly all the time
+print("stopped", flush=True)
+"""
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_process_goes_on() -> None:
+    """A process that hangs says where: `kill -USR1 PID` (docs/faults.md), then SIGTERM still stops it."""
+    child = subprocess.Popen([sys.executable, "-c", STUCK], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout is not None and child.stdout.readline() == "ready\n"
+        os.kill(child.pid, signal.SIGUSR1)
+        time.sleep(0.5)
+        assert child.poll() is None, "SIGUSR1 ended it"
+        child.terminate()
+        out, err = child.communicate(timeout=5)
+        assert out == "stopped\n" and child.returncode == 0, (child.returncode, out, err)
+        # The main thread in its loop and the waiter inside Event.wait, each under its thread's header.
+        assert "Current thread" in err and err.count("Thread 0x") >= 2, err
+        main = err[err.index("Current thread"):]
+        assert 'File "<string>"' in main.split("\n\n")[0] and "in wait" in err, err
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
