@@ -41,6 +41,49 @@ TELEMETRY_BATCH = 10  # steps of control telemetry in one message (50 ms at 5 ms
 TELEMETRY_AGE = 0.1  # s the oldest of them waits at most (a slow lockstep run, a pause)
 
 
+class Inbox:
+    """Payloads from Zenoh's callback threads to the main thread, which waits for them with a timeout.
+
+    A ``queue.SimpleQueue`` holds them (C-level: a ``queue.Queue``'s locks cost 10 us a step), and
+    a raw lock rings for the wait: on CPython 3.11 ``SimpleQueue.get(timeout=...)`` waits forever
+    when a signal interrupts it and its deadline has passed by the time the handler returns (the
+    time left comes out negative, which there means no timeout). An agent stopped by SIGTERM
+    after its last perception then hung, its safe-stop check with it (once in six clean-clone CI
+    runs). ``Lock.acquire(timeout=...)`` keeps its deadline through signals.
+    """
+
+    def __init__(self) -> None:
+        self._items: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self._bell = threading.Lock()
+        self._bell.acquire()  # locked: not rung
+
+    def put(self, item: bytes) -> None:
+        self._items.put(item)
+        try:
+            self._bell.release()
+        except RuntimeError:  # rung already, for an item not yet taken
+            pass
+
+    def get(self, timeout: float) -> bytes:
+        """The oldest item, waiting at most ``timeout`` s for one; queue.Empty if none came."""
+        self._bell.acquire(blocking=False)  # unring: what it rang for may have been taken since
+        try:
+            return self._items.get_nowait()
+        except queue.Empty:
+            pass
+        self._bell.acquire(timeout=timeout)  # a put after the check above rings it
+        return self._items.get_nowait()
+
+    def get_nowait(self) -> bytes:
+        return self._items.get_nowait()
+
+    def empty(self) -> bool:
+        return self._items.empty()
+
+    def qsize(self) -> int:
+        return self._items.qsize()
+
+
 class Telemetry:
     """The control telemetry of consecutive steps, published as one ControlBatch every TELEMETRY_BATCH steps.
 
@@ -118,7 +161,7 @@ class Agent:
         self.commands = 0
         self.rejections = Rejections(log, f"robot {opts.robot_id} perception")
         self.alive = 0
-        self._inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()  # C-level: a Queue's locks cost 10 us a step
+        self._inbox = Inbox()
         self._limits: checks.Limits | None = None
         self._topic = self.keys.topic(self.keys.perception(opts.robot_id))  # its perceptions' topic, for the checks
         self._last_cmd: tuple[float, float] | None = None  # the forces sent for self.step, to answer it again

@@ -118,3 +118,56 @@ def test_sigusr1_prints_every_threads_stack_and_the_process_goes_on() -> None:
         if child.poll() is None:
             child.kill()
             child.wait()
+
+
+LATE_SIGNAL = """
+import queue, signal, sys, threading, time
+from formation.agent.runtime import Inbox
+def slow_handler(signum, frame):  # returns after the wait's deadline, as a descheduled process does
+    t = time.monotonic()
+    while time.monotonic() - t < 0.05:
+        pass
+signal.signal(signal.SIGUSR2, slow_handler)
+inbox = Inbox() if sys.argv[1] == "Inbox" else queue.SimpleQueue()
+main = threading.get_ident()
+threading.Thread(target=lambda: (time.sleep(0.01), signal.pthread_kill(main, signal.SIGUSR2)), daemon=True).start()
+threading.Thread(target=lambda: (time.sleep(5), inbox.put(b"late")), daemon=True).start()
+t0 = time.monotonic()
+try:
+    got = inbox.get(timeout=0.02)
+except queue.Empty:
+    got = "empty"
+print(got, round(time.monotonic() - t0, 2), flush=True)
+"""
+
+
+def test_a_signal_in_the_agents_inbox_wait_keeps_its_timeout() -> None:
+    """The agent's main loop waits for perceptions 20 ms at a time and checks for safe stop and
+    SIGTERM between: a signal handled there must not make the wait endless. On CPython 3.11 a
+    ``SimpleQueue.get(timeout)`` interrupted by a signal that returns after the deadline waits
+    forever (here: until the item put 5 s later), which left an agent deaf to SIGTERM."""
+    out = subprocess.run([sys.executable, "-c", LATE_SIGNAL, "Inbox"], capture_output=True, text=True, timeout=20)
+    got, took = out.stdout.split()
+    assert got == "empty" and float(took) < 1.0, (out.stdout, out.stderr)
+
+
+def test_the_inbox_hands_over_in_order_and_wakes_a_waiting_get() -> None:
+    import queue
+    import threading
+
+    from formation.agent.runtime import Inbox
+
+    inbox = Inbox()
+    for item in (b"a", b"b", b"c"):
+        inbox.put(item)
+    assert inbox.qsize() == 3 and [inbox.get(0.1), inbox.get_nowait(), inbox.get(0.1)] == [b"a", b"b", b"c"]
+    assert inbox.empty()
+    t0 = time.monotonic()
+    try:
+        inbox.get(0.05)
+        raise AssertionError("an empty inbox gave an item")
+    except queue.Empty:
+        assert 0.04 < time.monotonic() - t0 < 1.0
+    threading.Timer(0.05, inbox.put, [b"d"]).start()
+    t0 = time.monotonic()
+    assert inbox.get(5.0) == b"d" and time.monotonic() - t0 < 1.0, "a put woke the waiting get"
