@@ -13,7 +13,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.collections import LineCollection  # noqa: E402
+from matplotlib.cm import ScalarMappable  # noqa: E402
+from matplotlib.collections import EllipseCollection, LineCollection  # noqa: E402
+from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
@@ -26,6 +28,9 @@ from .timeseries import RunSeries  # noqa: E402
 DPI = 120
 SNAPSHOTS = 6          # formation drawn at this many evenly spaced instants, first and last included
 MAX_POINTS = 2000      # samples per line at most (lines are subsampled to this)
+LEGEND_ROBOTS = 20     # robots named in a legend at most; a larger fleet's colours get a colour bar of robot numbers
+MAX_ROBOT_LINES = 100  # robots drawn as lines at most; a larger fleet shows all its robots as a band behind them
+DETAIL_ROBOTS = 5000   # a larger fleet's snapshots are its discs alone: links, ticks and edges would fill the picture
 LOG_FLOOR = 1e-12      # relative floor of log-scale curves (fraction of their peak)
 
 
@@ -35,7 +40,36 @@ def robot_colors(n: int) -> list:
         return [plt.get_cmap("tab10")(i) for i in range(n)]
     if n <= 20:
         return [plt.get_cmap("tab20")(i) for i in range(n)]
-    return [plt.get_cmap("turbo")(i / (n - 1)) for i in range(n)]
+    return list(plt.get_cmap("turbo")(np.arange(n) / (n - 1)))
+
+
+def robots_drawn(sc: Scenario) -> np.ndarray:
+    """Indices of the robots drawn as lines: all of a small fleet, else MAX_ROBOT_LINES spread evenly over the
+    robot numbers, the leader among them (a thousand lines, or a hundred thousand, show nothing one line does not)."""
+    if sc.n <= MAX_ROBOT_LINES:
+        return np.arange(sc.n)
+    picked = np.linspace(0, sc.n - 1, MAX_ROBOT_LINES).round().astype(int)
+    if sc.leader_index is not None:
+        picked[np.abs(picked - sc.leader_index).argmin()] = sc.leader_index
+    return np.unique(picked)
+
+
+def _lines_note(sc: Scenario) -> str:
+    """What the title says when not every robot has its line."""
+    return "" if sc.n <= MAX_ROBOT_LINES else f" (lines: {min(MAX_ROBOT_LINES, sc.n)} of {sc.n:,} robots)"
+
+
+def _robot_key(fig: Figure, ax: Axes, sc: Scenario) -> None:
+    """For a fleet too large to name in a legend: a colour bar from robot number to colour (robot_colors)."""
+    if sc.n > LEGEND_ROBOTS:
+        fig.colorbar(ScalarMappable(Normalize(1, sc.n), cmap="turbo"), ax=ax, label="robot", fraction=0.04, pad=0.02)
+
+
+def _fleet_band(ax: Axes, t: np.ndarray, values: np.ndarray, sc: Scenario) -> None:
+    """Behind the lines of some robots: where all of them are (min..max at each time)."""
+    if sc.n > MAX_ROBOT_LINES:
+        ax.fill_between(t, np.nanmin(values, axis=1), np.nanmax(values, axis=1), color="0.85", lw=0, zorder=1,
+                        label=f"all {sc.n:,} robots: min..max")
 
 
 def robot_labels(sc: Scenario) -> list[str]:
@@ -75,13 +109,18 @@ def _save(fig: Figure, path: Path) -> Path:
 def _per_robot_plot(series: RunSeries, values: np.ndarray, ylabel: str, title: str, path: Path) -> Path:
     """One line per robot of a (T, N) quantity over time."""
     sc = series.scenario
-    fig, ax = _figure(f"{sc.name}: {title}", "t [s]", ylabel)
+    fig, ax = _figure(f"{sc.name}: {title}{_lines_note(sc)}", "t [s]", ylabel)
     idx = _stride(series.t)
-    for k, (color, label) in enumerate(zip(robot_colors(sc.n), robot_labels(sc))):
-        ax.plot(series.t[idx], values[idx, k], color=color, lw=1.2, label=label)
+    _fleet_band(ax, series.t[idx], values[idx], sc)
+    colors, labels = robot_colors(sc.n), robot_labels(sc)
+    for k in robots_drawn(sc):
+        ax.plot(series.t[idx], values[idx, k], color=colors[k], lw=1.2, label=labels[k], zorder=2)
     ax.set_xlim(series.t[0], series.t[-1])
-    if sc.n <= 20:
+    if sc.n <= LEGEND_ROBOTS:
         ax.legend(loc="best", fontsize="small", ncol=max(1, sc.n // 5))
+    elif sc.n > MAX_ROBOT_LINES:
+        ax.legend(handles=ax.collections[:1], loc="best", fontsize="small")
+    _robot_key(fig, ax, sc)
     return _save(fig, path)
 
 
@@ -128,7 +167,8 @@ def _places(boxes: list[np.ndarray]) -> list[list[int]]:
 
 def _draw_snapshot(ax: Axes, series: RunSeries, k: int, links: tuple[np.ndarray, np.ndarray] | None,
                    colors: list, alpha: float) -> None:
-    """The formation at sample k: grey links (if given), robot discs of their radius with a heading tick."""
+    """The formation at sample k: grey links (if given), robot discs of their radius with a heading tick (a fleet of
+    more than DETAIL_ROBOTS: a coloured dot for each robot)."""
     x, y, th = series.x[k], series.y[k], series.theta[k]
     if links is not None:
         i, j = links
@@ -136,10 +176,16 @@ def _draw_snapshot(ax: Axes, series: RunSeries, k: int, links: tuple[np.ndarray,
                                          colors="0.45", linewidths=0.7, alpha=alpha, zorder=2))
     radius = np.maximum(series.scenario.robot_param("radius"), 0.02)
     tick = 2.0 * radius
-    ax.add_collection(LineCollection(np.stack([np.c_[x, y], np.c_[x + tick * np.cos(th), y + tick * np.sin(th)]], axis=1),
-                                     colors="k", linewidths=1.0, alpha=alpha, zorder=4))
-    for xi, yi, ri, ci in zip(x, y, radius, colors):
-        ax.add_patch(Circle((xi, yi), ri, facecolor=ci, edgecolor="k", lw=0.6, alpha=alpha, zorder=3))
+    if len(x) <= DETAIL_ROBOTS:
+        ax.add_collection(LineCollection(np.stack([np.c_[x, y], np.c_[x + tick * np.cos(th), y + tick * np.sin(th)]],
+                                                  axis=1), colors="k", linewidths=1.0, alpha=alpha, zorder=4))
+    if len(x) > DETAIL_ROBOTS:  # discs far below a pixel would not show: a dot of two pixels each
+        ax.scatter(x, y, s=(2.0 * 72.0 / DPI) ** 2, c=colors, marker="s", linewidths=0, alpha=alpha, zorder=3)
+        return
+    diameter = 2.0 * np.broadcast_to(radius, x.shape)  # one collection: a patch per robot took minutes at 100,000
+    ax.add_collection(EllipseCollection(diameter, diameter, np.zeros_like(x), units="xy", offsets=np.c_[x, y],
+                                        offset_transform=ax.transData, facecolors=colors, edgecolors="k",
+                                        linewidths=0.6, alpha=alpha, zorder=3))
 
 
 def _unstack(ax: Axes, labels: list) -> None:
@@ -174,14 +220,18 @@ def _trajectories(series: RunSeries, path: Path) -> Path:
     """Fig. 5/6/9: trajectories, formation snapshots, obstacles and target."""
     sc = series.scenario
     colors = robot_colors(sc.n)
-    title = f"{sc.name}: trajectories" + (f"\n{textwrap.fill(sc.description, 70)}" if sc.description else "")
+    title = (f"{sc.name}: trajectories{_lines_note(sc)}"
+             + (f"\n{textwrap.fill(sc.description, 70)}" if sc.description else ""))
     fig, ax = _figure(title, "x [m]", "y [m]", size=(8.5, 7.5))
     idx = _stride(series.t)
-    for k, (color, label) in enumerate(zip(colors, robot_labels(sc))):
-        ax.plot(series.x[idx, k], series.y[idx, k], color=color, lw=1.3, label=label, zorder=2.5)
-    ax.plot(series.x[0], series.y[0], ls="none", marker="s", ms=11, mfc="none", mec="k", mew=1.0,
-            zorder=5, label="start")
-    links = linked_pairs(sc)
+    drawn, named = robots_drawn(sc), sc.n <= LEGEND_ROBOTS
+    labels = robot_labels(sc)
+    for k in drawn:
+        ax.plot(series.x[idx, k], series.y[idx, k], color=colors[k], lw=1.3, label=labels[k] if named else None,
+                zorder=2.5)
+    ax.plot(series.x[0, drawn], series.y[0, drawn], ls="none", marker="s", ms=11 if sc.n <= MAX_ROBOT_LINES else 4,
+            mfc="none", mec="k", mew=1.0, zorder=5, label="start")
+    links = linked_pairs(sc) if sc.n <= DETAIL_ROBOTS else (np.zeros(0, dtype=int), np.zeros(0, dtype=int))
     places = snapshot_places(series)
     t0, span = series.t[0], max(series.t[-1] - series.t[0], 1e-9)
     labels = []
@@ -205,8 +255,9 @@ def _trajectories(series: RunSeries, path: Path) -> Path:
     ax.set_aspect("equal", adjustable="box")
     ax.margins(0.06)
     _unstack(ax, labels)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small", borderaxespad=0.0,
-              ncol=1 + (sc.n + 4) // 16)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01 if named else 1.2, 1.0), fontsize="small", borderaxespad=0.0,
+              ncol=1 + (sc.n + 4) // 16 if named else 1)
+    _robot_key(fig, ax, sc)
     return _save(fig, path)
 
 
@@ -237,14 +288,20 @@ def _orientations(series: RunSeries, path: Path) -> Path:
     rel, mean = relative_headings(theta)
     rel[1:][np.abs(np.diff(rel, axis=0)) > np.pi] = np.nan  # no vertical line where a heading wraps at +-pi
     fig, (top, bottom) = plt.subplots(2, 1, sharex=True, figsize=(8.0, 6.5), dpi=DPI, height_ratios=[3, 2])
-    top.set_title(f"{sc.name}: orientations (group's circular mean heading at the end: {mean[-1]:.3f} rad)")
-    for k, (color, label) in enumerate(zip(robot_colors(sc.n), robot_labels(sc))):
-        top.plot(t, rel[:, k], color=color, lw=1.2, label=label)
+    top.set_title(f"{sc.name}: orientations (group's circular mean heading at the end: {mean[-1]:.3f} rad)"
+                  f"{_lines_note(sc)}")
+    _fleet_band(top, t, rel, sc)
+    colors, labels = robot_colors(sc.n), robot_labels(sc)
+    for k in robots_drawn(sc):
+        top.plot(t, rel[:, k], color=colors[k], lw=1.2, label=labels[k], zorder=2)
     top.set_ylabel("theta - mean [rad]")
     top.set_ylim(-np.pi * 1.05, np.pi * 1.05)
     top.set_yticks(np.pi * np.array([-1, -0.5, 0, 0.5, 1]), ["-pi", "-pi/2", "0", "pi/2", "pi"])
-    if sc.n <= 20:
+    if sc.n <= LEGEND_ROBOTS:
         top.legend(loc="best", fontsize="small", ncol=max(1, sc.n // 5))
+    elif sc.n > MAX_ROBOT_LINES:
+        top.legend(handles=top.collections[:1], loc="best", fontsize="small")
+    _robot_key(fig, top, sc)
     arc, std = heading_spread(theta)
     for values, label in ((arc, "smallest arc holding all headings"), (std, "circular standard deviation")):
         bottom.plot(t, _positive(values), lw=1.3, label=f"{label} (end: {values[-1]:.2g} rad)")
