@@ -71,7 +71,7 @@ class Inbox:
             return self._items.get_nowait()
         except queue.Empty:
             pass
-        self._bell.acquire(timeout=timeout)  # a put after the check above rings it
+        self._bell.acquire(timeout=max(timeout, 0.0))  # a put after the check above rings it
         return self._items.get_nowait()
 
     def get_nowait(self) -> bytes:
