@@ -171,3 +171,15 @@ def test_one_line_per_can_channel_and_only_what_was_lost() -> None:
                        can=[load("plant", 100, dropped_overload=3), load("recorder", 98, dropped_queue_full=1)])
     assert can_lines(lossy) == ["CAN can0 (Zenoh transport): 100 frames, 2000/s, 45%-50% of 500 kbit/s; dropped: "
                                 "plant bus overload 3, recorder queue full 1", "motor drivers refused: checksum 2"]
+
+
+def test_recording_everything_of_a_big_fleet_says_how_to_record_less(tmp_path: Path, capsys) -> None:
+    """1,000 robots recorded in full are about 80 MB and 24 s of work a simulated second (docs/scenarios.md)."""
+    lattice = str(SCENARIOS / "lattice.toml")
+    assert main(["sim", lattice, "--set", "formation.lattice.count=100", "--set", "duration=0.01", "-o",
+                 str(tmp_path / "all"), "-q", "--no-plots"]) == 0
+    assert "--record truth --record-every 20" in capsys.readouterr().err
+    for extra in (["--record", "truth"], ["--set", "formation.lattice.count=99"]):
+        assert main(["sim", lattice, "--set", "duration=0.01", "-o", str(tmp_path / extra[-1]), "-q",
+                     "--no-plots", *extra]) == 0
+        assert "note: recording every" not in capsys.readouterr().err, extra

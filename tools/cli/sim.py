@@ -16,6 +16,7 @@ from .common import StdoutConsole, UsageError, err_console, _analysed, _finish, 
 
 
 MAX_SWEEP_ROWS = 40  # seeds listed in formation sweep's table
+BIG_FLEET = 100  # robots from which recording everything gets a note (1,000: about 80 MB a simulated second)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -28,6 +29,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError("--record-every K (K >= 1) decimates --record truth only")
     run_dir = None if args.record == "none" else _run_dir(args.out, sc.name, args.force)
     mcap_path = None if run_dir is None else run_dir / "run.mcap"
+    if args.record == "all" and sc.n >= BIG_FLEET:
+        err_console.print(f"[yellow]note:[/] recording every perception, control and 3D view of {sc.n:,} robots: "
+                          "a large file, slowly; --record truth --record-every 20 keeps the truth of every 20th "
+                          "step, --record none nothing", highlight=False)
     started = time.perf_counter()
     with _progress(console, args.quiet) as bar:
         task = bar.add_task(f"sim {sc.name}", total=sc.steps + 1)
