@@ -56,7 +56,7 @@ def robots_drawn(sc: Scenario) -> np.ndarray:
 
 def _lines_note(sc: Scenario) -> str:
     """What the title says when not every robot has its line."""
-    return "" if sc.n <= MAX_ROBOT_LINES else f" (lines: {min(MAX_ROBOT_LINES, sc.n)} of {sc.n:,} robots)"
+    return "" if sc.n <= MAX_ROBOT_LINES else f" (lines: {MAX_ROBOT_LINES} of {sc.n:,} robots)"
 
 
 def _robot_key(fig: Figure, ax: Axes, sc: Scenario) -> None:
@@ -65,11 +65,21 @@ def _robot_key(fig: Figure, ax: Axes, sc: Scenario) -> None:
         fig.colorbar(ScalarMappable(Normalize(1, sc.n), cmap="turbo"), ax=ax, label="robot", fraction=0.04, pad=0.02)
 
 
-def _fleet_band(ax: Axes, t: np.ndarray, values: np.ndarray, sc: Scenario) -> None:
-    """Behind the lines of some robots: where all of them are (min..max at each time)."""
+def _robot_lines(fig: Figure, ax: Axes, t: np.ndarray, values: np.ndarray, sc: Scenario) -> None:
+    """A (T, N) quantity over time t: a line per robot drawn (robots_drawn), behind them a band where all robots
+    are (min..max) when not all have a line, and the legend or the colour bar that says which robot is which."""
+    band = None
     if sc.n > MAX_ROBOT_LINES:
-        ax.fill_between(t, np.nanmin(values, axis=1), np.nanmax(values, axis=1), color="0.85", lw=0, zorder=1,
-                        label=f"all {sc.n:,} robots: min..max")
+        band = ax.fill_between(t, np.nanmin(values, axis=1), np.nanmax(values, axis=1), color="0.85", lw=0,
+                               zorder=1, label=f"all {sc.n:,} robots: min..max")
+    colors, labels = robot_colors(sc.n), robot_labels(sc)
+    for k in robots_drawn(sc):
+        ax.plot(t, values[:, k], color=colors[k], lw=1.2, label=labels[k], zorder=2)
+    if sc.n <= LEGEND_ROBOTS:
+        ax.legend(loc="best", fontsize="small", ncol=max(1, sc.n // 5))
+    elif band is not None:
+        ax.legend(handles=[band], loc="best", fontsize="small")
+    _robot_key(fig, ax, sc)
 
 
 def robot_labels(sc: Scenario) -> list[str]:
@@ -111,16 +121,8 @@ def _per_robot_plot(series: RunSeries, values: np.ndarray, ylabel: str, title: s
     sc = series.scenario
     fig, ax = _figure(f"{sc.name}: {title}{_lines_note(sc)}", "t [s]", ylabel)
     idx = _stride(series.t)
-    _fleet_band(ax, series.t[idx], values[idx], sc)
-    colors, labels = robot_colors(sc.n), robot_labels(sc)
-    for k in robots_drawn(sc):
-        ax.plot(series.t[idx], values[idx, k], color=colors[k], lw=1.2, label=labels[k], zorder=2)
+    _robot_lines(fig, ax, series.t[idx], values[idx], sc)
     ax.set_xlim(series.t[0], series.t[-1])
-    if sc.n <= LEGEND_ROBOTS:
-        ax.legend(loc="best", fontsize="small", ncol=max(1, sc.n // 5))
-    elif sc.n > MAX_ROBOT_LINES:
-        ax.legend(handles=ax.collections[:1], loc="best", fontsize="small")
-    _robot_key(fig, ax, sc)
     return _save(fig, path)
 
 
@@ -174,14 +176,13 @@ def _draw_snapshot(ax: Axes, series: RunSeries, k: int, links: tuple[np.ndarray,
         i, j = links
         ax.add_collection(LineCollection(np.stack([np.c_[x[i], y[i]], np.c_[x[j], y[j]]], axis=1),
                                          colors="0.45", linewidths=0.7, alpha=alpha, zorder=2))
-    radius = np.maximum(series.scenario.robot_param("radius"), 0.02)
-    tick = 2.0 * radius
-    if len(x) <= DETAIL_ROBOTS:
-        ax.add_collection(LineCollection(np.stack([np.c_[x, y], np.c_[x + tick * np.cos(th), y + tick * np.sin(th)]],
-                                                  axis=1), colors="k", linewidths=1.0, alpha=alpha, zorder=4))
     if len(x) > DETAIL_ROBOTS:  # discs far below a pixel would not show: a dot of two pixels each
         ax.scatter(x, y, s=(2.0 * 72.0 / DPI) ** 2, c=colors, marker="s", linewidths=0, alpha=alpha, zorder=3)
         return
+    radius = np.maximum(series.scenario.robot_param("radius"), 0.02)
+    tick = 2.0 * radius
+    heading = np.stack([np.c_[x, y], np.c_[x + tick * np.cos(th), y + tick * np.sin(th)]], axis=1)
+    ax.add_collection(LineCollection(heading, colors="k", linewidths=1.0, alpha=alpha, zorder=4))
     diameter = 2.0 * np.broadcast_to(radius, x.shape)  # one collection: a patch per robot took minutes at 100,000
     ax.add_collection(EllipseCollection(diameter, diameter, np.zeros_like(x), units="xy", offsets=np.c_[x, y],
                                         offset_transform=ax.transData, facecolors=colors, edgecolors="k",
@@ -290,18 +291,10 @@ def _orientations(series: RunSeries, path: Path) -> Path:
     fig, (top, bottom) = plt.subplots(2, 1, sharex=True, figsize=(8.0, 6.5), dpi=DPI, height_ratios=[3, 2])
     top.set_title(f"{sc.name}: orientations (group's circular mean heading at the end: {mean[-1]:.3f} rad)"
                   f"{_lines_note(sc)}")
-    _fleet_band(top, t, rel, sc)
-    colors, labels = robot_colors(sc.n), robot_labels(sc)
-    for k in robots_drawn(sc):
-        top.plot(t, rel[:, k], color=colors[k], lw=1.2, label=labels[k], zorder=2)
+    _robot_lines(fig, top, t, rel, sc)
     top.set_ylabel("theta - mean [rad]")
     top.set_ylim(-np.pi * 1.05, np.pi * 1.05)
     top.set_yticks(np.pi * np.array([-1, -0.5, 0, 0.5, 1]), ["-pi", "-pi/2", "0", "pi/2", "pi"])
-    if sc.n <= LEGEND_ROBOTS:
-        top.legend(loc="best", fontsize="small", ncol=max(1, sc.n // 5))
-    elif sc.n > MAX_ROBOT_LINES:
-        top.legend(handles=top.collections[:1], loc="best", fontsize="small")
-    _robot_key(fig, top, sc)
     arc, std = heading_spread(theta)
     for values, label in ((arc, "smallest arc holding all headings"), (std, "circular standard deviation")):
         bottom.plot(t, _positive(values), lw=1.3, label=f"{label} (end: {values[-1]:.2g} rad)")
