@@ -7,11 +7,16 @@ for each of a fleet's agents at start-up). The first process that finds no modul
 the kernel's source builds it with ``numba.pycc`` (about 15 s, said on stderr), under a
 file lock, so that agents started together build it once; the launcher and ``formation
 sim`` build it before anything starts. A module is loaded only if its bytes match the digest
-written beside it when it was built (a cut file would crash the loader): else it is built again. Where it cannot be built (no C compiler, a numba
-without pycc, a cache that cannot be written) the same functions run under numba's JIT
-instead, cached by numba, with a warning, once: a marker file beside where the module would
-be sends later processes to the JIT at once. The same source and the same arithmetic
+written beside it when it was built (a cut file would crash the loader): else it is built
+again. Where it cannot be built (no C compiler, a numba without pycc, a cache that cannot
+be written) the same functions run under numba's JIT instead, cached by numba, with a
+warning, once: a marker file beside where the module would be sends later processes to
+the JIT at once. The same source and the same arithmetic
 (tests/test_control_reference.py runs both).
+
+Every entry point releases the GIL while it runs (pycc has no option for it: the build sets
+numba's ``release_gil`` flag, which ``nogil=True`` sets for the JIT), so that threads can run
+kernels on parts of a fleet at once (tools.shards).
 
 ``FORMATION_KERNEL=jit`` chooses the JIT; ``FORMATION_CACHE_DIR`` the cache (default
 ``$XDG_CACHE_HOME/formation`` or ``~/.cache/formation``).
@@ -19,6 +24,7 @@ be sends later processes to the JIT at once. The same source and the same arithm
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import functools
 import hashlib
@@ -32,6 +38,7 @@ import sysconfig
 import tempfile
 import time
 import warnings
+from collections.abc import Iterator
 from importlib.metadata import version
 from pathlib import Path
 from types import ModuleType, SimpleNamespace
@@ -69,6 +76,7 @@ def module_name() -> str:
     layout = [getattr(controller, k) for k in sorted(dir(controller)) if k.isupper() and not k.startswith("_")]
     h.update(repr(layout).encode())
     h.update(f"{sys.version}|{platform.machine()}|numba {version('numba')}|numpy {version('numpy')}".encode())
+    h.update(b"release_gil")  # modules built before the GIL was released must not be loaded
     return f"formation_kernel_{h.hexdigest()[:16]}"
 
 
@@ -84,6 +92,7 @@ def _build(path: Path) -> None:
         raise KernelBuildError(f"no C compiler ({compiler}) to link the module")
     with warnings.catch_warnings():  # pycc's pending deprecation: agent.compiled falls back to the JIT without it
         warnings.simplefilter("ignore")
+        import numba.pycc.compiler as pycc_compiler
         from numba.pycc import CC
 
     name = path.name.split(".")[0]
@@ -93,14 +102,31 @@ def _build(path: Path) -> None:
         cc.verbose = False
         for kernel, entry in _entries():
             cc.export(entry, kernel.SIGNATURES[entry])(getattr(kernel, entry))
-        with warnings.catch_warnings():  # setuptools' own, about sys.path: nothing a user can act on
-            warnings.simplefilter("ignore")
+        with warnings.catch_warnings(), _releasing_gil(pycc_compiler):
+            warnings.simplefilter("ignore")  # setuptools' own, about sys.path: nothing a user can act on
             cc.compile()
         built = Path(tmp) / path.name
         digest = Path(tmp) / "digest"
         digest.write_text(hashlib.sha256(built.read_bytes()).hexdigest())
         os.replace(built, path)
         os.replace(digest, _digest_path(path))  # last: a module without its digest is not loaded
+
+
+@contextlib.contextmanager
+def _releasing_gil(pycc_compiler: ModuleType) -> Iterator[None]:
+    """pycc's compiler with numba's ``release_gil`` flag on: each exported function's wrapper lets the GIL go."""
+    base = pycc_compiler.Flags
+
+    class Flags(base):  # type: ignore[misc,valid-type]
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            self.release_gil = True
+
+    pycc_compiler.Flags = Flags
+    try:
+        yield
+    finally:
+        pycc_compiler.Flags = base
 
 
 def _digest_path(path: Path) -> Path:
@@ -158,7 +184,7 @@ def _entries() -> list[tuple[ModuleType, str]]:
 def _load_jit() -> SimpleNamespace:
     from numba import njit
 
-    return SimpleNamespace(**{entry: njit(kernel.SIGNATURES[entry], cache=True)(getattr(kernel, entry))
+    return SimpleNamespace(**{entry: njit(kernel.SIGNATURES[entry], cache=True, nogil=True)(getattr(kernel, entry))
                               for kernel, entry in _entries()})
 
 

@@ -27,7 +27,7 @@ def derivative(state: FloatArray, u: FloatArray, tau: FloatArray, mass: FloatArr
 
 
 def step(state: FloatArray, f1: FloatArray, f2: FloatArray, dt: float, mass: FloatArray,
-         inertia: FloatArray, wheel_base: FloatArray) -> FloatArray:
+         inertia: FloatArray, wheel_base: FloatArray, out: FloatArray | None = None) -> FloatArray:
     """Advance every robot by ``dt`` with its wheel forces held (classical RK4, zero-order hold).
 
     v, omega and theta are polynomial in time under held forces, so RK4 is exact for them;
@@ -35,10 +35,11 @@ def step(state: FloatArray, f1: FloatArray, f2: FloatArray, dt: float, mass: Flo
     ``k_s = derivative(state + c_s k_{s-1})``; only theta, v and omega of a stage state enter
     Eq. 1, and dv/dt, domega/dt are the same in every stage, so x and y of the stage states
     are never formed. The arithmetic is plant.kernel's ``rk4``, compiled (agent.compiled),
-    one robot at a time with no temporaries: the bits of the numpy form it replaced.
+    one robot at a time with no temporaries: the bits of the numpy form it replaced. Into ``out``
+    (an (N, 5) array, not ``state``) where given.
     """
     n = len(state)
-    out = np.empty_like(state)
+    out = np.empty_like(state) if out is None else out
     (controller._kernel or controller.load_kernel()).rk4(
         state, _per_robot(f1, n), _per_robot(f2, n), float(dt), _per_robot(mass, n), _per_robot(inertia, n),
         _per_robot(wheel_base, n), out)

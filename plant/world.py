@@ -10,6 +10,8 @@ from ..agent.potential import FloatArray
 from ..bus.scenario import Scenario
 from . import contacts, dynamics, motor, sensing
 
+ALL = slice(None)  # every robot
+
 
 class World:
     """Ground truth of a run: the state of every robot, advanced one control step at a time."""
@@ -53,11 +55,26 @@ class World:
             pairs = self.search.near(pos, reach)  # what contacts.detect finds without pairs
         return contacts.detect(pos, self.radius, self.obstacle_centers, self.obstacle_radii, pairs)
 
-    def apply_commands(self, f1: FloatArray, f2: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """What the motor drivers apply of the wheel forces they received (clipped to the limit)."""
-        return motor.apply(f1, f2, self.force_limit)
+    def apply_commands(self, f1: FloatArray, f2: FloatArray, rows: slice = ALL) -> tuple[FloatArray, FloatArray]:
+        """What the motor drivers of robots ``rows`` apply of the wheel forces they received (clipped to the limit)."""
+        return motor.apply(f1, f2, self.force_limit[rows])
+
+    def integrate(self, f1: FloatArray, f2: FloatArray, out: FloatArray, rows: slice = ALL) -> None:
+        """The next state of robots ``rows`` (their applied wheel forces held for a step) into those rows of ``out``.
+
+        Robots move independently, so rows can be integrated apart (on threads: tools.shards);
+        :meth:`commit` then makes ``out`` the state.
+        """
+        dynamics.step(self.state[rows], f1, f2, self.dt, self.mass[rows], self.inertia[rows], self.wheel_base[rows],
+                      out=out[rows])
+
+    def commit(self, state: FloatArray) -> None:
+        """Move to the next step, whose state :meth:`integrate` wrote into ``state``."""
+        self.state = state
+        self.step_index += 1
 
     def advance(self, f1: FloatArray, f2: FloatArray) -> None:
         """Integrate one step with the applied wheel forces held."""
-        self.state = dynamics.step(self.state, f1, f2, self.dt, self.mass, self.inertia, self.wheel_base)
-        self.step_index += 1
+        out = np.empty_like(self.state)
+        self.integrate(f1, f2, out)
+        self.commit(out)

@@ -1,8 +1,9 @@
 """``formation sim``: a whole run in one process, with the controller and plant of the runtime.
 
 Every step: the plant senses, the controller (all robots as one batch, each seeing only
-its own perception) computes wheel forces, they are quantized as the CAN command frame
-carries them (bus.can_frames), the motor drivers clip them, the plant integrates. Truth,
+its own perception; a big fleet's in shards on threads, tools.shards) computes wheel
+forces, they are quantized as the CAN command frame carries them (bus.can_frames), the
+motor drivers clip them, the plant integrates. Truth,
 every perception and every control output are recorded, and the Foxglove views of the
 truth (bus.foxglove) -- or, for big fleets, only every k-th truth (``record="truth"``) or
 nothing (``record="none"``), so that a run measures the math, not the recording.
@@ -16,14 +17,14 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import Literal
 
-from ..agent.controller import ControllerConfig, ControllerState, control_step, load_kernel
-from ..bus.can_frames import quantize_force
+from ..agent.controller import load_kernel
 from ..bus.foxglove import DEFAULT_SCENE_RATE, FoxgloveViz
 from ..bus.meta import METADATA_PREFIX, config_json, describe
 from ..bus.recording import CONFIG_ATTACHMENT, TRUTH_TOPIC, Recorder, control_topic, perception_topic
 from ..bus.scenario import Scenario
 from ..bus.wire import control_messages, perception_messages, truth_message
 from ..plant.world import World
+from .shards import Fleet, default_threads
 
 ProgressFn = Callable[[int], None]
 RecordMode = Literal["all", "truth", "none"]
@@ -32,11 +33,13 @@ RECORD_MODES: tuple[RecordMode, ...] = ("all", "truth", "none")
 
 def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = None,
             progress: ProgressFn | None = None, scene_rate: float = DEFAULT_SCENE_RATE,
-            record: RecordMode = "all", record_every: int = 1) -> World:
+            record: RecordMode = "all", record_every: int = 1, threads: int | None = None) -> World:
     """Run ``sc`` to its end, recording to ``mcap_path`` (3D views at ``scene_rate`` Hz); return the final world.
 
     ``record``: ``all`` (truth, every perception and control, the Foxglove views), ``truth``
     (the plant truth of every ``record_every``-th step and the last), ``none`` (no file).
+    ``threads``: the robots' control and integration in that many shards at once
+    (tools.shards; the same bits); default one per core for big fleets.
     """
     if record not in RECORD_MODES:
         raise ValueError(f"record: {record!r} is not one of {', '.join(RECORD_MODES)}")
@@ -45,8 +48,6 @@ def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = N
     if record != "none" and mcap_path is None:
         raise ValueError(f"record={record!r} needs an MCAP path")
     world = World(sc)
-    cfg = ControllerConfig.from_scenario(sc)
-    mem = ControllerState.initial(sc.n)
     load_kernel()  # before the clock starts: built on this machine's first run (agent.compiled)
     start_ns = time.time_ns()
     dt_ns = int(round(sc.dt * 1e9))
@@ -55,7 +56,7 @@ def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = N
         meta.update(record=record, record_every=str(record_every))
     recording = (nullcontext(None) if record == "none" else
                  Recorder(mcap_path, sc, source_text=source_text, metadata=meta))
-    with recording as rec:
+    with recording as rec, Fleet(sc, world, default_threads(sc.n) if threads is None else threads) as fleet:
         viz = FoxgloveViz(sc, rec, scene_rate) if record == "all" else None
         if rec is not None:
             options = ({"scene_rate": scene_rate} if record == "all" else
@@ -67,9 +68,9 @@ def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = N
             t = world.time
             log_ns = start_ns + k * dt_ns
             p = world.sense()
-            out, mem = control_step(cfg, mem, p)
-            # What the CAN frame carries, then what the motor driver applies of it.
-            f1, f2 = world.apply_commands(quantize_force(out.f1), quantize_force(out.f2))
+            # Each robot's control, what its CAN frame carries, what its motor drivers apply, its next state.
+            res = fleet.step(p, integrate=k < sc.steps, keep_output=viz is not None)
+            f1, f2, out = res.f1, res.f2, res.output
             if rec is not None and (k % record_every == 0 or k == sc.steps):
                 truth = truth_message(k, t, world.state, f1, f2, world.contacts())
                 rec.write(TRUTH_TOPIC, truth, log_ns)
@@ -79,8 +80,8 @@ def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = N
                     rec.write(perception_topic(msg.id), msg, log_ns)
                 for msg in control_messages(k, t, p.robots, out):
                     rec.write(control_topic(msg.id), msg, log_ns)
-            if k < sc.steps:
-                world.advance(f1, f2)
+            if res.state is not None:
+                world.commit(res.state)
             if progress is not None:
                 progress(k)
     return world

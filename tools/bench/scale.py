@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 
+from ..shards import default_threads
 from .common import BenchBase, DT, Figure, SCENARIO, _json_line, _python, _trim_profile
 
 
@@ -130,22 +131,28 @@ def scale_run(robots: int, steps: int, repeats: int = 3, profile_steps: int = 0)
     world = World(sc)
     p = world.sense()
     pos = world.state[:, :2].copy()
-    sim_rates, bare_rates, numpy_rates, walls, setups, rebuilds = [], [], [], [], [], []
+    sim_rates, one_rates, bare_rates, numpy_rates, walls, setups, rebuilds = [], [], [], [], [], [], []
+    threads = default_threads(robots)
     for _ in range(repeats):
-        stamps: list[float] = []
-        t0 = time.perf_counter()
-        final = run_sim(sc, None, record="none", progress=lambda k: stamps.append(time.perf_counter()))
-        walls.append(time.perf_counter() - t0)
-        # the steps after the first: the run's set-up (world, neighbour list, edge constants) and first step apart
-        sim_rates.append(sc.steps / (stamps[-1] - stamps[0]))
-        setups.append(stamps[0] - t0)
-        rebuilds.append(final.search.rebuilds)
+        for rates, n_threads in ((sim_rates, threads), (one_rates, 1)) if threads > 1 else ((sim_rates, 1),):
+            stamps: list[float] = []
+            t0 = time.perf_counter()
+            final = run_sim(sc, None, record="none", progress=lambda k: stamps.append(time.perf_counter()),
+                            threads=n_threads)
+            # the steps after the first: the run's set-up (world, neighbour list, edge constants) and first step apart
+            rates.append(sc.steps / (stamps[-1] - stamps[0]))
+            if rates is sim_rates:
+                walls.append(time.perf_counter() - t0)
+                setups.append(stamps[0] - t0)
+                rebuilds.append(final.search.rebuilds)
         bare_rates.append(compiled_pass(pos, p.nb_owner, p.nb_robot, sc.steps + 1))
         numpy_rates.append(bare_pass(pos, p.nb_owner, p.nb_robot, sc.steps + 1))
     peak_rss = _maxrss_mb()
     out = {"robots": robots, "steps": sc.steps + 1, "repeats": repeats, "wall_s": float(np.median(walls)),
            "setup_s": float(np.median(setups)),
-           "steps_per_s": float(np.median(sim_rates)), "steps_per_s_all": sim_rates,
+           "steps_per_s": float(np.median(sim_rates)), "steps_per_s_all": sim_rates, "threads": threads,
+           "one_thread_steps_per_s": float(np.median(one_rates or sim_rates)),
+           "one_thread_steps_per_s_all": one_rates or sim_rates,
            "bare_steps_per_s": float(np.median(bare_rates)), "bare_steps_per_s_all": bare_rates,
            "numpy_pass_steps_per_s": float(np.median(numpy_rates)), "numpy_pass_steps_per_s_all": numpy_rates,
            "edges": int(len(p.nb_owner)), "rss_base_mb": base_rss, "rss_peak_mb": peak_rss,
@@ -200,10 +207,15 @@ class ScaleBench(BenchBase):
                 "compiled minimum pass, same robots and edges", r["bare_steps_per_s"],
                 goal=f">= {goal:.0f} steps/s ({goal * DT:.0f}x real time)" if goal else None,
                 met=(r["steps_per_s"] >= goal) if goal else None,
-                detail={k: r.get(k) for k in ("steps", "repeats", "wall_s", "setup_s", "edges", "steps_per_s_all",
+                detail={k: r.get(k) for k in ("steps", "repeats", "wall_s", "setup_s", "edges", "threads",
+                                              "steps_per_s_all", "one_thread_steps_per_s_all",
                                           "bare_steps_per_s_all", "numpy_pass_steps_per_s",
                                           "numpy_pass_steps_per_s_all", "neighbour_rebuilds")} | {
                     "real_time_factor": r["steps_per_s"] * DT}))
+            if r.get("threads", 1) > 1:
+                self.figures.append(Figure(
+                    "scale", f"sim steps/s on {r['threads']} threads, {n} robots", r["steps_per_s"], "steps/s",
+                    "the same sim on one thread, alternating", r["one_thread_steps_per_s"]))
             per_robot = (1.0 / r["steps_per_s"]) / n
             per_robot_small = (1.0 / small["steps_per_s"]) / small["robots"]
             self.figures.append(Figure(

@@ -27,6 +27,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     sc, text = read_scenario(args.scenario, args.set)
     if args.record_every < 1 or (args.record_every > 1 and args.record != "truth"):
         raise UsageError("--record-every K (K >= 1) decimates --record truth only")
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads {args.threads}: give at least 1")
     run_dir = None if args.record == "none" else _run_dir(args.out, sc.name, args.force)
     mcap_path = None if run_dir is None else run_dir / "run.mcap"
     if args.record == "all" and sc.n >= BIG_FLEET:
@@ -42,7 +44,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
             if k % every == 0 or k == sc.steps:
                 bar.update(task, completed=k + 1)
 
-        run_sim(sc, mcap_path, source_text=text, progress=tick, record=args.record, record_every=args.record_every)
+        run_sim(sc, mcap_path, source_text=text, progress=tick, record=args.record, record_every=args.record_every,
+                threads=args.threads)
     if mcap_path is None:
         wall = time.perf_counter() - started
         if not args.quiet:
@@ -169,6 +172,9 @@ def add_sim(sub: argparse._SubParsersAction) -> None:
                         "truth only; none: no run directory, just the speed (big fleets: measure the math)")
     p.add_argument("--record-every", type=int, default=1, metavar="K",
                    help="with --record truth: every K-th step's truth (and the last)")
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="the robots' control and integration in N shards on as many threads, the same bits "
+                        "(default: one per core, at least 1,000 robots each)")
     p.set_defaults(func=cmd_sim)
 
 
