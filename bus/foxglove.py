@@ -13,6 +13,10 @@ channels, message encoding ``json`` and schema encoding ``jsonschema``:
 - ``viz/robot/<id>/state`` (formation.VizRobot) and ``viz/lyapunov`` (formation.VizLyapunov):
   scalars for the Plot panel, at every truth step.
 
+A run that records only the truth (a large fleet: ``formation sim --record truth``) carries
+two instead (FleetViz): ``viz/fleet`` (foxglove.PointCloud), every robot as a point of x, y,
+speed and robot number, 16 bytes a robot, at ``cloud_rate``; and ``viz/world`` as above.
+
 The Foxglove schemas are the published ones, vendored unchanged in ``foxglove_schemas/``.
 Transforms and links are written every ``1/scene_rate`` s of simulated time and trails every
 ``1/trail_rate`` s, decimated by step so that ``formation sim`` and the recorder of a
@@ -25,6 +29,7 @@ repeated every ``1/static_rate`` s so that seeking finds them.
 
 from __future__ import annotations
 
+import base64
 import colorsys
 import json
 import math
@@ -45,8 +50,9 @@ from .spool import Spool
 SCENE_UPDATE = "foxglove.SceneUpdate"
 FRAME_TRANSFORMS = "foxglove.FrameTransforms"
 POSES_IN_FRAME = "foxglove.PosesInFrame"
+POINT_CLOUD = "foxglove.PointCloud"
 FOXGLOVE_SCHEMA_FILES = {SCENE_UPDATE: "SceneUpdate.json", FRAME_TRANSFORMS: "FrameTransforms.json",
-                         POSES_IN_FRAME: "PosesInFrame.json"}
+                         POSES_IN_FRAME: "PosesInFrame.json", POINT_CLOUD: "PointCloud.json"}
 
 WORLD_FRAME = "world"
 TRANSFORMS_TOPIC = "viz/transforms"
@@ -55,11 +61,13 @@ SENSING_TOPIC = "viz/sensing"
 WORLD_TOPIC = "viz/world"
 LINKS_TOPIC = "viz/links"
 LYAPUNOV_TOPIC = "viz/lyapunov"
+FLEET_TOPIC = "viz/fleet"
 
 DEFAULT_SCENE_RATE = 20.0    # Hz of simulated time: transforms, links
 DEFAULT_TRAIL_RATE = 5.0     # Hz: a pose added to each trail and the trail written
 DEFAULT_TRAIL_LENGTH = 100   # poses per trail (20 s at 5 Hz)
 DEFAULT_STATIC_RATE = 1.0    # Hz: bodies, sensing circles, obstacles, target repeated
+DEFAULT_CLOUD_RATE = 1.0     # Hz: the fleet's point cloud of a truth-only recording (FleetViz)
 LINK_ERROR_RED = 0.5         # m: |q_ij| drawn fully red (green at zero)
 LINK_COLOR_LEVELS = 32       # link colours are quantized to this many steps (shared dicts, cheap to build)
 CIRCLE_POINTS = 48
@@ -429,6 +437,56 @@ class FoxgloveViz:
                 self._write(SENSING_TOPIC, SCENE_UPDATE, sensing, log_time_ns)
             if sc.obstacles or sc.target is not None:
                 self._write(WORLD_TOPIC, SCENE_UPDATE, world_objects(sc, log_time_ns), log_time_ns)
+
+
+# A robot's point in viz/fleet: little-endian, 16 bytes. The 3D panel colours points by any field.
+FLEET_POINT = np.dtype([("x", "<f4"), ("y", "<f4"), ("speed", "<f4"), ("robot", "<u4")])
+_NUMERIC_TYPE = {"f4": 7, "u4": 5}  # foxglove.NumericType FLOAT32, UINT32
+FLEET_FIELDS = [{"name": name, "offset": FLEET_POINT.fields[name][1],
+                 "type": _NUMERIC_TYPE[FLEET_POINT.fields[name][0].str[1:]]} for name in FLEET_POINT.names]
+
+
+def fleet_cloud(state: np.ndarray, ns: int) -> dict[str, Any]:
+    """foxglove.PointCloud of every robot of ``state`` (N, 5) in ``world``: x, y, speed and its number (1-based)."""
+    n = len(state)
+    points = np.empty(n, FLEET_POINT)
+    points["x"], points["y"], points["speed"] = state[:, 0], state[:, 1], state[:, 3]
+    points["robot"] = np.arange(1, n + 1)
+    return {"timestamp": stamp(ns), "frame_id": WORLD_FRAME, "pose": pose(), "point_stride": FLEET_POINT.itemsize,
+            "fields": FLEET_FIELDS, "data": base64.b64encode(points.tobytes()).decode("ascii")}
+
+
+class FleetViz:
+    """The views of a run that records only the truth: the fleet as one point cloud, and the world's objects.
+
+    For fleets too large for a scene entity, transform and trail per robot (FoxgloveViz): a
+    point cloud is 16 bytes a robot, 1.6 MB for 100,000 robots (2.1 MB as JSON's base64).
+    """
+
+    def __init__(self, scenario: Scenario, recorder: JsonSink, cloud_rate: float = DEFAULT_CLOUD_RATE,
+                 static_rate: float = DEFAULT_STATIC_RATE) -> None:
+        self.scenario = scenario
+        self.recorder = recorder
+        self.cloud_every = FoxgloveViz.steps_between(cloud_rate, scenario.dt) if cloud_rate > 0 else 0
+        self.static_every = FoxgloveViz.steps_between(static_rate, scenario.dt)
+        self._world = bool(scenario.obstacles) or scenario.target is not None
+
+    def channels(self) -> list[tuple[str, str, bytes]]:
+        """Every ``(topic, schema name, schema)`` this writes."""
+        out = [(FLEET_TOPIC, POINT_CLOUD, foxglove_schema(POINT_CLOUD))] if self.cloud_every else []
+        if self._world:
+            out.append((WORLD_TOPIC, SCENE_UPDATE, foxglove_schema(SCENE_UPDATE)))
+        return out
+
+    def on_state(self, step: int, state: np.ndarray, log_time_ns: int) -> None:
+        """Write what is due at ``step`` of the robots' ``state`` (N, 5)."""
+        rec = self.recorder
+        if self.cloud_every and step % self.cloud_every == 0:
+            rec.write_json(FLEET_TOPIC, POINT_CLOUD, foxglove_schema(POINT_CLOUD), fleet_cloud(state, log_time_ns),
+                           log_time_ns)
+        if self._world and step % self.static_every == 0:
+            rec.write_json(WORLD_TOPIC, SCENE_UPDATE, foxglove_schema(SCENE_UPDATE),
+                           world_objects(self.scenario, log_time_ns), log_time_ns)
 
 
 class TruthSpool(Spool):

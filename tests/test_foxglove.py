@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import copy
 import json
 import math
@@ -327,3 +328,32 @@ def _truths(sc, steps: int) -> list[schemas.WorldState]:
                                       v=[0.3] * sc.n, omega=[1.0] * sc.n, f1=[0.0] * sc.n, f2=[0.0] * sc.n,
                                       contacts=[]))
     return out
+
+
+def test_a_truth_only_run_shows_the_fleet_as_a_point_cloud_of_its_truth(tmp_path: Path) -> None:
+    """``record="truth"``: viz/fleet at the cloud rate, each point the truth's x, y and v of its robot (float32)."""
+    sc = make_scenario("obstacle", duration=DURATION)
+    path = tmp_path / "run.mcap"
+    run_sim(sc, path, record="truth", record_every=20, cloud_rate=5.0)
+    msgs, channels, truth = _read(path)
+    assert {t: name for t, (_, name, _) in channels.items()} == {fx.FLEET_TOPIC: fx.POINT_CLOUD,
+                                                                  fx.WORLD_TOPIC: fx.SCENE_UPDATE}
+    schema = json.loads(channels[fx.FLEET_TOPIC][2])
+    assert channels[fx.FLEET_TOPIC][2] == (SCHEMA_DIR / "PointCloud.json").read_bytes()
+    published, strict = jsonschema.Draft202012Validator(schema), jsonschema.Draft202012Validator(_strict(schema))
+    clouds = msgs[fx.FLEET_TOPIC]
+    assert len(clouds) == 6  # steps 0, 40, ..., 200 of 201 at 5 Hz
+    for log_time, obj in clouds:
+        published.validate(obj)
+        strict.validate(obj)
+        ws = truth[log_time]  # every 40th step is also a 20th: the truth of the same step
+        assert obj["frame_id"] == fx.WORLD_FRAME and obj["point_stride"] == 16
+        assert [(f["name"], f["offset"], f["type"]) for f in obj["fields"]] == [
+            ("x", 0, 7), ("y", 4, 7), ("speed", 8, 7), ("robot", 12, 5)]
+        points = np.frombuffer(base64.b64decode(obj["data"]), fx.FLEET_POINT)
+        assert len(points) == sc.n and points["robot"].tolist() == list(range(1, sc.n + 1))
+        assert np.array_equal(points["x"], np.float32(ws.x)) and np.array_equal(points["y"], np.float32(ws.y))
+        assert np.array_equal(points["speed"], np.float32(ws.v))
+    none = tmp_path / "none.mcap"
+    run_sim(sc, none, record="truth", cloud_rate=0.0)
+    assert fx.FLEET_TOPIC not in _read(none)[1]

@@ -152,3 +152,11 @@ def test_the_harness_reports_what_the_app_refuses(parser, tmp_path: Path) -> Non
                             .decode()}}]
     assert _harness(parser, channels, tmp_path / "old.json") == [
         {"topic": "old", "ok": False, "error": "Unsupported type undefined for q_max"}]
+
+
+def test_a_truth_only_recording_shows_the_fleet_as_a_point_cloud_in_the_app(parser, tmp_path: Path) -> None:
+    """``--record truth`` (a large fleet's): the truth, the fleet as viz/fleet and the world's objects, which load."""
+    results = _made_and_checked(parser, tmp_path, "sim", str(SCENARIOS / "obstacle.toml"), "--set", "duration=3",
+                                "--record", "truth", "--record-every", "20")
+    assert {t for t, x in results.items() if x["encoding"] == "json"} == {"viz/fleet", "viz/world"}
+    assert results["plant/truth"]["encoding"] == "msgpack"

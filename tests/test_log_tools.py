@@ -172,7 +172,7 @@ def test_info_of_a_sim_recording(sim_run: Path) -> None:
     assert viz > 0 and all(c["missing"] == 0 for c in info["channels"])
     assert info["messages"] == (1 + 2 * sc.n) * (sc.steps + 1) + viz == Recording(sim_run).message_count
     assert info["truth"] == {"first_step": 0, "last_step": sc.steps, "first_t": 0.0,
-                             "last_t": pytest.approx(0.5), "missing_steps": 0}
+                             "last_t": pytest.approx(0.5), "every": 1, "missing_steps": 0}
     assert (info["scenario"], info["robots"], info["dt"], info["steps"]) == ("formation", 5, 0.005, 100)
     assert info["metadata"]["mode"] == "sim" and info["file_size"] == sim_run.stat().st_size
     assert info["obstacles"] == [] and info["target"] is None
@@ -199,6 +199,21 @@ def _copy(src: Path, dst: Path, keep: Callable[[str, int], bool], sequence: Call
                 writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time,
                                    sequence(msg.sequence))
         writer.finish()
+
+
+def test_info_of_a_decimated_truth_counts_only_the_steps_it_should_hold(tmp_path: Path, capsys) -> None:
+    """--record-every 20 of 101 steps: steps 0, 20, ..., 100 (no extra last); of 95 steps also 94, the last."""
+    for duration, steps in ((0.5, 6), (0.47, 6)):
+        run = tmp_path / f"d{duration}"
+        assert main(["sim", str(SCENARIOS / "formation.toml"), "--set", f"duration={duration}", "--record",
+                     "truth", "--record-every", "20", "-o", str(run), "-q", "--no-plots"]) == 0
+        truth = recording_info(run)["truth"]
+        assert (truth["every"], truth["missing_steps"]) == (20, 0), truth
+        assert sum(1 for _ in Recording(run).raw_messages([TRUTH_TOPIC])) == steps
+        _copy(run / "run.mcap", tmp_path / "lossy.mcap", lambda topic, seq: (topic, seq) != (TRUTH_TOPIC, 2))
+        assert recording_info(tmp_path / "lossy.mcap")["truth"]["missing_steps"] == 1
+    assert main(["info", str(run)]) == 0
+    assert "1 in 20 and the last, 0 missing" in capsys.readouterr().out
 
 
 def test_info_reports_dropped_messages(sim_run: Path, tmp_path: Path) -> None:

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Literal
 
 from ..agent.controller import load_kernel
-from ..bus.foxglove import DEFAULT_SCENE_RATE, FoxgloveViz
+from ..bus.foxglove import DEFAULT_CLOUD_RATE, DEFAULT_SCENE_RATE, FleetViz, FoxgloveViz
 from ..bus.meta import METADATA_PREFIX, config_json, describe
 from ..bus.recording import CONFIG_ATTACHMENT, TRUTH_TOPIC, Recorder, control_topic, perception_topic
 from ..bus.scenario import Scenario
@@ -33,11 +33,13 @@ RECORD_MODES: tuple[RecordMode, ...] = ("all", "truth", "none")
 
 def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = None,
             progress: ProgressFn | None = None, scene_rate: float = DEFAULT_SCENE_RATE,
-            record: RecordMode = "all", record_every: int = 1, threads: int | None = None) -> World:
+            record: RecordMode = "all", record_every: int = 1, threads: int | None = None,
+            cloud_rate: float = DEFAULT_CLOUD_RATE) -> World:
     """Run ``sc`` to its end, recording to ``mcap_path`` (3D views at ``scene_rate`` Hz); return the final world.
 
     ``record``: ``all`` (truth, every perception and control, the Foxglove views), ``truth``
-    (the plant truth of every ``record_every``-th step and the last), ``none`` (no file).
+    (the plant truth of every ``record_every``-th step and the last, and the fleet as a point
+    cloud at ``cloud_rate`` Hz for Foxglove: bus.foxglove.FleetViz), ``none`` (no file).
     ``threads``: the robots' control and integration in that many shards at once
     (tools.shards; the same bits); default one per core for big fleets.
     """
@@ -58,9 +60,10 @@ def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = N
                  Recorder(mcap_path, sc, source_text=source_text, metadata=meta))
     with recording as rec, Fleet(sc, world, default_threads(sc.n) if threads is None else threads) as fleet:
         viz = FoxgloveViz(sc, rec, scene_rate) if record == "all" else None
+        fleet_viz = FleetViz(sc, rec, cloud_rate) if record == "truth" else None
         if rec is not None:
             options = ({"scene_rate": scene_rate} if record == "all" else
-                       {"record": record, "record_every": record_every})
+                       {"record": record, "record_every": record_every, "cloud_rate": cloud_rate})
             me = describe("sim", "sim", options=options, mode="sim")
             rec.add_metadata(METADATA_PREFIX + "sim/sim", me)
             rec.add_attachment(CONFIG_ATTACHMENT, "application/json", config_json({"sim/sim": me}))
@@ -74,6 +77,8 @@ def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = N
             if rec is not None and (k % record_every == 0 or k == sc.steps):
                 truth = truth_message(k, t, world.state, f1, f2, world.contacts())
                 rec.write(TRUTH_TOPIC, truth, log_ns)
+            if fleet_viz is not None:
+                fleet_viz.on_state(k, world.state, log_ns)
             if viz is not None:
                 viz.on_truth(truth, log_ns)
                 for msg in perception_messages(k, t, p):

@@ -27,6 +27,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     sc, text = read_scenario(args.scenario, args.set)
     if args.record_every < 1 or (args.record_every > 1 and args.record != "truth"):
         raise UsageError("--record-every K (K >= 1) decimates --record truth only")
+    if not args.cloud_rate >= 0:
+        raise UsageError(f"--cloud-rate {args.cloud_rate}: give a rate >= 0 Hz (0: no point cloud)")
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads {args.threads}: give at least 1")
     run_dir = None if args.record == "none" else _run_dir(args.out, sc.name, args.force)
@@ -45,7 +47,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                 bar.update(task, completed=k + 1)
 
         run_sim(sc, mcap_path, source_text=text, progress=tick, record=args.record, record_every=args.record_every,
-                threads=args.threads)
+                threads=args.threads, cloud_rate=args.cloud_rate)
     if mcap_path is None:
         wall = time.perf_counter() - started
         if not args.quiet:
@@ -172,6 +174,9 @@ def add_sim(sub: argparse._SubParsersAction) -> None:
                         "truth only; none: no run directory, just the speed (big fleets: measure the math)")
     p.add_argument("--record-every", type=int, default=1, metavar="K",
                    help="with --record truth: every K-th step's truth (and the last)")
+    p.add_argument("--cloud-rate", type=float, default=1.0, metavar="HZ",
+                   help="with --record truth: the fleet as one Foxglove point cloud (viz/fleet, 16 bytes a robot) "
+                        "every 1/HZ simulated seconds (default 1; 0: none)")
     p.add_argument("--threads", type=int, metavar="N",
                    help="the robots' control and integration in N shards on as many threads, the same bits "
                         "(default: one per core, at least 1,000 robots each)")

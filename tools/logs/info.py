@@ -62,15 +62,28 @@ class _Channel:
         }
 
 
-def _truth(path: Path, first: bytes | None, last: bytes | None, count: int) -> dict[str, Any] | None:
+def _truth(path: Path, first: bytes | None, last: bytes | None, count: int, every: int = 1) -> dict[str, Any] | None:
+    """The truth's first and last step and how many steps are missing; ``every``: a decimated recording's K
+    (formation sim --record-every: the truth of every K-th step and the last, so the others are not missing)."""
     if first is None or last is None:
         return None
     try:
         a, b = decode(first, WorldState), decode(last, WorldState)
     except MessageError as err:
         raise RecordingError(f"{path}: {TRUTH_TOPIC}: {err}") from None
-    return {"first_step": a.step, "last_step": b.step, "first_t": a.t, "last_t": b.t,
-            "missing_steps": max(b.step - a.step + 1 - count, 0)}
+    expected = b.step - a.step + 1
+    if every > 1 and b.step >= a.step:
+        expected = (b.step // every - -(-a.step // every) + 1) + (b.step % every != 0)
+    return {"first_step": a.step, "last_step": b.step, "first_t": a.t, "last_t": b.t, "every": every,
+            "missing_steps": max(expected - count, 0)}
+
+
+def _every(meta: dict[str, str]) -> int:
+    """The truth's decimation of a recording's metadata (1: every step; a value that is not a count: 1)."""
+    try:
+        return max(1, int(meta.get("record_every", "1")))
+    except ValueError:
+        return 1
 
 
 def recording_info(path: Path) -> dict[str, Any]:
@@ -116,7 +129,8 @@ def recording_info(path: Path) -> dict[str, Any]:
         "start_ns": start, "end_ns": end, "recorded_duration": (end - start) / 1e9,
         "channels": rows,
         "can": can,
-        "truth": _truth(rec.path, truth_first and truth_first[1], truth_last and truth_last[1], truth_count),
+        "truth": _truth(rec.path, truth_first and truth_first[1], truth_last and truth_last[1], truth_count,
+                        _every(rec.metadata.get("formation", {}))),
     }
 
 
@@ -196,7 +210,8 @@ def _summary_table(info: dict[str, Any]) -> Table:
     if truth is not None:
         rows.append(("truth steps", f"{truth['first_step']}..{truth['last_step']} "
                                     f"(t {truth['first_t']:g}..{truth['last_t']:g} s), "
-                                    f"{truth['missing_steps']} missing"))
+                                    + (f"1 in {truth['every']} and the last, " if truth["every"] > 1 else "")
+                                    + f"{truth['missing_steps']} missing"))
     for key, value in rows:
         table.add_row(key, str(value))
     return table
