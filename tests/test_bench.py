@@ -196,7 +196,7 @@ def test_sim_record_modes(tmp_path: Path, capsys) -> None:
 
 def test_bench_scale_quick_writes_figures_with_baselines(tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
-    assert main(["bench", "--only", "scale", "--quick", "--sizes", "30,80", "-o", str(out), "-q"]) == 0
+    assert main(["bench", "--only", "scale", "--quick", "--sizes", "30,80,2000", "-o", str(out), "-q"]) == 0
     result = json.loads(out.read_text())
     assert result["items"] == ["scale"] and result["errors"] == {}
     assert len(result["machine"]["loadavg_before"]) == 3
@@ -205,8 +205,17 @@ def test_bench_scale_quick_writes_figures_with_baselines(tmp_path: Path) -> None
     for f in figures:
         assert {"value", "baseline", "baseline_name", "ratio", "goal", "met"} <= set(f)
         assert f["baseline"] is not None and f["ratio"] is not None
-    rates = [f for f in figures if f["name"].startswith("sim steps/s")]
-    assert [f["detail"]["edges"] > 0 for f in rates] == [True, True]
+    rates = [f for f in figures if f["name"].startswith("sim steps/s,")]
+    assert [f["detail"]["edges"] > 0 for f in rates] == [True, True, True]
+    # 2,000 robots run in shards wherever there are two cores, against one thread alternating
+    threads = rates[-1]["detail"]["threads"]
+    assert [f["detail"]["threads"] for f in rates[:2]] == [1, 1]
+    on_threads = [f for f in figures if f["name"] == f"sim steps/s on {threads} threads, 2000 robots"]
+    assert len(on_threads) == (threads > 1) and all(f["baseline_name"].startswith("the same sim on one")
+                                                    for f in on_threads)
+    # the figure of the runs, beside bench.json
+    png = tmp_path / "bench-scale.png"
+    assert result["extra"]["scale"]["figure"] == str(png) and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # docs/bench.md's table of a bench.json, as the document shows the command
     r = subprocess.run([sys.executable, "-m", "formation.tools.bench", "_markdown", out.name], cwd=tmp_path,
                        capture_output=True, text=True, timeout=60)

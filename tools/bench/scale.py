@@ -174,6 +174,48 @@ def scale_run(robots: int, steps: int, repeats: int = 3, profile_steps: int = 0)
     return out
 
 
+GOALS = {1000: 6000.0, 10000: 1000.0, 100000: 100.0}  # steps/s (issue 19)
+
+
+def scale_figure(series: dict[str, list[dict]], path: Path, title: str = "formation sim of the lattice") -> Path:
+    """Steps/s and cost per robot-step against N of each labelled set of scale runs (and the first's minimum pass).
+
+    ``series``: label -> the ``scale_run`` results of one code (bench.json's extra.scale.runs).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (rate, cost) = plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
+    for k, (label, runs) in enumerate(series.items()):
+        n = np.array([r["robots"] for r in runs], dtype=float)
+        sps = np.array([r["steps_per_s"] for r in runs])
+        style = {"marker": "o", "color": f"C{k}", "label": label}
+        rate.loglog(n, sps, **style)
+        cost.semilogx(n, 1e6 / (sps * n), **style)
+        if k == 0:
+            bare = np.array([r["bare_steps_per_s"] for r in runs])
+            floor = {"color": "grey", "linestyle": "--", "marker": ".", "label": "compiled minimum pass"}
+            rate.loglog(n, bare, **floor)
+            cost.semilogx(n, 1e6 / (bare * n), **floor)
+    goals = sorted(GOALS.items())
+    gn, gs = [g[0] for g in goals], [g[1] for g in goals]
+    rate.loglog(gn, gs, "r*", markersize=11, linestyle="none", label="goal (issue 19)")
+    cost.semilogx(gn, [1e6 / (s_ * n_) for n_, s_ in goals], "r*", markersize=11, linestyle="none",
+                  label="goal (issue 19)")
+    rate.axhline(1.0 / DT, color="k", linewidth=0.8, linestyle=":", label=f"real time ({1 / DT:.0f} steps/s)")
+    rate.set(xlabel="robots N", ylabel="steps/s", title="steps per second")
+    cost.set(xlabel="robots N", ylabel="us per robot-step", title="cost per robot-step", ylim=(0, None))
+    for ax in (rate, cost):
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def fit_exponent(n: list[int], seconds_per_step: list[float]) -> float | None:
     """b of cost ~ N^b, least squares in log-log (None with fewer than two sizes)."""
     if len(n) < 2:
@@ -197,7 +239,7 @@ class ScaleBench(BenchBase):
             if proc.returncode != 0:
                 raise RuntimeError(f"scale {n}: {proc.stderr[-800:]}")
             runs.append(_json_line(proc.stdout))
-        goals = {1000: 6000.0, 10000: 1000.0, 100000: 100.0}  # issue 19
+        goals = GOALS
         small = runs[0]
         for r in runs:
             n = r["robots"]
@@ -245,4 +287,5 @@ class ScaleBench(BenchBase):
             self.figures.append(Figure("scale", f"cost exponent b, N = {last[0]['robots']}..{last[1]['robots']}",
                                        b2, "", "same fit of the compiled minimum pass", b2_bare,
                                        goal="<= ~1 (O(N log N) at most)", met=b2 is not None and b2 < 1.2))
-        self.extra["scale"] = {"runs": runs, "profile": runs[-1].get("profile")}
+        figure = scale_figure({"formation sim": runs}, self.opts.output.with_name(self.opts.output.stem + "-scale.png"))
+        self.extra["scale"] = {"runs": runs, "profile": runs[-1].get("profile"), "figure": str(figure)}

@@ -35,6 +35,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         err_console.print(f"[red]error:[/] {item}: {escape(err)}", highlight=False)
     if not args.quiet:
         console.print(f"results: [bold]{opts.output}[/]")
+        for item, extra in result["extra"].items():
+            if isinstance(extra, dict) and extra.get("figure"):
+                console.print(f"figure ({item}): [bold]{escape(extra['figure'])}[/]")
     return 1 if result["errors"] else 0
 
 
