@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -64,8 +65,21 @@ def test_without_a_compiler_the_jit_runs_and_only_the_first_process_says_why(tmp
     assert (kind, again, err) == ("jit", f1, "")
 
 
+def _copy_of_the_built_module(cache: Path) -> None:
+    """The module this machine's default cache holds (the suite's first runs built it) copied into ``cache``, if any:
+    one build less; else the first step builds it there."""
+    from formation.agent import compiled
+
+    built = compiled.module_path()
+    if built.is_file() and compiled._intact(built):
+        (cache / "kernel").mkdir(parents=True)
+        for src in (built, compiled._digest_path(built)):
+            shutil.copyfile(src, cache / "kernel" / src.name)
+
+
 def test_a_damaged_module_in_the_cache_is_built_again_not_loaded(tmp_path: Path) -> None:
-    (_, _, f1), _ = _done(_step(tmp_path))  # builds it
+    _copy_of_the_built_module(tmp_path)
+    (_, _, f1), _ = _done(_step(tmp_path))  # loads the copy, or builds it
     module = next((tmp_path / "kernel").glob("formation_kernel_*.so"))
     module.write_bytes(module.read_bytes()[:1000])  # cut short, as a full disk leaves a file: loading it crashes
     (kind, _, again), err = _done(_step(tmp_path))

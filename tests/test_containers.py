@@ -38,6 +38,7 @@ REQUIRE = os.environ.get("FORMATION_REQUIRE_CONTAINERS") == "1"
 IMAGE = "formation:test"
 VA = SCENARIOS / "formation.toml"
 SHORT = "duration=2"  # s of V-A for the --spawn container runs
+COMPOSE_SHORT = "duration=8"  # s of V-A (of 20) for the compose run: the sim comparison needs no more
 
 
 def _unavailable(reason: str) -> None:
@@ -139,14 +140,17 @@ def test_compose_file_is_what_formation_compose_makes(monkeypatch: pytest.Monkey
 
 @pytest.mark.container
 def test_compose_lockstep_equals_sim(docker_env: Dockerd, tmp_path: Path, request: pytest.FixtureRequest) -> None:
-    """docker-compose up of docker/compose.yml (V-A, lockstep): every service exits 0, the recording equals sim."""
+    """docker-compose up of docker/compose.yml (V-A, lockstep, its first 8 s): every service exits 0, the recording
+    equals sim."""
     start = time.monotonic()
     codes = containers.compose_run(docker_env, tmp_path / "run", scenario=VA, project="formation-test",
-                                   run_id="compose-test", image=IMAGE)
+                                   run_id="compose-test", image=IMAGE,
+                                   env={"FORMATION_PLANT_ARGS": f"--set {COMPOSE_SHORT}"})
     took = time.monotonic() - start
     _report(request, f"compose run of V-A: {took:.1f} s")
     assert codes == {"plant": 0, "recorder": 0, **{f"agent-{i}": 0 for i in range(1, 6)}}, codes
-    _equal_to_sim(tmp_path / "run", _sim(tmp_path / "sim"))
+    _equal_to_sim(tmp_path / "run", _sim(tmp_path / "sim", COMPOSE_SHORT))
+    assert Recording(tmp_path / "run").scenario.duration == 8.0, "the plant's --set reached every service"
     assert any(t.startswith("can/") for t in Recording(tmp_path / "run").topics), "CAN frames are recorded"
     assert _our_containers(docker_env) == [], "docker-compose down removed every container"
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation.tools import sim
+from formation.tools import shards
 from formation.tools.logs.metrics import LYAPUNOV_RISE_TOLERANCE, lyapunov_rises
 from formation.tools.logs.report import analyse
 from formation.tools.sim import run_sim
@@ -66,7 +66,7 @@ def test_climbs_end_at_a_new_low_and_ripples_below_the_tolerance_do_not_count() 
 def test_without_the_force_quantization_v_b_never_climbs(tmp_path: Path, monkeypatch) -> None:
     """The late climb of W_trans in V-B (test_experiments) is the 0.001 N wheel-force quantization:
     with the forces passed on unquantized the same run's W_trans only falls (docs/lyapunov.md)."""
-    monkeypatch.setattr(sim, "quantize_force", lambda f: np.asarray(f, dtype=np.float64))
+    monkeypatch.setattr(shards, "quantize_force", lambda f: np.asarray(f, dtype=np.float64))
     run_sim(make_scenario("flocking"), tmp_path / "run.mcap", record="truth")
     report = analyse(tmp_path).report
     assert report.outcome == "reached"
