@@ -111,3 +111,15 @@ def test_formation_sim_threads_option(tmp_path: Path, capsys: pytest.CaptureFixt
     assert "--threads 0" in capsys.readouterr().err
     assert main(["sim", str(SCENARIOS / "lattice.toml"), "--set", "formation.lattice.count=20", "--set",
                  "duration=0.1", "--record", "none", "--threads", "2", "-q"]) == 0
+
+
+def test_closing_right_after_a_step_was_started_ends_every_thread() -> None:
+    """Ctrl-C between a step's go and the shards waking: close() neither fails nor leaves a thread."""
+    sc, world = _lattice(20)
+    fleet = Fleet(sc, world, 3)
+    for go in fleet._go[1:]:  # what Fleet.step does first; then the caller is interrupted
+        go.release()
+    fleet._job = None
+    fleet.close()
+    fleet.close()
+    assert not any(w.is_alive() for w in fleet._workers)

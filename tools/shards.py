@@ -132,6 +132,8 @@ class Fleet:
         self._closed = False
         for lock in (*self._go[1:], *self._done[1:]):
             lock.acquire()
+        if threads > 1:
+            quantize_force(np.zeros(1))  # the DBC's numbers loaded and cached here, not by two threads at once
         self._workers = [threading.Thread(target=self._serve, args=(i,), name=f"shard-{i}", daemon=True)
                          for i in range(1, threads)]
         for w in self._workers:
@@ -178,7 +180,8 @@ class Fleet:
             return
         self._closed = True
         for go in self._go[1:]:
-            go.release()
+            if go.locked():  # else a step's go (Ctrl-C right after it) wakes the shard, which then sees closed
+                go.release()
         for w in self._workers:
             w.join()
 
