@@ -178,7 +178,12 @@ def test_recording_everything_of_a_big_fleet_says_how_to_record_less(tmp_path: P
     lattice = str(SCENARIOS / "lattice.toml")
     assert main(["sim", lattice, "--set", "formation.lattice.count=100", "--set", "duration=0.01", "-o",
                  str(tmp_path / "all"), "-q", "--no-plots"]) == 0
-    assert "--record truth --record-every 20" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--record truth --record-every 20 keeps" in err and "point cloud" in err
+    from formation.tools.cli.sim import big_fleet_note
+
+    assert big_fleet_note(99) is None and "--record-every 20 keeps" in big_fleet_note(9_999)
+    assert "--record-every 200 keeps" in big_fleet_note(10_000)  # 100,000 robots: 4 MB a truth
     for extra in (["--record", "truth"], ["--set", "formation.lattice.count=99"]):
         assert main(["sim", lattice, "--set", "duration=0.01", "-o", str(tmp_path / extra[-1]), "-q",
                      "--no-plots", *extra]) == 0

@@ -17,6 +17,17 @@ from .common import StdoutConsole, UsageError, err_console, _analysed, _finish, 
 
 MAX_SWEEP_ROWS = 40  # seeds listed in formation sweep's table
 BIG_FLEET = 100  # robots from which recording everything gets a note (1,000: about 80 MB a simulated second)
+HUGE_FLEET = 10_000  # from here the note names 1 truth a simulated second (100,000: 4 MB each, docs/foxglove.md)
+
+
+def big_fleet_note(n: int) -> str | None:
+    """What to say before recording everything of n robots: how to record less (None below BIG_FLEET)."""
+    if n < BIG_FLEET:
+        return None
+    every = 20 if n < HUGE_FLEET else 200
+    return (f"recording every perception, control and 3D view of {n:,} robots: a large file, slowly; --record truth "
+            f"--record-every {every} keeps the truth of every {every}th step and the fleet as a Foxglove point cloud "
+            "a second, --record none nothing")
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -33,10 +44,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError(f"--threads {args.threads}: give at least 1")
     run_dir = None if args.record == "none" else _run_dir(args.out, sc.name, args.force)
     mcap_path = None if run_dir is None else run_dir / "run.mcap"
-    if args.record == "all" and sc.n >= BIG_FLEET:
-        err_console.print(f"[yellow]note:[/] recording every perception, control and 3D view of {sc.n:,} robots: "
-                          "a large file, slowly; --record truth --record-every 20 keeps the truth of every 20th "
-                          "step, --record none nothing", highlight=False)
+    note = big_fleet_note(sc.n) if args.record == "all" else None
+    if note:
+        err_console.print(f"[yellow]note:[/] {note}", highlight=False)
     started = time.perf_counter()
     with _progress(console, args.quiet) as bar:
         task = bar.add_task(f"sim {sc.name}", total=sc.steps + 1)
