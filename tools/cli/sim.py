@@ -181,7 +181,8 @@ def add_sim(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no table")
     p.add_argument("--record", choices=["all", "truth", "none"], default="all",
                    help="all: truth, every perception and control, Foxglove views (default); truth: the plant "
-                        "truth only; none: no run directory, just the speed (big fleets: measure the math)")
+                        "truth and the fleet as one point cloud (big fleets); none: no run directory, just the "
+                        "speed (measure the math)")
     p.add_argument("--record-every", type=int, default=1, metavar="K",
                    help="with --record truth: every K-th step's truth (and the last)")
     p.add_argument("--cloud-rate", type=float, default=1.0, metavar="HZ",
