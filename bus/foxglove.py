@@ -471,13 +471,6 @@ class FleetViz:
         self.static_every = FoxgloveViz.steps_between(static_rate, scenario.dt)
         self._world = bool(scenario.obstacles) or scenario.target is not None
 
-    def channels(self) -> list[tuple[str, str, bytes]]:
-        """Every ``(topic, schema name, schema)`` this writes."""
-        out = [(FLEET_TOPIC, POINT_CLOUD, foxglove_schema(POINT_CLOUD))] if self.cloud_every else []
-        if self._world:
-            out.append((WORLD_TOPIC, SCENE_UPDATE, foxglove_schema(SCENE_UPDATE)))
-        return out
-
     def on_state(self, step: int, state: np.ndarray, log_time_ns: int) -> None:
         """Write what is due at ``step`` of the robots' ``state`` (N, 5)."""
         rec = self.recorder

@@ -239,11 +239,10 @@ class ScaleBench(BenchBase):
             if proc.returncode != 0:
                 raise RuntimeError(f"scale {n}: {proc.stderr[-800:]}")
             runs.append(_json_line(proc.stdout))
-        goals = GOALS
         small = runs[0]
         for r in runs:
             n = r["robots"]
-            goal = goals.get(n)
+            goal = GOALS.get(n)
             self.figures.append(Figure(
                 "scale", f"sim steps/s, {n} robots", r["steps_per_s"], "steps/s",
                 "compiled minimum pass, same robots and edges", r["bare_steps_per_s"],

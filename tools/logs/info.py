@@ -72,8 +72,8 @@ def _truth(path: Path, first: bytes | None, last: bytes | None, count: int, ever
     except MessageError as err:
         raise RecordingError(f"{path}: {TRUTH_TOPIC}: {err}") from None
     expected = b.step - a.step + 1
-    if every > 1 and b.step >= a.step:
-        expected = (b.step // every - -(-a.step // every) + 1) + (b.step % every != 0)
+    if every > 1 and b.step >= a.step:  # the multiples of every in a..b, and the last step if it is not one
+        expected = b.step // every - (a.step - 1) // every + (b.step % every != 0)
     return {"first_step": a.step, "last_step": b.step, "first_t": a.t, "last_t": b.t, "every": every,
             "missing_steps": max(expected - count, 0)}
 
