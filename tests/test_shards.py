@@ -73,8 +73,9 @@ def test_threads_by_default_one_per_core_with_enough_robots_each(monkeypatch: py
     assert default_threads(2000) == 2 and default_threads(100_000) == 2
     monkeypatch.setattr(shards, "cores", lambda: 8)
     assert default_threads(5000) == 5
-    with pytest.raises(ValueError, match="threads"):
-        Fleet(*_lattice(5), threads=0)
+    for bad in (0, shards.MAX_THREADS + 1):
+        with pytest.raises(ValueError, match="threads"):
+            Fleet(*_lattice(5), threads=bad)
 
 
 def _lattice(n: int) -> tuple:
@@ -109,6 +110,8 @@ def test_formation_sim_threads_option(tmp_path: Path, capsys: pytest.CaptureFixt
     assert main(["sim", str(SCENARIOS / "lattice.toml"), "--set", "formation.lattice.count=20", "--record", "none",
                  "--threads", "0", "-q"]) == 2
     assert "--threads 0" in capsys.readouterr().err
+    assert main(["sim", str(SCENARIOS / "lattice.toml"), "--record", "none", "--threads", "1000000", "-q"]) == 2
+    assert "--threads 1000000: give 1 to 256" in capsys.readouterr().err
     assert main(["sim", str(SCENARIOS / "lattice.toml"), "--set", "formation.lattice.count=20", "--set",
                  "duration=0.1", "--record", "none", "--threads", "2", "-q"]) == 0
 

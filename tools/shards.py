@@ -27,6 +27,7 @@ from ..plant.world import World
 # Robots per shard below which another thread costs more than it takes (docs/bench.md: a 1,000-robot lattice
 # ran 25 % slower in two shards, 2,000 robots 14 % faster).
 MIN_SHARD_ROBOTS = 1000
+MAX_THREADS = 256  # more shards than any machine has cores would only cost hand-offs (and threads)
 
 
 def cores() -> int:
@@ -116,8 +117,8 @@ class Fleet:
     """
 
     def __init__(self, sc: Scenario, world: World, threads: int = 1) -> None:
-        if threads < 1:
-            raise ValueError(f"threads: {threads} (at least 1)")
+        if not 1 <= threads <= MAX_THREADS:
+            raise ValueError(f"threads: {threads} (1 to {MAX_THREADS})")
         n = sc.n
         threads = max(1, min(threads, n))
         bounds = [round(i * n / threads) for i in range(threads + 1)]

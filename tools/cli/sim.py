@@ -32,6 +32,7 @@ def big_fleet_note(n: int) -> str | None:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     """Run a scenario in one process and write a run directory."""
+    from ..shards import MAX_THREADS
     from ..sim import run_sim
 
     console = StdoutConsole()
@@ -40,8 +41,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError("--record-every K (K >= 1) decimates --record truth only")
     if not args.cloud_rate >= 0:
         raise UsageError(f"--cloud-rate {args.cloud_rate}: give a rate >= 0 Hz (0: no point cloud)")
-    if args.threads is not None and args.threads < 1:
-        raise UsageError(f"--threads {args.threads}: give at least 1")
+    if args.threads is not None and not 1 <= args.threads <= MAX_THREADS:
+        raise UsageError(f"--threads {args.threads}: give 1 to {MAX_THREADS}")
     run_dir = None if args.record == "none" else _run_dir(args.out, sc.name, args.force)
     mcap_path = None if run_dir is None else run_dir / "run.mcap"
     note = big_fleet_note(sc.n) if args.record == "all" else None
