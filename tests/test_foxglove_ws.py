@@ -10,6 +10,7 @@ test_foxglove_app), and what it shows must be what the recording holds.
 from __future__ import annotations
 
 import base64
+import collections
 import json
 import os
 import shutil
@@ -258,11 +259,12 @@ def test_replay_into_the_app_timeline(ws_client: Path, parser, recorded: Path, t
     assert out["playback"][-1]["status"] == 3 and int(out["playback"][-1]["current_time"]) == t1  # ended
 
     msgs = out["messages"]
-    sought = states["req-0"]["t_ms"]
     backfill = [m for m in msgs if m["t_ms"] < states["req-1"]["t_ms"]]
     # The state of the time sought: per channel, the last message before it (the truth of the step before).
     assert backfill and all(int(m["timestamp"]) < seek for m in backfill)
-    assert all(m["t_ms"] <= sought + 50 for m in backfill)  # then silence, paused
+    # Then silence, paused: one message a channel, however late a loaded machine delivers them after the seek.
+    per_topic = collections.Counter(m["topic"] for m in backfill)
+    assert set(per_topic.values()) == {1}, per_topic
     truth = [json.loads(m["data"]) for m in backfill if m["topic"] == "plant/truth"]
     want = [r.message for r in rec.messages(["plant/truth"]) if r.log_time_ns < seek][-1]
     assert len(truth) == 1 and truth[0]["step"] == want.step and truth[0]["x"] == want.x
