@@ -264,6 +264,7 @@ QUIET_TESTS = {
     # Not only timing: beside the other worker's container build, a flocking run under SCHED_FIFO that kept its
     # deadlines (0.06 % missed) still took another way and did not reach the target (docs/testing.md).
     "tests/test_distributed.py::test_realtime_reaches_the_sim_outcome",
+    "tests/test_distributed.py::test_realtime_runs_side_by_side_reach_the_sim_outcomes",
     "tests/test_bench.py::test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_round_trip",
     "tests/test_bench.py::test_bench_live_quick_compares_realtime_with_and_without_a_live_view",
     "tests/test_process_faults.py::test_a_stopped_agent_is_noticed_through_its_lease_and_resumes",

@@ -1,9 +1,9 @@
 """Containers for real: one image for plant, recorder and agents, run by docker-compose and by ``formation run --spawn container``.
 
 No engine runs here and no registry is reachable, so the ``engine`` fixture apt-installs
-Debian's docker.io, docker-compose, debootstrap and runc when they are missing, starts a
+Debian's docker.io, docker-compose, mmdebstrap and runc when they are missing, starts a
 private dockerd (tools/launch/containers.py: its own socket and directories under /var/tmp, no
-bridge, no iptables), imports a debootstrapped bookworm base image and builds
+bridge, no iptables), imports an mmdebstrapped bookworm base image and builds
 docker/Dockerfile on it, offline, from a wheelhouse filled by the host's pip. Tests that
 need it skip when that cannot be done and fail instead under
 FORMATION_REQUIRE_CONTAINERS=1 (CI sets it). The daemon is stopped, and its directory

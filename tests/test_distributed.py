@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -26,6 +28,7 @@ from formation.tools.logs.timeseries import load_series
 from conftest import SCENARIOS, fleet_processes, leftover_children
 
 pytestmark = pytest.mark.distributed
+CLI = [sys.executable, "-m", "formation.tools.cli"]
 
 
 def _run(name: str, out: Path, *extra: str) -> dict:
@@ -153,13 +156,11 @@ def test_can_frames_decode_through_the_dbc(tmp_path: Path) -> None:
             assert abs(f.signals["F1"] - c.f1) <= 0.0005 + 1e-12 and abs(f.signals["F2"] - c.f2) <= 0.0005 + 1e-12
 
 
-@pytest.mark.parametrize("name", ["formation", "flocking", "obstacle"])
-def test_realtime_reaches_the_sim_outcome(name: str, paper_sims: dict[str, Path], tmp_path: Path) -> None:
-    report = _run(name, tmp_path, "--mode", "realtime")
-    _no_children_left()
+def _reaches_the_sim_outcome(name: str, report: dict, run_dir: Path, paper_sims: dict[str, Path]) -> None:
+    """A realtime run of a paper scenario, recorded in ``run_dir``, reached what ``formation sim`` of it reaches."""
     expected = json.loads((paper_sims[name] / "report.json").read_text())
     assert report["contacts"] == 0
-    rec = Recording(tmp_path)
+    rec = Recording(run_dir)
     stats = [r.message for r in rec.messages(["plant/stats"])][0]
     assert stats.mode == "realtime"
     steps = rec.scenario.steps
@@ -198,6 +199,36 @@ def test_realtime_reaches_the_sim_outcome(name: str, paper_sims: dict[str, Path]
         assert robot.latency_p50_ms is not None and robot.latency_max_ms is not None
         assert 0.0 < robot.latency_p50_ms <= robot.latency_p99_ms <= robot.latency_max_ms
         assert robot.late <= robot.commands and robot.missed <= steps and robot.timeouts == 0
+
+
+def test_realtime_reaches_the_sim_outcome(paper_sims: dict[str, Path], tmp_path: Path) -> None:
+    """V-A in realtime, the machine to itself: formed, as in the sim."""
+    report = _run("formation", tmp_path, "--mode", "realtime")
+    _no_children_left()
+    _reaches_the_sim_outcome("formation", report, tmp_path, paper_sims)
+
+
+def test_realtime_runs_side_by_side_reach_the_sim_outcomes(paper_sims: dict[str, Path], tmp_path: Path) -> None:
+    """V-B and V-C in realtime at once, two fleets sharing the machine as on one bench: each reaches the sim's
+    outcome. Measured side by side here: 0.07 % and 0.12 % of the commands missed, no plant overrun, both
+    reached the target (62.1 s and 59.1 s); each alone does no better (the comments above), in half the time."""
+    names = ("flocking", "obstacle")
+    procs = {name: subprocess.Popen([*CLI, "run", str(SCENARIOS / f"{name}.toml"), "-o", str(tmp_path / name), "-q",
+                                     "--no-plots", "--mode", "realtime"], stdout=subprocess.PIPE,
+                                    stderr=subprocess.STDOUT, text=True) for name in names}
+    try:
+        out = {name: p.communicate(timeout=300)[0] for name, p in procs.items()}
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    for name, p in procs.items():
+        assert p.returncode == 0, f"{name}: exit {p.returncode}\n{out[name][-3000:]}"
+    _no_children_left()
+    for name in names:
+        report = json.loads((tmp_path / name / "report.json").read_text())
+        _reaches_the_sim_outcome(name, report, tmp_path / name, paper_sims)
 
 
 def test_a_crashed_agent_is_reported_with_its_log_and_nothing_is_left(tmp_path: Path) -> None:
