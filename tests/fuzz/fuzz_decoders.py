@@ -12,7 +12,9 @@ import sys
 
 import atheris
 
-with atheris.instrument_imports():
+# Coverage feedback from the decoders' own code and the Python libraries on their path; not from everything they
+# import (numpy, zenoh, msgspec, ...): instrumenting all of it took 15 s of each run's start, now 5 s.
+with atheris.instrument_imports(include=["formation", "can", "cantools"]):
     import can
 
     from formation.bus import schemas
