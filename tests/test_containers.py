@@ -171,6 +171,16 @@ def test_spawn_container_equals_sim_and_leaves_nothing(docker_env: Dockerd, tmp_
 
 
 @pytest.mark.container
+def test_a_base_image_that_cannot_be_made_is_a_clear_error_and_leaves_no_image(docker_env: Dockerd) -> None:
+    """mmdebstrap from a mirror nobody serves (a free loopback port): ContainerError naming mmdebstrap, no image of
+    whatever docker import took in before the stream ended."""
+    tag = "formation-base:broken"
+    with pytest.raises(ContainerError, match="mmdebstrap failed"):
+        containers.build_base_image(docker_env, tag, mirror=f"http://127.0.0.1:{containers.free_port()}/debian")
+    assert not docker_env.has_image(tag)
+
+
+@pytest.mark.container
 def test_spawn_container_missing_image_is_a_clear_error(docker_env: Dockerd, tmp_path: Path, capsys) -> None:
     """No such image (and no registry to pull from): exit 1 naming the image and how to build it."""
     assert main(["run", str(VA), "--spawn", "container", "--image", "formation:nope", "--set", SHORT,

@@ -341,12 +341,16 @@ def build_base_image(d: Dockerd, tag: str = BASE_IMAGE, *, mirror: str = DEBIAN_
             except subprocess.TimeoutExpired:
                 strap.kill()
                 strap.wait()
-        if strap.returncode != 0:
+        if strap.returncode != 0:  # whatever docker imported of it is no base
             log.seek(0)
             d.run(["docker", "image", "rm", "-f", tag], check=False)
-            raise ContainerError(f"mmdebstrap failed ({strap.returncode}):\n{log.read().decode(errors='replace')[-2000:]}")
+            told = (imported.stdout + imported.stderr)[-500:]
+            also = "" if imported.returncode == 0 else f"\n(and docker import failed ({imported.returncode}): {told})"
+            raise ContainerError(f"mmdebstrap failed ({strap.returncode}):\n"
+                                 f"{log.read().decode(errors='replace')[-2000:]}{also}")
     if imported.returncode != 0:
-        raise ContainerError(f"docker import failed ({imported.returncode}):\n{(imported.stdout + imported.stderr)[-2000:]}")
+        told = (imported.stdout + imported.stderr)[-2000:]
+        raise ContainerError(f"docker import failed ({imported.returncode}):\n{told}")
     return True
 
 
