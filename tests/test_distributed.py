@@ -156,8 +156,9 @@ def test_can_frames_decode_through_the_dbc(tmp_path: Path) -> None:
             assert abs(f.signals["F1"] - c.f1) <= 0.0005 + 1e-12 and abs(f.signals["F2"] - c.f2) <= 0.0005 + 1e-12
 
 
-def _reaches_the_sim_outcome(name: str, report: dict, run_dir: Path, paper_sims: dict[str, Path]) -> None:
-    """A realtime run of a paper scenario, recorded in ``run_dir``, reached what ``formation sim`` of it reaches."""
+def _reaches_the_sim_outcome(name: str, run_dir: Path, paper_sims: dict[str, Path]) -> None:
+    """A realtime run of a paper scenario, in ``run_dir``, reached what ``formation sim`` of it reaches."""
+    report = json.loads((run_dir / "report.json").read_text())
     expected = json.loads((paper_sims[name] / "report.json").read_text())
     assert report["contacts"] == 0
     rec = Recording(run_dir)
@@ -203,9 +204,9 @@ def _reaches_the_sim_outcome(name: str, report: dict, run_dir: Path, paper_sims:
 
 def test_realtime_reaches_the_sim_outcome(paper_sims: dict[str, Path], tmp_path: Path) -> None:
     """V-A in realtime, the machine to itself: formed, as in the sim."""
-    report = _run("formation", tmp_path, "--mode", "realtime")
+    _run("formation", tmp_path, "--mode", "realtime")
     _no_children_left()
-    _reaches_the_sim_outcome("formation", report, tmp_path, paper_sims)
+    _reaches_the_sim_outcome("formation", tmp_path, paper_sims)
 
 
 def test_realtime_runs_side_by_side_reach_the_sim_outcomes(paper_sims: dict[str, Path], tmp_path: Path) -> None:
@@ -227,8 +228,7 @@ def test_realtime_runs_side_by_side_reach_the_sim_outcomes(paper_sims: dict[str,
         assert p.returncode == 0, f"{name}: exit {p.returncode}\n{out[name][-3000:]}"
     _no_children_left()
     for name in names:
-        report = json.loads((tmp_path / name / "report.json").read_text())
-        _reaches_the_sim_outcome(name, report, tmp_path / name, paper_sims)
+        _reaches_the_sim_outcome(name, tmp_path / name, paper_sims)
 
 
 def test_a_crashed_agent_is_reported_with_its_log_and_nothing_is_left(tmp_path: Path) -> None:
@@ -261,15 +261,12 @@ def test_a_crashed_agent_is_reported_with_its_log_and_nothing_is_left(tmp_path: 
 
 def test_ctrl_c_stops_every_process_and_finalizes_the_recording(tmp_path: Path) -> None:
     """SIGINT to the launcher's process group (what a terminal's Ctrl-C does) mid-run."""
-    import os
     import signal
-    import subprocess
-    import sys
     import time
 
     from mcap.reader import make_reader
 
-    proc = subprocess.Popen([sys.executable, "-m", "formation.tools.cli", "run", str(SCENARIOS / "flocking.toml"),
+    proc = subprocess.Popen([*CLI, "run", str(SCENARIOS / "flocking.toml"),
                              "-o", str(tmp_path), "-q"], start_new_session=True,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

@@ -198,4 +198,3 @@ def _joined(outputs: list[ControlOutput | None]) -> ControlOutput:
     first = outputs[0]
     assert first is not None
     return ControlOutput(**{f.name: np.concatenate([getattr(o, f.name) for o in outputs]) for f in fields(first)})
-

@@ -316,20 +316,18 @@ def build_base_image(d: Dockerd, tag: str = BASE_IMAGE, *, mirror: str = DEBIAN_
     """
     if d.has_image(tag):
         return False
-    if cache is not None and cache.is_file():
-        with open(cache, "rb") as f:
-            d.run(["docker", "import", "-", tag], stdin=f.fileno())
-        return False
     argv = ["mmdebstrap", "--quiet", "--variant=minbase", f"--include={BASE_PACKAGES}", "bookworm"]
     if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        r = subprocess.run([*argv, str(cache), mirror], capture_output=True, text=True, timeout=600)
-        if r.returncode != 0:
-            cache.unlink(missing_ok=True)
-            raise ContainerError(f"mmdebstrap failed ({r.returncode}):\n{(r.stdout + r.stderr)[-2000:]}")
+        built = not cache.is_file()
+        if built:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            r = subprocess.run([*argv, str(cache), mirror], capture_output=True, text=True, timeout=600)
+            if r.returncode != 0:
+                cache.unlink(missing_ok=True)
+                raise ContainerError(f"mmdebstrap failed ({r.returncode}):\n{(r.stdout + r.stderr)[-2000:]}")
         with open(cache, "rb") as f:
             d.run(["docker", "import", "-", tag], stdin=f.fileno())
-        return True
+        return built
     with tempfile.TemporaryFile() as log:
         strap = subprocess.Popen([*argv, "-", mirror], stdout=subprocess.PIPE, stderr=log)
         try:
