@@ -131,35 +131,37 @@ def _add_forces(force, owner, K, diff, dist, tanh_q, k):
 
 
 @njit(inline="always")
-def _law(j, state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags):
-    """Robot j's heading estimate, Eq. 13-14 and wheel forces, from its synthesized force.
+def _law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags):
+    """Every robot's heading estimate, Eq. 13-14 and wheel forces, from its synthesized force.
 
     Below the hold force the angle of F is noise: phi is held (the heading where none was
     known yet) and its derivatives restart at zero; dphi and ddphi are low-passed, clipped
-    differences (issue 1's gating, NOTES.md).
+    differences (issue 1's gating, NOTES.md). The loop over the robots is here, not in the
+    callers: numba's code for this body inlined once per robot took 2.3x the time.
     """
-    fx, fy = force[j, 0], force[j, 1]
-    theta = state[j, 2]
-    held = math.sqrt(fx * fx + fy * fy) < gains[HOLD, j]
-    last_phi = mem[PHI, j]
-    fallback = theta if last_phi != last_phi else last_phi
-    phi = fallback if held else math.atan2(fy, fx)
-    continuing = not held and mem_tracking[j]
-    e = _wrap(theta - phi)
-    last = mem[DPHI, j]
-    dphi = last + gains[DPHI_ALPHA, j] * (_wrap(phi - fallback) / dt - last) if continuing else 0.0
-    dphi = _minimum(_maximum(dphi, gains[NEG_DPHI_LIMIT, j]), gains[DPHI_LIMIT, j])
-    ddphi = 0.0
-    if use_ddphi:
-        last_dd = mem[DDPHI, j]
-        ddphi = last_dd + gains[DDPHI_ALPHA, j] * ((dphi - last) / dt - last_dd) if continuing else 0.0
-        ddphi = _minimum(_maximum(ddphi, gains[NEG_DDPHI_LIMIT, j]), gains[DDPHI_LIMIT, j])
-    u = fx * math.cos(theta) + fy * math.sin(theta) - gains[K_V, j] * state[j, 3]
-    tau = gains[INERTIA, j] * (gains[NEG_K_P, j] * e - gains[K_D, j] * (state[j, 4] - dphi) + ddphi)
-    f1, f2, saturated = _wheels(u, tau, gains[WHEEL_BASE, j], gains[LIMIT, j], translation_first)
-    out[PHI, j], out[DPHI, j], out[DDPHI, j], out[E, j] = phi, dphi, ddphi, e
-    out[U, j], out[TAU, j], out[F1, j], out[F2, j] = u, tau, f1, f2
-    flags[HELD, j], flags[SATURATED, j], flags[TRACKING, j] = held, saturated, not held
+    for j in range(len(state)):
+        fx, fy = force[j, 0], force[j, 1]
+        theta = state[j, 2]
+        held = math.sqrt(fx * fx + fy * fy) < gains[HOLD, j]
+        last_phi = mem[PHI, j]
+        fallback = theta if last_phi != last_phi else last_phi
+        phi = fallback if held else math.atan2(fy, fx)
+        continuing = not held and mem_tracking[j]
+        e = _wrap(theta - phi)
+        last = mem[DPHI, j]
+        dphi = last + gains[DPHI_ALPHA, j] * (_wrap(phi - fallback) / dt - last) if continuing else 0.0
+        dphi = _minimum(_maximum(dphi, gains[NEG_DPHI_LIMIT, j]), gains[DPHI_LIMIT, j])
+        ddphi = 0.0
+        if use_ddphi:
+            last_dd = mem[DDPHI, j]
+            ddphi = last_dd + gains[DDPHI_ALPHA, j] * ((dphi - last) / dt - last_dd) if continuing else 0.0
+            ddphi = _minimum(_maximum(ddphi, gains[NEG_DDPHI_LIMIT, j]), gains[DDPHI_LIMIT, j])
+        u = fx * math.cos(theta) + fy * math.sin(theta) - gains[K_V, j] * state[j, 3]
+        tau = gains[INERTIA, j] * (gains[NEG_K_P, j] * e - gains[K_D, j] * (state[j, 4] - dphi) + ddphi)
+        f1, f2, saturated = _wheels(u, tau, gains[WHEEL_BASE, j], gains[LIMIT, j], translation_first)
+        out[PHI, j], out[DPHI, j], out[DDPHI, j], out[E, j] = phi, dphi, ddphi, e
+        out[U, j], out[TAU, j], out[F1, j], out[F2, j] = u, tau, f1, f2
+        flags[HELD, j], flags[SATURATED, j], flags[TRACKING, j] = held, saturated, not held
 
 
 @njit(inline="always")
@@ -266,8 +268,7 @@ def control(state, nb_owner, nb_K, lead, lead_K, ob_owner, ob_K, diff, dist, tan
     if use_safety or use_escape:
         _options(state, nb_owner, nb_K, ob_owner, diff, dist, tanh_q, len(nb_owner), k, mem, gains, use_safety,
                  use_escape, dt, force, out, flags)
-    for j in range(b):
-        _law(j, state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags)
+    _law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags)
 
 
 def pick_linked(q, nb_K, lead_K, ob_K, t):
@@ -309,8 +310,7 @@ def put_linked(q, nb_K, lead_K, ob_K, t):
 def law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags):
     """The law of every robot of a batch from given synthesized forces (agent.controller.estimate_heading)."""
     _no_escape(out, flags)
-    for j in range(len(state)):
-        _law(j, state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags)
+    _law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags)
 
 
 def wheels(u, tau, wheel_base, limit, translation_first, f1, f2, saturated):
