@@ -49,7 +49,8 @@ log = logging.getLogger("formation.kernel")
 # The kernel modules (package-relative) and their entry points, all in one extension module.
 KERNELS = {"..agent.kernel": ("edge_errors", "pick_linked", "put_linked", "control", "law",
                                "wheels", "translation_first"),
-           "..plant.kernel": ("rk4", "moved_sq", "verlet_inside", "select", "gather_rows")}
+           "..plant.kernel": ("rk4", "quantize", "clip_forces", "drive", "moved_sq", "verlet_inside", "select",
+                              "gather_rows")}
 ENTRY_POINTS = tuple(e for entries in KERNELS.values() for e in entries)
 _SOURCES = (Path(__file__).with_name("kernel.py"), Path(__file__).parent.parent / "plant" / "kernel.py")
 

@@ -55,11 +55,6 @@ from numpy.typing import ArrayLike
 
 from ..agent.potential import FloatArray
 
-try:  # the ufunc np.clip ends in, without its three Python layers (2 us a call); plant.motor's too
-    from numpy._core.umath import clip as fast_clip
-except ImportError:  # numpy < 2
-    from numpy.core.umath import clip as fast_clip
-
 DBC_PATH = Path(__file__).with_name("formation.dbc")
 NODES = 64
 BAUDRATE = 500_000
@@ -381,28 +376,27 @@ def __getattr__(name: str) -> float:
 
 
 @functools.cache
-def _quantum() -> tuple[np.ndarray, np.ndarray, float, float]:
-    """offset and scale of F1 as 0-d float arrays (what numpy makes of them in arithmetic), -FORCE_MAX, FORCE_MAX."""
+def force_quantum() -> tuple[float, float, float, float]:
+    """How a WheelCommand frame carries a force (the DBC's F1): offset, scale, -FORCE_MAX, FORCE_MAX."""
     conv = _message(COMMAND_BASE + 1).get_signal_by_name("F1").conversion
     top = _force_range()[1]
-    return np.array(float(conv.offset)), np.array(float(conv.scale)), -top, top
+    return float(conv.offset), float(conv.scale), -top, top
 
 
 def quantize_force(f: ArrayLike) -> FloatArray:
     """The force f becomes on the wire (clip to +-FORCE_MAX, cantools encode + decode), bit for bit."""
-    offset, scale, low, top = _quantum()
+    offset, scale, low, top = force_quantum()
     x = np.asarray(f, dtype=np.float64)
     if x.ndim == 0:
         x = np.clip(x, low, top)
         return np.asarray(np.rint((x - offset) / scale) * scale + offset)
-    # cantools: raw = round((x - offset) / scale) with Python's round (half to even, as np.rint); in place
-    x = fast_clip(x, low, top)  # a new array
-    np.subtract(x, offset, out=x)
-    np.divide(x, scale, out=x)
-    np.rint(x, out=x)
-    np.multiply(x, scale, out=x)
-    np.add(x, offset, out=x)
-    return x
+    # cantools: raw = round((x - offset) / scale) with Python's round (half to even, as np.rint): plant.kernel
+    from ..agent.controller import _kernel, load_kernel  # not at import: the frames' code needs no kernel
+
+    flat = x.reshape(-1)
+    out = np.empty(flat.shape)
+    (_kernel or load_kernel()).quantize(flat, offset, scale, low, top, out)
+    return out.reshape(x.shape)
 
 
 def _crc8_table(poly: int) -> tuple[int, ...]:

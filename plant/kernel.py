@@ -1,4 +1,5 @@
-"""The plant's per-step arithmetic compiled with numba: RK4 of Eq. 1 and the Verlet list's distance checks.
+"""The plant's per-step arithmetic compiled with numba: RK4 of Eq. 1, the wheel forces the drivers apply and the
+Verlet list's distance checks.
 
 Compiled into the same extension module as the control law (agent.kernel, agent.compiled
 builds both), so the plant process, ``formation sim`` and the batched sweep run this one
@@ -12,16 +13,20 @@ from __future__ import annotations
 
 import math
 
-from numba import types
+import numpy as np
+from numba import njit, types
+
 
 _F1, _F2 = types.Array(types.float64, 1, "A", readonly=True), types.Array(types.float64, 2, "A", readonly=True)
 _I1 = types.Array(types.intp, 1, "A", readonly=True)
 _B1 = types.Array(types.boolean, 1, "A", readonly=True)
-_OF2, _OB1 = types.Array(types.float64, 2, "A"), types.Array(types.boolean, 1, "A")
+_OF1, _OF2 = types.Array(types.float64, 1, "A"), types.Array(types.float64, 2, "A")
+_OB1 = types.Array(types.boolean, 1, "A")
 _OI1 = types.Array(types.intp, 1, "A")
 
 
-def rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
+@njit(inline="always")
+def _rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
     """plant.dynamics.step into ``out``: classical RK4 under held wheel forces, robot by robot.
 
     Stage s's state is theta, v, omega of the start plus c_s times stage s-1's derivative
@@ -52,6 +57,57 @@ def rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
         out[i, 2] = th + dth * sixth
         out[i, 3] = v + dv * sixth
         out[i, 4] = om + dom * sixth
+
+
+def rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
+    """plant.dynamics.step into ``out`` (see _rk4)."""
+    _rk4(state, f1, f2, dt, mass, inertia, wheel_base, out)
+
+
+@njit(inline="always")
+def _quantized(x, offset, scale, low, top):
+    """A force as a CAN frame carries it (bus.can_frames.quantize_force): clipped to [low, top], then
+    round((x - offset) / scale) * scale + offset, half to even as cantools' round."""
+    x = _clip(x, low, top)
+    return np.rint((x - offset) / scale) * scale + offset
+
+
+@njit(inline="always")
+def _clip(x, low, high):
+    """numpy's clip of one number: max(x, low), then min(that, high); a NaN x is kept, a tie gives the bound."""
+    m = x if (x != x or x > low) else low
+    return m if (m != m or m < high) else high
+
+
+@njit(inline="always")
+def _clipped(x, limit):
+    """A force as a motor driver applies it (plant.motor.apply): within +-limit."""
+    return _clip(x, -limit, limit)
+
+
+def quantize(x, offset, scale, low, top, out):
+    """bus.can_frames.quantize_force of every element of ``x`` into ``out``."""
+    for i in range(len(x)):
+        out[i] = _quantized(x[i], offset, scale, low, top)
+
+
+def clip_forces(f1, f2, limit, o1, o2):
+    """plant.motor.apply: both wheels' forces within each robot's +-limit, into o1 and o2."""
+    for i in range(len(f1)):
+        o1[i] = _clipped(f1[i], limit[i])
+        o2[i] = _clipped(f2[i], limit[i])
+
+
+def drive(c1, c2, offset, scale, low, top, limit, state, dt, mass, inertia, wheel_base, integrate, f1, f2, out):
+    """The commanded wheel forces c1, c2 as their CAN frame carries them and the drivers apply them, into f1, f2
+    (quantize, then clip_forces); then, if ``integrate``, rk4 under them into ``out``. One call for the three:
+    formation sim's shards run it between two kernel calls of the control law (tools.shards)."""
+    for i in range(len(c1)):
+        lim = limit[i]
+        f1[i] = _clipped(_quantized(c1[i], offset, scale, low, top), lim)
+        f2[i] = _clipped(_quantized(c2[i], offset, scale, low, top), lim)
+    if integrate:
+        _rk4(state, f1, f2, dt, mass, inertia, wheel_base, out)
 
 
 def moved_sq(pos, ref):
@@ -111,6 +167,10 @@ def gather_rows(pos, index, out):
 # The entry points and the one set of argument types each is compiled for (agent.compiled).
 SIGNATURES = {
     "rk4": types.void(_F2, _F1, _F1, types.float64, _F1, _F1, _F1, _OF2),
+    "quantize": types.void(_F1, types.float64, types.float64, types.float64, types.float64, _OF1),
+    "clip_forces": types.void(_F1, _F1, _F1, _OF1, _OF1),
+    "drive": types.void(_F1, _F1, types.float64, types.float64, types.float64, types.float64, _F1, _F2, types.float64,
+                        _F1, _F1, _F1, types.boolean, _OF1, _OF1, _OF2),
     "moved_sq": types.float64(_F2, _F2),
     "verlet_inside": types.boolean(_F2, _I1, _I1, _I1, types.intp, types.float64, _B1, _B1, _OB1),
     "select": types.void(_B1, _I1, _I1, _OI1, _OI1, _OI1),

@@ -25,16 +25,21 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
+from ..agent import controller
 from ..agent.potential import FloatArray
-from ..bus.can_frames import Fault, FrameError, WheelCommand, decode_frame, fast_clip, node_of, status_frame
+from ..bus.can_frames import Fault, FrameError, WheelCommand, decode_frame, node_of, status_frame
 from ..bus.rejections import Rejections
 
 
 
 def apply(f1: FloatArray, f2: FloatArray, limit: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Applied wheel forces: the received ones, clipped to the driver's limit."""
-    low = -limit
-    return fast_clip(f1, low, limit), fast_clip(f2, low, limit)
+    """Applied wheel forces: the received ones, clipped to the driver's limit (plant.kernel's clip_forces)."""
+    a1, a2 = np.asarray(f1, dtype=np.float64), np.asarray(f2, dtype=np.float64)
+    n = len(a1)
+    o1, o2 = np.empty(n), np.empty(n)
+    (controller._kernel or controller.load_kernel()).clip_forces(
+        a1, a2, np.broadcast_to(np.asarray(limit, dtype=np.float64), (n,)), o1, o2)
+    return o1, o2
 
 
 _FAULT_OF_REJECTION: dict[str, Fault] = {
@@ -155,7 +160,9 @@ class DriverBank:
         code[1] = self.enable
         on = fresh & self.enable
         limit = self.force_limit
-        f1, f2 = fast_clip(np.where(on, self._forces, 0.0), -limit, limit)  # apply, to both wheels in one call
+        live = np.where(on, self._forces, 0.0)
+        f1, f2 = np.empty(self.n), np.empty(self.n)
+        (controller._kernel or controller.load_kernel()).clip_forces(live[0], live[1], limit, f1, f2)  # as apply
         beyond = np.abs(self._forces) > limit
         np.logical_or(beyond[0], beyond[1], out=code[2])
         faults = self.events | _FAULT_CODES.take(np.packbits(code, axis=0, bitorder="little")[0])

@@ -7,6 +7,7 @@ import numpy as np
 from ..agent import controller
 from ..agent.perception import PerceptionBatch
 from ..agent.potential import FloatArray
+from ..bus.can_frames import force_quantum
 from ..bus.scenario import Scenario
 from . import contacts, dynamics, motor, sensing
 
@@ -67,6 +68,17 @@ class World:
         """
         dynamics.step(self.state[rows], f1, f2, self.dt, self.mass[rows], self.inertia[rows], self.wheel_base[rows],
                       out=out[rows])
+
+    def drive(self, c1: FloatArray, c2: FloatArray, f1: FloatArray, f2: FloatArray, out: FloatArray | None,
+              rows: slice = ALL) -> None:
+        """Robots ``rows``, commanded wheel forces c1, c2: what their CAN frames carry and their drivers apply, into
+        f1 and f2 (quantize_force, then :meth:`apply_commands`), and, into ``out``'s rows unless it is None, their
+        next state (:meth:`integrate`). One kernel call for the three (plant.kernel.drive), the same bits."""
+        offset, scale, low, top = force_quantum()
+        state = self.state[rows]
+        (controller._kernel or controller.load_kernel()).drive(
+            c1, c2, offset, scale, low, top, self.force_limit[rows], state, self.dt, self.mass[rows],
+            self.inertia[rows], self.wheel_base[rows], out is not None, f1, f2, state if out is None else out[rows])
 
     def commit(self, state: FloatArray) -> None:
         """Move to the next step, whose state :meth:`integrate` wrote into ``state``."""

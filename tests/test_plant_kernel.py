@@ -1,7 +1,8 @@
 """The plant's compiled kernels (plant.kernel) give the bits of a plain numpy reference on random inputs.
 
 The references are the numpy code the kernels replaced: RK4 of Eq. 1 as whole-array
-operations, the Verlet list's largest displacement and its distance test. Both ways of
+operations, numpy's clip and the CAN frame's quantization as numpy ufuncs, the Verlet list's
+largest displacement and its distance test. Both ways of
 running the kernels (agent.compiled: the ahead-of-time module, numba's JIT) are checked,
 on random states and on the edge cases: no robot, one robot, robots at the same point,
 robots exactly at the sensing radius, NaN and infinite values.
@@ -9,13 +10,20 @@ robots exactly at the sensing radius, NaN and infinite values.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from formation.plant import dynamics, sensing
+from formation.bus.can_frames import force_quantum, quantize_force
+from formation.plant import dynamics, motor, sensing
+from formation.plant.world import World
+
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def reference_step(state, f1, f2, dt, mass, inertia, wheel_base):
@@ -66,6 +74,70 @@ def test_rk4_takes_any_layout_and_scalar_parameters(kernel) -> None:
     want = reference_step(np.ascontiguousarray(state), f1.copy(), f2, 0.005, np.full(7, 1.5), np.full(7, 0.3),
                           np.full(7, 0.5))
     assert _bits(dynamics.step(state, f1, f2, 0.005, 1.5, 0.3, np.float64(0.5))) == _bits(want)
+
+
+def reference_quantize(f: np.ndarray) -> np.ndarray:
+    """The CAN frame's quantization as numpy ufuncs did it before plant.kernel (clip, then cantools' round)."""
+    offset, scale, low, top = force_quantum()
+    x = np.clip(f, low, top)
+    return np.rint((x - offset) / scale) * scale + offset
+
+
+# Forces on the limits and halfway between two quanta (cantools rounds half to even), besides the odd values.
+forces = st.one_of(odd, st.sampled_from([20.0, -20.0, 10.0, 0.0005, -0.0005, 0.0015, 1.2345, 40.0, -40.0]))
+limits = st.sampled_from([20.0, 10.0, 0.0, -0.0, np.inf, np.nan, 1e-300])
+
+
+@settings(max_examples=150, deadline=None)
+@given(n=st.integers(0, 30), data=st.data())
+def test_quantize_and_clip_give_the_bits_of_numpy(kernel, n: int, data) -> None:
+    f1, f2 = (data.draw(hnp.arrays(np.float64, n, elements=forces)) for _ in range(2))
+    lim = data.draw(hnp.arrays(np.float64, n, elements=limits))
+    with np.errstate(all="ignore"):
+        assert _bits(quantize_force(f1)) == _bits(reference_quantize(f1))
+        got = motor.apply(f1, f2, lim)
+        want = (np.clip(f1, -lim, lim), np.clip(f2, -lim, lim))
+    assert _bits(got[0]) == _bits(want[0]) and _bits(got[1]) == _bits(want[1])
+
+
+def test_clip_ties_and_signed_zeros_are_numpys(kernel) -> None:
+    """Every pair of a force and a limit from the odd values: ties at the bounds give the bound, as numpy's clip."""
+    values = np.array([0.0, -0.0, 20.0, -20.0, 10.0, np.inf, -np.inf, np.nan, 5e-324])
+    f, lim = (a.ravel() for a in np.meshgrid(values, np.abs(values)))
+    with np.errstate(all="ignore"):
+        got = motor.apply(f, -f, lim)
+        want = np.clip(f, -lim, lim), np.clip(-f, -lim, lim)
+        assert _bits(got[0]) == _bits(want[0]) and _bits(got[1]) == _bits(want[1])
+        assert _bits(quantize_force(f)) == _bits(reference_quantize(f))
+
+
+@settings(max_examples=100, deadline=None)
+@given(n=st.integers(0, 30), data=st.data(), integrate=st.booleans())
+def test_drive_is_quantize_then_the_drivers_then_rk4(kernel, n: int, data, integrate: bool) -> None:
+    """World.drive (one kernel call, formation sim's shards) equals its three steps done one after another."""
+    world = World(_robots(n)) if n else None
+    if world is None:
+        return
+    world.state = data.draw(hnp.arrays(np.float64, (n, 5), elements=finite))
+    world.force_limit = data.draw(hnp.arrays(np.float64, n, elements=limits))
+    c1, c2 = (data.draw(hnp.arrays(np.float64, n, elements=forces)) for _ in range(2))
+    f1, f2 = np.full(n, 7.0), np.full(n, 7.0)
+    out = np.full((n, 5), 7.0) if integrate else None
+    with np.errstate(all="ignore"):
+        w1, w2 = world.apply_commands(quantize_force(c1), quantize_force(c2))
+        want = np.empty_like(world.state)
+        world.integrate(w1, w2, want)
+        world.drive(c1, c2, f1, f2, out)
+    assert _bits(f1) == _bits(w1) and _bits(f2) == _bits(w2)
+    if integrate:
+        assert _bits(out) == _bits(want)
+
+
+def _robots(n: int):
+    """A scenario of n robots (the lattice's), for a World."""
+    from formation.bus.scenario import read_scenario
+
+    return read_scenario(ROOT / "scenarios" / "lattice.toml", [f"formation.lattice.count={n}"])[0]
 
 
 @settings(max_examples=150, deadline=None)

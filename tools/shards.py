@@ -20,7 +20,7 @@ import numpy as np
 from ..agent.controller import ControllerConfig, ControllerState, ControlOutput, control_step
 from ..agent.perception import EdgeSubset, PerceptionBatch
 from ..agent.potential import FloatArray
-from ..bus.can_frames import quantize_force
+from ..bus.can_frames import force_quantum
 from ..bus.scenario import Scenario
 from ..plant.world import World
 
@@ -102,10 +102,8 @@ class _Shard:
     def step(self, world: World, p: PerceptionBatch, res: StepResult, keep_output: bool) -> ControlOutput | None:
         """Control, command and (if ``res.state`` is there) integrate this shard's robots into ``res``'s rows."""
         out, self.mem = control_step(self.cfg, self.mem, self.perception(p))
-        f1, f2 = world.apply_commands(quantize_force(out.f1), quantize_force(out.f2), self.rows)
-        res.f1[self.rows], res.f2[self.rows] = f1, f2
-        if res.state is not None:
-            world.integrate(f1, f2, res.state, self.rows)
+        rows = self.rows
+        world.drive(out.f1, out.f2, res.f1[rows], res.f2[rows], res.state, rows)
         return out if keep_output else None
 
 
@@ -134,7 +132,7 @@ class Fleet:
         for lock in (*self._go[1:], *self._done[1:]):
             lock.acquire()
         if threads > 1:
-            quantize_force(np.zeros(1))  # the DBC's numbers loaded and cached here, not by two threads at once
+            force_quantum()  # the DBC's numbers loaded and cached here, not by two threads at once
         self._workers = [threading.Thread(target=self._serve, args=(i,), name=f"shard-{i}", daemon=True)
                          for i in range(1, threads)]
         for w in self._workers:
