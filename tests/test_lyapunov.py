@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation.tools import shards
+from formation.plant.world import World
 from formation.tools.logs.metrics import LYAPUNOV_RISE_TOLERANCE, lyapunov_rises
 from formation.tools.logs.report import analyse
 from formation.tools.sim import run_sim
@@ -66,7 +66,13 @@ def test_climbs_end_at_a_new_low_and_ripples_below_the_tolerance_do_not_count() 
 def test_without_the_force_quantization_v_b_never_climbs(tmp_path: Path, monkeypatch) -> None:
     """The late climb of W_trans in V-B (test_experiments) is the 0.001 N wheel-force quantization:
     with the forces passed on unquantized the same run's W_trans only falls (docs/lyapunov.md)."""
-    monkeypatch.setattr(shards, "quantize_force", lambda f: np.asarray(f, dtype=np.float64))
+    def unquantized(world: World, c1, c2, f1, f2, out, rows=slice(None)) -> None:
+        """World.drive without the CAN frame's quantization: the drivers' clip, then RK4."""
+        f1[:], f2[:] = world.apply_commands(c1, c2, rows)
+        if out is not None:
+            world.integrate(f1, f2, out, rows)
+
+    monkeypatch.setattr(World, "drive", unquantized)
     run_sim(make_scenario("flocking"), tmp_path / "run.mcap", record="truth")
     report = analyse(tmp_path).report
     assert report.outcome == "reached"
