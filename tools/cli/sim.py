@@ -63,7 +63,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         wall = time.perf_counter() - started
         if not args.quiet:
             console.print(f"{sc.n} robots, {sc.steps + 1} steps in {wall:.2f} s = {(sc.steps + 1) / wall:.0f} "
-                          f"steps/s ({(sc.steps + 1) * sc.dt / wall:.2f}x real time); nothing recorded (--record none)")
+                          f"steps/s ({(sc.steps + 1) * sc.dt / wall:.2f}x real time); nothing recorded (--record none)",
+                          soft_wrap=True)  # one line to grep, however narrow the terminal
         return 0
     _finish(console, _analysed(console, args.quiet, mcap_path), run_dir, plots=not args.no_plots, quiet=args.quiet)
     if not args.quiet:
