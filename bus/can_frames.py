@@ -387,13 +387,10 @@ def quantize_force(f: ArrayLike) -> FloatArray:
     """The force f becomes on the wire (clip to +-FORCE_MAX, cantools encode + decode), bit for bit."""
     offset, scale, low, top = force_quantum()
     x = np.asarray(f, dtype=np.float64)
-    if x.ndim == 0:
-        x = np.clip(x, low, top)
-        return np.asarray(np.rint((x - offset) / scale) * scale + offset)
     # cantools: raw = round((x - offset) / scale) with Python's round (half to even, as np.rint): plant.kernel
     from ..agent.controller import _kernel, load_kernel  # not at import: the frames' code needs no kernel
 
-    flat = x.reshape(-1)
+    flat = x.reshape(-1)  # a number too: the same arithmetic for one force and for a fleet's
     out = np.empty(flat.shape)
     (_kernel or load_kernel()).quantize(flat, offset, scale, low, top, out)
     return out.reshape(x.shape)

@@ -161,8 +161,7 @@ class DriverBank:
         on = fresh & self.enable
         limit = self.force_limit
         live = np.where(on, self._forces, 0.0)
-        f1, f2 = np.empty(self.n), np.empty(self.n)
-        (controller._kernel or controller.load_kernel()).clip_forces(live[0], live[1], limit, f1, f2)  # as apply
+        f1, f2 = apply(live[0], live[1], limit)
         beyond = np.abs(self._forces) > limit
         np.logical_or(beyond[0], beyond[1], out=code[2])
         faults = self.events | _FAULT_CODES.take(np.packbits(code, axis=0, bitorder="little")[0])

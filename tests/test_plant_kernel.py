@@ -112,12 +112,10 @@ def test_clip_ties_and_signed_zeros_are_numpys(kernel) -> None:
 
 
 @settings(max_examples=100, deadline=None)
-@given(n=st.integers(0, 30), data=st.data(), integrate=st.booleans())
+@given(n=st.integers(1, 30), data=st.data(), integrate=st.booleans())
 def test_drive_is_quantize_then_the_drivers_then_rk4(kernel, n: int, data, integrate: bool) -> None:
     """World.drive (one kernel call, formation sim's shards) equals its three steps done one after another."""
-    world = World(_robots(n)) if n else None
-    if world is None:
-        return
+    world = World(_robots(n))
     world.state = data.draw(hnp.arrays(np.float64, (n, 5), elements=finite))
     world.force_limit = data.draw(hnp.arrays(np.float64, n, elements=limits))
     c1, c2 = (data.draw(hnp.arrays(np.float64, n, elements=forces)) for _ in range(2))
