@@ -36,6 +36,8 @@ def apply(f1: FloatArray, f2: FloatArray, limit: FloatArray) -> tuple[FloatArray
     """Applied wheel forces: the received ones, clipped to the driver's limit (plant.kernel's clip_forces)."""
     a1, a2 = np.asarray(f1, dtype=np.float64), np.asarray(f2, dtype=np.float64)
     n = len(a1)
+    if a1.shape != (n,) or a2.shape != (n,):  # the kernel checks no bounds
+        raise ValueError(f"wheel forces of shapes {a1.shape} and {a2.shape}: two 1-d arrays of one length")
     o1, o2 = np.empty(n), np.empty(n)
     (controller._kernel or controller.load_kernel()).clip_forces(
         a1, a2, np.broadcast_to(np.asarray(limit, dtype=np.float64), (n,)), o1, o2)

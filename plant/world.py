@@ -76,6 +76,10 @@ class World:
         next state (:meth:`integrate`). One kernel call for the three (plant.kernel.drive), the same bits."""
         offset, scale, low, top = force_quantum()
         state = self.state[rows]
+        n = len(state)
+        if not (len(c1) == len(c2) == len(f1) == len(f2) == n and (out is None or out[rows].shape == state.shape)):
+            # the kernel checks no bounds
+            raise ValueError(f"drive: {n} robots, wheel forces of {len(c1)}, {len(c2)}, {len(f1)}, {len(f2)}")
         (controller._kernel or controller.load_kernel()).drive(
             c1, c2, offset, scale, low, top, self.force_limit[rows], state, self.dt, self.mass[rows],
             self.inertia[rows], self.wheel_base[rows], out is not None, f1, f2, state if out is None else out[rows])

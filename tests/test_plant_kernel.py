@@ -131,6 +131,19 @@ def test_drive_is_quantize_then_the_drivers_then_rk4(kernel, n: int, data, integ
         assert _bits(out) == _bits(want)
 
 
+def test_forces_of_other_lengths_are_refused_not_read_past(kernel) -> None:
+    """The kernels check no bounds: motor.apply and World.drive refuse arrays that do not fit, with one error."""
+    world = World(_robots(3))
+    with pytest.raises(ValueError, match="wheel forces"):
+        motor.apply(np.zeros(3), np.zeros(2), np.ones(3))
+    with pytest.raises(ValueError, match="wheel forces"):
+        motor.apply(np.zeros((3, 1)), np.zeros((3, 1)), np.ones(3))
+    with pytest.raises(ValueError, match="3 robots"):
+        world.drive(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(2), None)
+    with pytest.raises(ValueError, match="3 robots"):
+        world.drive(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((2, 5)))
+
+
 def _robots(n: int):
     """A scenario of n robots (the lattice's), for a World."""
     from formation.bus.scenario import read_scenario
