@@ -1,5 +1,5 @@
-"""The compiled kernels (agent.kernel: the control law; plant.kernel: dynamics and sensing) ahead of time in one
-extension module, built once and cached.
+"""The compiled kernels (agent.kernel: the control law; plant.kernel: dynamics and sensing; agent.trig: their
+sine, cosine and arctangent) ahead of time in one extension module, built once and cached.
 
 A process loads the module like any extension, in milliseconds and without importing
 numba (which alone takes 0.3 s, and its JIT another 0.5 s to load cached code: too much
@@ -16,7 +16,8 @@ the JIT at once. The same source and the same arithmetic
 
 Every entry point releases the GIL while it runs (pycc has no option for it: the build sets
 numba's ``release_gil`` flag, which ``nogil=True`` sets for the JIT), so that threads can run
-kernels on parts of a fleet at once (tools.shards).
+kernels on parts of a fleet at once (tools.shards), and divides as numpy does (inf or NaN for a
+zero divisor; ``error_model``), without a check per quotient.
 
 ``FORMATION_KERNEL=jit`` chooses the JIT; ``FORMATION_CACHE_DIR`` the cache (default
 ``$XDG_CACHE_HOME/formation`` or ``~/.cache/formation``).
@@ -47,12 +48,18 @@ from . import controller
 
 log = logging.getLogger("formation.kernel")
 # The kernel modules (package-relative) and their entry points, all in one extension module.
-KERNELS = {"..agent.kernel": ("edge_errors", "pick_linked", "put_linked", "control", "law",
+KERNELS = {"..agent.trig": ("sin_cos", "arctan2"),
+           "..agent.kernel": ("edge_errors", "pick_linked", "put_linked", "control", "law",
                                "wheels", "translation_first"),
            "..plant.kernel": ("rk4", "quantize", "clip_forces", "drive", "moved_sq", "verlet_inside", "select",
                               "gather_rows")}
 ENTRY_POINTS = tuple(e for entries in KERNELS.values() for e in entries)
-_SOURCES = (Path(__file__).with_name("kernel.py"), Path(__file__).parent.parent / "plant" / "kernel.py")
+_SOURCES = (Path(__file__).with_name("kernel.py"), Path(__file__).with_name("trig.py"),
+            Path(__file__).parent.parent / "plant" / "kernel.py")
+# x86-64-v3 (AVX2, 2013 on): the CPU the module is built for where the host has it, so that agent.trig's
+# passes run in 4-lane SIMD; else the architecture's baseline (on x86-64 that has no rounding
+# instruction: libm's rint is called per angle). The bits are the same either way (no fused multiply-add).
+X86_64_V3 = frozenset("avx avx2 bmi1 bmi2 f16c fma abm movbe popcnt sse4_1 sse4_2 ssse3 xsave cx16".split())
 
 
 class KernelBuildError(RuntimeError):
@@ -77,8 +84,22 @@ def module_name() -> str:
     layout = [getattr(controller, k) for k in sorted(dir(controller)) if k.isupper() and not k.startswith("_")]
     h.update(repr(layout).encode())
     h.update(f"{sys.version}|{platform.machine()}|numba {version('numba')}|numpy {version('numpy')}".encode())
-    h.update(b"release_gil")  # modules built before the GIL was released must not be loaded
+    h.update(b"release_gil error_model=numpy")  # modules built with other flags must not be loaded
+    h.update(f"cpu={target_cpu()}".encode())
     return f"formation_kernel_{h.hexdigest()[:16]}"
+
+
+@functools.cache
+def target_cpu() -> str:
+    """The CPU the module is built for: x86-64-v3 where the host has all of it, else '' (LLVM's generic)."""
+    if platform.machine() not in ("x86_64", "AMD64"):
+        return ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return ""
+    return "x86-64-v3" if X86_64_V3 <= set(flags) else ""
 
 
 def module_path() -> Path:
@@ -101,9 +122,10 @@ def _build(path: Path) -> None:
         cc = CC(name)
         cc.output_dir = tmp
         cc.verbose = False
+        cc.target_cpu = target_cpu()
         for kernel, entry in _entries():
             cc.export(entry, kernel.SIGNATURES[entry])(getattr(kernel, entry))
-        with warnings.catch_warnings(), _releasing_gil(pycc_compiler):
+        with warnings.catch_warnings(), _flags(pycc_compiler):
             warnings.simplefilter("ignore")  # setuptools' own, about sys.path: nothing a user can act on
             cc.compile()
         built = Path(tmp) / path.name
@@ -114,14 +136,16 @@ def _build(path: Path) -> None:
 
 
 @contextlib.contextmanager
-def _releasing_gil(pycc_compiler: ModuleType) -> Iterator[None]:
-    """pycc's compiler with numba's ``release_gil`` flag on: each exported function's wrapper lets the GIL go."""
+def _flags(pycc_compiler: ModuleType) -> Iterator[None]:
+    """pycc's compiler with the JIT's options (_load_jit): each exported function's wrapper lets the GIL go, and
+    a quotient by zero is inf or NaN, as numpy's, not a check per division (which keeps loops from vectorizing)."""
     base = pycc_compiler.Flags
 
     class Flags(base):  # type: ignore[misc,valid-type]
         def __init__(self, *args, **kwargs) -> None:
             super().__init__(*args, **kwargs)
             self.release_gil = True
+            self.error_model = "numpy"
 
     pycc_compiler.Flags = Flags
     try:
@@ -183,10 +207,18 @@ def _entries() -> list[tuple[ModuleType, str]]:
 
 
 def _load_jit() -> SimpleNamespace:
-    from numba import njit
+    """The entry points under numba's JIT, cached where numba would (beside the sources, or NUMBA_CACHE_DIR), in a
+    directory named as the module would be: numba keys its cache by the entry point's own file, and would load
+    stale code after a change to a helper in another (agent.trig)."""
+    from numba import config, njit
 
-    return SimpleNamespace(**{entry: njit(kernel.SIGNATURES[entry], cache=True, nogil=True)(getattr(kernel, entry))
-                              for kernel, entry in _entries()})
+    saved = config.CACHE_DIR
+    config.CACHE_DIR = str(Path(saved or Path(__file__).with_name("__pycache__")) / module_name())  # read per function
+    try:
+        return SimpleNamespace(**{entry: njit(kernel.SIGNATURES[entry], cache=True, nogil=True, error_model="numpy")(
+            getattr(kernel, entry)) for kernel, entry in _entries()})
+    finally:
+        config.CACHE_DIR = saved
 
 
 def _jit_marker() -> Path:
