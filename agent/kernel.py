@@ -3,8 +3,9 @@
 agent.controller prepares a batch's arrays (edge constants, gains) and calls these
 kernels; ``tanh`` runs between them as numpy's own (its SIMD code gives other bits than
 libm's), so every bit is what the numpy law gave: products and quotients, sums in edge
-order from +0 (as ``numpy.bincount``), libm's ``atan2``, ``cos``, ``sin``, ``sqrt`` and
-``fmod``, ``maximum``/``minimum`` with NaN propagated (tests/test_control_reference.py).
+order from +0 (as ``numpy.bincount``), ``sqrt`` and libm's ``fmod``, ``maximum``/``minimum``
+with NaN propagated (tests/test_control_reference.py); except ``atan2``, ``cos`` and ``sin``,
+which are agent.trig's (vectorized, the same bits on every CPU), not libm's.
 A batch of one robot (an agent) and of N robots (``formation sim``) give the same bits per
 robot. The entry points are plain functions compiled for one set of argument types each
 (:data:`SIGNATURES`, any memory layout) by agent.compiled, ahead of time into an extension
@@ -23,9 +24,11 @@ from .controller import (DDPHI, DDPHI_ALPHA, DDPHI_LIMIT, DPHI, DPHI_ALPHA, DPHI
                          NEG_DDPHI_LIMIT, NEG_DPHI_LIMIT, NEG_K_P, OBSTACLE_CONTACT, PHI, ROBOT_CONTACT, SAFETY_BRAKE,
                          SAFETY_DECEL, SAFETY_GAIN, SAFETY_GAP, SATURATED, STUCK, STUCK_SPEED, STUCK_TANH, STUCK_TIME,
                          TAU, TRACKING, U, WHEEL_BASE)
+from .trig import atan2, sincos, sincos_into
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
+BLOCK = 256  # robots whose heading angles go through one vectorized pass (agent.trig) before their law
 MIN_GAP = 1e-3  # m: the safety repulsion's gap never counts as less (at and past contact: its largest push)
 
 
@@ -137,31 +140,44 @@ def _law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, d
     Below the hold force the angle of F is noise: phi is held (the heading where none was
     known yet) and its derivatives restart at zero; dphi and ddphi are low-passed, clipped
     differences (issue 1's gating, NOTES.md). The loop over the robots is here, not in the
-    callers: numba's code for this body inlined once per robot took 2.3x the time.
+    callers: numba's code for this body inlined once per robot took 2.3x the time. The angles
+    of F and the sines and cosines of theta of BLOCK robots come first, in vectorized passes
+    (agent.trig).
     """
-    for j in range(len(state)):
-        fx, fy = force[j, 0], force[j, 1]
-        theta = state[j, 2]
-        held = math.sqrt(fx * fx + fy * fy) < gains[HOLD, j]
-        last_phi = mem[PHI, j]
-        fallback = theta if last_phi != last_phi else last_phi
-        phi = fallback if held else math.atan2(fy, fx)
-        continuing = not held and mem_tracking[j]
-        e = _wrap(theta - phi)
-        last = mem[DPHI, j]
-        dphi = last + gains[DPHI_ALPHA, j] * (_wrap(phi - fallback) / dt - last) if continuing else 0.0
-        dphi = _minimum(_maximum(dphi, gains[NEG_DPHI_LIMIT, j]), gains[DPHI_LIMIT, j])
-        ddphi = 0.0
-        if use_ddphi:
-            last_dd = mem[DDPHI, j]
-            ddphi = last_dd + gains[DDPHI_ALPHA, j] * ((dphi - last) / dt - last_dd) if continuing else 0.0
-            ddphi = _minimum(_maximum(ddphi, gains[NEG_DDPHI_LIMIT, j]), gains[DDPHI_LIMIT, j])
-        u = fx * math.cos(theta) + fy * math.sin(theta) - gains[K_V, j] * state[j, 3]
-        tau = gains[INERTIA, j] * (gains[NEG_K_P, j] * e - gains[K_D, j] * (state[j, 4] - dphi) + ddphi)
-        f1, f2, saturated = _wheels(u, tau, gains[WHEEL_BASE, j], gains[LIMIT, j], translation_first)
-        out[PHI, j], out[DPHI, j], out[DDPHI, j], out[E, j] = phi, dphi, ddphi, e
-        out[U, j], out[TAU, j], out[F1, j], out[F2, j] = u, tau, f1, f2
-        flags[HELD, j], flags[SATURATED, j], flags[TRACKING, j] = held, saturated, not held
+    b = len(state)
+    block = np.empty((6, BLOCK))  # F's x, y and angle, theta and its sine and cosine: contiguous, for SIMD
+    fx_, fy_, angle, theta_, theta_sin, theta_cos = block[0], block[1], block[2], block[3], block[4], block[5]
+    for start in range(0, b, BLOCK):
+        m = min(BLOCK, b - start)
+        for k in range(m):
+            fx_[k], fy_[k], theta_[k] = force[start + k, 0], force[start + k, 1], state[start + k, 2]
+        for k in range(m):
+            angle[k] = atan2(fy_[k], fx_[k])
+        sincos_into(theta_[:m], theta_sin, theta_cos)
+        for k in range(m):
+            j = start + k
+            fx, fy = force[j, 0], force[j, 1]
+            theta = state[j, 2]
+            held = math.sqrt(fx * fx + fy * fy) < gains[HOLD, j]
+            last_phi = mem[PHI, j]
+            fallback = theta if last_phi != last_phi else last_phi
+            phi = fallback if held else angle[k]
+            continuing = not held and mem_tracking[j]
+            e = _wrap(theta - phi)
+            last = mem[DPHI, j]
+            dphi = last + gains[DPHI_ALPHA, j] * (_wrap(phi - fallback) / dt - last) if continuing else 0.0
+            dphi = _minimum(_maximum(dphi, gains[NEG_DPHI_LIMIT, j]), gains[DPHI_LIMIT, j])
+            ddphi = 0.0
+            if use_ddphi:
+                last_dd = mem[DDPHI, j]
+                ddphi = last_dd + gains[DDPHI_ALPHA, j] * ((dphi - last) / dt - last_dd) if continuing else 0.0
+                ddphi = _minimum(_maximum(ddphi, gains[NEG_DDPHI_LIMIT, j]), gains[DDPHI_LIMIT, j])
+            u = fx * theta_cos[k] + fy * theta_sin[k] - gains[K_V, j] * state[j, 3]
+            tau = gains[INERTIA, j] * (gains[NEG_K_P, j] * e - gains[K_D, j] * (state[j, 4] - dphi) + ddphi)
+            f1, f2, saturated = _wheels(u, tau, gains[WHEEL_BASE, j], gains[LIMIT, j], translation_first)
+            out[PHI, j], out[DPHI, j], out[DDPHI, j], out[E, j] = phi, dphi, ddphi, e
+            out[U, j], out[TAU, j], out[F1, j], out[F2, j] = u, tau, f1, f2
+            flags[HELD, j], flags[SATURATED, j], flags[TRACKING, j] = held, saturated, not held
 
 
 @njit(inline="always")
@@ -181,7 +197,8 @@ def _repel(extra, owner, state, diff, dist, gains, contact, k):
             gap0 = gains[SAFETY_GAP, o]
             gap = _maximum(r - gains[contact, o], MIN_GAP)
             ex, ey = diff[k, 0] / r, diff[k, 1] / r
-            c = state[o, 3] * (math.cos(state[o, 2]) * ex + math.sin(state[o, 2]) * ey)
+            sin_o, cos_o = sincos(state[o, 2])
+            c = state[o, 3] * (cos_o * ex + sin_o * ey)
             push = gains[SAFETY_GAIN, o] * (1.0 / gap - 1.0 / gap0) if gap < gap0 else 0.0
             if c > 0.0 and gap < gap0 + c * c / (2.0 * gains[SAFETY_DECEL, o]):
                 push += gains[SAFETY_BRAKE, o] * gains[MASS, o] * c * c / (2.0 * gap)

@@ -3,10 +3,9 @@ Verlet list's distance checks.
 
 Compiled into the same extension module as the control law (agent.kernel, agent.compiled
 builds both), so the plant process, ``formation sim`` and the batched sweep run this one
-code. Every value is what the numpy code it replaced gave, bit for bit: the same
-operations on the same numbers in the same order (products and sums one at a time, no
-fused multiply-add, libm's ``cos`` and ``sin``; tests/test_plant_bits.py and
-tests/test_plant_kernel.py).
+code. Every value is what the numpy code it replaced gave, bit for bit (products and sums
+one at a time, no fused multiply-add), except for the sines and cosines: agent.trig's, not
+libm's (tests/test_plant_bits.py and tests/test_plant_kernel.py).
 """
 
 from __future__ import annotations
@@ -16,6 +15,9 @@ import math
 import numpy as np
 from numba import njit, types
 
+from ..agent.trig import sincos_into
+
+BLOCK = 256  # robots whose stage angles go through one vectorized sine and cosine pass (in L1 with their results)
 
 _F1, _F2 = types.Array(types.float64, 1, "A", readonly=True), types.Array(types.float64, 2, "A", readonly=True)
 _I1 = types.Array(types.intp, 1, "A", readonly=True)
@@ -31,32 +33,47 @@ def _rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
 
     Stage s's state is theta, v, omega of the start plus c_s times stage s-1's derivative
     (omega, a, alpha); x and y enter no stage. The increments are (k1 + 2 k2 + 2 k3 + k4),
-    summed left to right, times dt / 6.
+    summed left to right, times dt / 6. The stage angles of BLOCK robots are formed first and
+    their sines and cosines taken in one vectorized pass (agent.trig), then the stages summed.
     """
     half, full, sixth = 0.5 * dt, dt, dt / 6.0
-    for i in range(len(state)):
-        u = f1[i] + f2[i]
-        tau = wheel_base[i] * (f1[i] - f2[i])
-        a = u / mass[i]
-        alpha = tau / inertia[i]
-        th, v, om = state[i, 2], state[i, 3], state[i, 4]
-        th2, v2, om2 = th + half * om, v + half * a, om + half * alpha
-        th3, v3, om3 = th + half * om2, v + half * a, om + half * alpha
-        th4, v4, om4 = th + full * om3, v + full * a, om + full * alpha
-        dx = v * math.cos(th) + (v2 * math.cos(th2)) * 2.0
-        dx = dx + (v3 * math.cos(th3)) * 2.0
-        dx = dx + v4 * math.cos(th4)
-        dy = v * math.sin(th) + (v2 * math.sin(th2)) * 2.0
-        dy = dy + (v3 * math.sin(th3)) * 2.0
-        dy = dy + v4 * math.sin(th4)
-        dth = ((om + om2 * 2.0) + om3 * 2.0) + om4
-        dv = ((a + a * 2.0) + a * 2.0) + a
-        dom = ((alpha + alpha * 2.0) + alpha * 2.0) + alpha
-        out[i, 0] = state[i, 0] + dx * sixth
-        out[i, 1] = state[i, 1] + dy * sixth
-        out[i, 2] = th + dth * sixth
-        out[i, 3] = v + dv * sixth
-        out[i, 4] = om + dom * sixth
+    n = len(state)
+    angle, sin, cos = np.empty(4 * BLOCK), np.empty(4 * BLOCK), np.empty(4 * BLOCK)
+    for start in range(0, n, BLOCK):
+        m = min(BLOCK, n - start)
+        for k in range(m):
+            i = start + k
+            alpha = (wheel_base[i] * (f1[i] - f2[i])) / inertia[i]
+            th, om = state[i, 2], state[i, 4]
+            angle[k] = th
+            angle[BLOCK + k] = th + half * om
+            angle[2 * BLOCK + k] = th + half * (om + half * alpha)
+            angle[3 * BLOCK + k] = th + full * (om + half * alpha)
+        sincos_into(angle, sin, cos)
+        for k in range(m):
+            i = start + k
+            u = f1[i] + f2[i]
+            tau = wheel_base[i] * (f1[i] - f2[i])
+            a = u / mass[i]
+            alpha = tau / inertia[i]
+            th, v, om = state[i, 2], state[i, 3], state[i, 4]
+            v2, om2 = v + half * a, om + half * alpha
+            v3, om3 = v + half * a, om + half * alpha
+            v4, om4 = v + full * a, om + full * alpha
+            dx = v * cos[k] + (v2 * cos[BLOCK + k]) * 2.0
+            dx = dx + (v3 * cos[2 * BLOCK + k]) * 2.0
+            dx = dx + v4 * cos[3 * BLOCK + k]
+            dy = v * sin[k] + (v2 * sin[BLOCK + k]) * 2.0
+            dy = dy + (v3 * sin[2 * BLOCK + k]) * 2.0
+            dy = dy + v4 * sin[3 * BLOCK + k]
+            dth = ((om + om2 * 2.0) + om3 * 2.0) + om4
+            dv = ((a + a * 2.0) + a * 2.0) + a
+            dom = ((alpha + alpha * 2.0) + alpha * 2.0) + alpha
+            out[i, 0] = state[i, 0] + dx * sixth
+            out[i, 1] = state[i, 1] + dy * sixth
+            out[i, 2] = th + dth * sixth
+            out[i, 3] = v + dv * sixth
+            out[i, 4] = om + dom * sixth
 
 
 def rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):

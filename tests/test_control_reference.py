@@ -3,8 +3,10 @@
 ``tests/data/control_reference.npz`` holds, for each case below, a digest per step of every
 field of ControlOutput and ControllerState of the whole batch (values, dtypes and shapes),
 and the full fields at a few steps. It was written by the control law of commit 804e6bc
-(``python tests/test_control_reference.py --write``); rewriting it is for a deliberate change
-of the law's arithmetic only, never to make a speed-up pass.
+(``python tests/test_control_reference.py --write``) and again when the kernels' sine, cosine
+and arctangent became agent.trig's instead of libm's (issue 19; before that, the law with
+libm's functions swapped back in still gave the old reference); rewriting it is for a
+deliberate change of the law's arithmetic only, never to make a speed-up pass.
 
 The world advances with the batch's wheel forces, so every step's perception is the same as
 when the reference was written. Each agent runs its own RobotProgram on its wire Perception

@@ -11,8 +11,9 @@ driven into each other and into the obstacle, and squeezed together, so contacts
 
 Any change to the bits of any array (dtype, shape, NaN payload and -0.0 included) or message
 (its msgpack bytes) fails here, naming the case, step and output. The reference was made with
-the plant code before its per-step overhead was cut; rewrite it only for an intended change
-of results: ``python tests/test_plant_bits.py --write``.
+the plant code before its per-step overhead was cut, and written again when RK4's sine and
+cosine became agent.trig's instead of libm's (with libm's swapped back in, the old reference
+held); rewrite it only for an intended change of results: ``python tests/test_plant_bits.py --write``.
 """
 
 from __future__ import annotations

@@ -18,24 +18,35 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from formation.agent import controller
 from formation.bus.can_frames import force_quantum, quantize_force
 from formation.plant import dynamics, motor, sensing
+from formation.plant.kernel import BLOCK
 from formation.plant.world import World
 
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def _sin_cos(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The kernels' sine and cosine of every x (agent.trig)."""
+    s, c = np.empty_like(x), np.empty_like(x)
+    (controller._kernel or controller.load_kernel()).sin_cos(x, s, c)
+    return s, c
+
+
 def reference_step(state, f1, f2, dt, mass, inertia, wheel_base):
-    """RK4 as numpy did it before plant.kernel: stage by stage over every robot at once."""
+    """RK4 as numpy did it before plant.kernel, stage by stage over every robot at once, with agent.trig's sine and
+    cosine (libm's before)."""
     u, tau = f1 + f2, wheel_base * (f1 - f2)
     a, alpha = u / mass, tau / inertia
     th, v, om = state[:, 2], state[:, 3], state[:, 4]
     stages = [(th, v, om)]
     for c in (0.5 * dt, 0.5 * dt, dt):
         stages.append((th + c * stages[-1][2], v + c * a, om + c * alpha))
-    k = [np.stack([vs * np.cos(ts), vs * np.sin(ts), oms, np.broadcast_to(a, vs.shape),
-                   np.broadcast_to(alpha, vs.shape)]) for ts, vs, oms in stages]
+    trig = [_sin_cos(ts) for ts, _, _ in stages]
+    k = [np.stack([vs * cos, vs * sin, oms, np.broadcast_to(a, vs.shape),
+                   np.broadcast_to(alpha, vs.shape)]) for (ts, vs, oms), (sin, cos) in zip(stages, trig)]
     acc = k[0] + k[1] * 2.0
     acc = acc + k[2] * 2.0
     acc = acc + k[3]
@@ -64,6 +75,21 @@ def test_rk4_gives_the_bits_of_the_numpy_reference(kernel, n: int, data, dt: flo
     assert got.shape == want.shape and got.dtype == want.dtype
     if special:  # NaNs of several payloads: which one an operation returns is no result of the law's
         want, got = np.where(np.isnan(want), np.nan, want), np.where(np.isnan(got), np.nan, got)
+    assert _bits(got) == _bits(want)
+
+
+def test_rk4_over_several_blocks_of_stage_angles(kernel) -> None:
+    """Fleets beyond plant.kernel.BLOCK robots (their angles in several vectorized passes, the last one short), with
+    odd values and angles beyond agent.trig.SMALL among them."""
+    rng = np.random.default_rng(9)
+    n = 2 * BLOCK + 37
+    state = rng.normal(size=(n, 5)) * [5.0, 5.0, 40.0, 2.0, 20.0]
+    state[::53, 2] = [1e7, -3e6, np.inf, -np.nan, -0.0, 1e300, 2e6, 5e-324, 1.5, -1e9, 0.0][: len(state[::53])]
+    f1, f2 = rng.normal(size=n) * 10, rng.normal(size=n) * 10
+    mass, inertia, base = rng.uniform(0.5, 3, n), rng.uniform(0.1, 1, n), rng.uniform(0.2, 0.8, n)
+    with np.errstate(all="ignore"):
+        want = reference_step(state, f1, f2, 0.005, mass, inertia, base)
+        got = dynamics.step(state, f1, f2, 0.005, mass, inertia, base)
     assert _bits(got) == _bits(want)
 
 
