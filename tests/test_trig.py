@@ -155,17 +155,18 @@ print(hashlib.sha256(s.tobytes() + c.tobytes() + t.tobytes() + out.tobytes()).he
 
 
 def test_the_bits_do_not_depend_on_the_cpu_the_kernels_are_compiled_for() -> None:
-    """The module as built here (x86-64-v3 on this machine kind: 4-lane AVX2) against numba's JIT for the
-    architecture's baseline (x86-64: SSE2, no rounding instruction) and for this host (AVX-512 here)."""
+    """The module as built here (for this host's CPU: AVX-512 on this machine kind) against numba's JIT for the
+    architecture's baseline (x86-64: SSE2, no rounding instruction), for AVX2 and for this host."""
     runs = {}
-    for name, cpu, how in (("module", None, "aot"), ("generic", "generic", "jit"), ("host", None, "jit")):
+    for name, cpu, how in (("module", None, "aot"), ("generic", "generic", "jit"), ("avx2", "x86-64-v3", "jit"),
+                           ("host", None, "jit")):
         e = dict(os.environ)
-        if cpu:
-            e["NUMBA_CPU_NAME"] = cpu
+        if cpu:  # that CPU's own features only, not the host's as well
+            e.update(NUMBA_CPU_NAME=cpu, NUMBA_CPU_FEATURES="")
         out = subprocess.run([sys.executable, "-c", _PROBE, how], cwd=ROOT, env=e, capture_output=True, text=True,
                              timeout=600)
         assert out.returncode == 0, out.stderr[-3000:]
         runs[name] = out.stdout.split()[-1]
     assert len(set(runs.values())) == 1, runs
-    assert compiled.target_cpu() in ("", "x86-64-v3")
+    assert compiled.target_cpu() == ("host" if compiled.cpu_key() else "")
 
