@@ -45,6 +45,20 @@ def load_kernel():
         _kernel = compiled.load()
     return _kernel
 
+
+
+def _numpy_tanh_is_cheap() -> bool:
+    """Whether numpy's float64 tanh takes its AVX-512 path here: about 1 ns a value, against 6-20 ns on AVX2, where
+    taking it of the edges with a gain only pays (docs/bench.md, issue 19 ninth session). The bits are the same."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:  # another numpy's layout: the choice that is right on every CPU
+        return False
+    return bool(__cpu_features__.get("X86_V4"))
+
+
+_tanh_of_every_edge = _numpy_tanh_is_cheap()  # control_step: np.tanh of all edges, not pick/put_linked around it
+
 # 0-d array operands: no conversion of a Python float at every call (one of the costs of a batch of one)
 _PI = np.array(np.pi)
 _TWO_PI = np.array(2.0 * np.pi)
@@ -349,7 +363,7 @@ def control_step(cfg: ControllerConfig, mem: ControllerState,
     diff, dist, q = cfg.scratch(n)  # only this step reads them
     k.edge_errors(p.state, p.nb_owner, p.nb_pos, edges.d, dv.lead, dv.lead_target, dv.lead_d,
                   p.ob_owner, p.ob_pos, edges.ob_d, diff, dist, q)
-    if edges.unlinked:  # tanh(q) of the edges with a gain only: the others' is never read (agent.kernel)
+    if edges.unlinked and not _tanh_of_every_edge:  # tanh(q) of the edges with a gain only (agent.kernel.put_linked)
         t = cfg.scratch(n - edges.unlinked + 1, 1)[2]  # one more: pick_linked writes before it counts
         m = k.pick_linked(q, edges.K, dv.lead_K, edges.ob_K, t)
         np.tanh(t[:m], out=t[:m])  # numpy's own, as the law always had it (see agent.kernel)

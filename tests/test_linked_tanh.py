@@ -1,5 +1,8 @@
 """control_step takes numpy's tanh of the edges with a gain only, and gives the bits of the law that takes it of all.
 
+(It takes it of all where numpy's tanh is cheap, agent.controller._tanh_of_every_edge: the
+tests here make it take the linked edges' only, and compare that with taking all.)
+
 An edge with K = 0 adds +-0 (or NaN) to F whatever its tanh(q) (agent.kernel.put_linked); the
 plain reference here is control_step as it was, tanh over every edge, on random perceptions:
 empty neighbourhoods, one robot, robots at the same point and at the sensing radius, lattice
@@ -39,6 +42,15 @@ def reference(cfg: ControllerConfig, mem: ControllerState, p) -> list[np.ndarray
               mem.tracking, dv.gains, cfg.use_ddphi, dv.translation_first, cfg.use_safety, cfg.use_escape, cfg.dt,
               force, out, flags)
     return [force, out, flags]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def linked_only():
+    """control_step taking tanh of the linked edges only, whatever numpy's tanh costs on this CPU."""
+    saved = controller._tanh_of_every_edge
+    controller._tanh_of_every_edge = False
+    yield
+    controller._tanh_of_every_edge = saved
 
 
 def _canon(a: np.ndarray) -> bytes:
