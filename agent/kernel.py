@@ -24,7 +24,7 @@ from .controller import (DDPHI, DDPHI_ALPHA, DDPHI_LIMIT, DPHI, DPHI_ALPHA, DPHI
                          NEG_DDPHI_LIMIT, NEG_DPHI_LIMIT, NEG_K_P, OBSTACLE_CONTACT, PHI, ROBOT_CONTACT, SAFETY_BRAKE,
                          SAFETY_DECEL, SAFETY_GAIN, SAFETY_GAP, SATURATED, STUCK, STUCK_SPEED, STUCK_TANH, STUCK_TIME,
                          TAU, TRACKING, U, WHEEL_BASE)
-from .trig import atan2, sincos, sincos_into
+from .trig import atan2_into, sincos, sincos_into
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
@@ -151,8 +151,7 @@ def _law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, d
         m = min(BLOCK, b - start)
         for k in range(m):
             fx_[k], fy_[k], theta_[k] = force[start + k, 0], force[start + k, 1], state[start + k, 2]
-        for k in range(m):
-            angle[k] = atan2(fy_[k], fx_[k])
+        atan2_into(fy_[:m], fx_[:m], angle)
         sincos_into(theta_[:m], theta_sin, theta_cos)
         for k in range(m):
             j = start + k

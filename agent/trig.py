@@ -90,9 +90,12 @@ def sincos(x: float) -> tuple[float, float]:
     return _sincos_reduced(x)
 
 
-@njit(inline="always")
+@njit(nogil=True, error_model="numpy")  # a function of its own, not inlined: numba types and compiles it once
 def sincos_into(x, s, c) -> None:
-    """s[i], c[i] = sincos(x[i]) for every i: one vectorizable pass, then the rare angles beyond SMALL again."""
+    """s[i], c[i] = sincos(x[i]) for every i: one vectorizable pass, then the rare angles beyond SMALL again.
+
+    A kernel calls it on a block of a few hundred values in contiguous arrays (a loop over
+    arrays of any layout is not vectorized)."""
     far = 0  # counted, not branched on, in the pass: a branch there would keep it from being vectorized
     for i in range(len(x)):
         s[i], c[i] = _sincos_reduced(x[i])
@@ -137,6 +140,14 @@ def atan2(y: float, x: float) -> float:
         z = PI - (z - PI_LO)
     r = math.copysign(z, y)
     return r if (x == x and y == y) else x + y
+
+
+
+@njit(nogil=True, error_model="numpy")
+def atan2_into(y, x, out) -> None:
+    """out[i] = atan2(y[i], x[i]) for every i, one vectorizable pass (as sincos_into: contiguous blocks)."""
+    for i in range(len(x)):
+        out[i] = atan2(y[i], x[i])
 
 
 def sin_cos(x, s, c):
