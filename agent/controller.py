@@ -109,7 +109,7 @@ class _Edges:
     n_extra: int
     ob_d: FloatArray          # of the obstacle edges: d_safe and K_obstacle of their owners
     ob_K: FloatArray
-    unlinked: int             # edges with K = 0 (their tanh(q) is not needed: control_step)
+    unlinked: int             # edges with K = 0, counted where control_step takes tanh of the linked ones only
 
 
 @dataclass(frozen=True, slots=True)
@@ -202,7 +202,8 @@ class ControllerConfig:
         d, K = self.neighbour_terms(p.nb_owner, p.nb_robot, p.nb_subset)
         n_lead, ob = len(self.derived.lead), p.ob_owner
         ob_K = self.K_obstacle.take(ob)
-        unlinked = (len(K) - np.count_nonzero(K)) + (len(ob_K) - np.count_nonzero(ob_K))  # lead_K: none are 0
+        unlinked = 0 if _tanh_of_every_edge else (  # read only where control_step takes tanh of the linked ones
+            (len(K) - np.count_nonzero(K)) + (len(ob_K) - np.count_nonzero(ob_K)))  # lead_K: none are 0
         edges = _Edges(p.nb_owner, p.nb_robot, ob, d, K, n_lead, n_lead + len(ob), self.d_safe.take(ob), ob_K,
                        int(unlinked))
         self._last[2] = edges

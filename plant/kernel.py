@@ -25,6 +25,10 @@ _B1 = types.Array(types.boolean, 1, "A", readonly=True)
 _OF1, _OF2 = types.Array(types.float64, 1, "A"), types.Array(types.float64, 2, "A")
 _OB1 = types.Array(types.boolean, 1, "A")
 _OI1 = types.Array(types.intp, 1, "A")
+# C-contiguous only, for an entry point whose one caller always has such arrays and whose loop numba vectorizes
+# only over them (select: 8.2 us against 17.6 for 13,800 candidates).
+_CB1, _CI1 = types.Array(types.boolean, 1, "C", readonly=True), types.Array(types.intp, 1, "C", readonly=True)
+_OCI1 = types.Array(types.intp, 1, "C")
 
 
 @njit(inline="always")
@@ -163,7 +167,8 @@ def select(inside, ci, cj, keep, i, j):
     """The candidates inside, in order: their indices into ``keep``, their pairs into ``i``, ``j``.
 
     Written without a branch (each candidate is written, the count advances if it is inside):
-    the outputs need one element more than there are candidates inside.
+    the outputs need one element more than there are candidates inside. Contiguous arrays only
+    (SIGNATURES: NeighbourSearch.within's are).
     """
     m = 0
     for t in range(len(inside)):
@@ -190,6 +195,6 @@ SIGNATURES = {
                         _F1, _F1, _F1, types.boolean, _OF1, _OF1, _OF2),
     "moved_sq": types.float64(_F2, _F2),
     "verlet_inside": types.boolean(_F2, _I1, _I1, _I1, types.intp, types.float64, _B1, _B1, _OB1),
-    "select": types.void(_B1, _I1, _I1, _OI1, _OI1, _OI1),
+    "select": types.void(_CB1, _CI1, _CI1, _OCI1, _OCI1, _OCI1),
     "gather_rows": types.void(_F2, _I1, _OF2),
 }
