@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..agent import controller
 from ..agent.perception import EdgeSubset, PerceptionBatch
 from ..agent.potential import FloatArray, IntArray
 
@@ -18,8 +19,6 @@ _NONE = np.zeros(0, dtype=bool)
 
 def _kernel():
     """The compiled kernels (plant.kernel's with agent.kernel's, agent.compiled)."""
-    from ..agent import controller
-
     return controller._kernel or controller.load_kernel()
 
 
