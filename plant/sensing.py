@@ -97,7 +97,9 @@ class _Bands:
     def of(cls, d2: FloatArray, reach: float, skin: float, ci: IntArray, cj: IntArray) -> "_Bands":
         gap = np.abs(np.sqrt(d2) - reach)
         width = skin / BANDS
-        band = np.minimum(gap // width, BANDS).astype(np.int8)  # BANDS: farther than skin, never crosses
+        # floor(gap / width) as a product (numpy's // is 7x slower): where rounding puts a candidate one band
+        # higher, the margin of _inside's reach (1e-9 of it) still takes that band in.
+        band = np.minimum(np.floor(gap * (1.0 / width)), BANDS).astype(np.int8)  # BANDS: beyond the skin, never in
         order = np.argsort(band, kind="stable")
         ends = np.searchsorted(band[order], np.arange(1, BANDS + 1))
         index = order[: ends[-1]]
