@@ -57,7 +57,7 @@ ENTRY_POINTS = tuple(e for entries in KERNELS.values() for e in entries)
 _SOURCES = (Path(__file__).with_name("kernel.py"), Path(__file__).with_name("trig.py"),
             Path(__file__).parent.parent / "plant" / "kernel.py")
 # The module is built for this host's CPU (LLVM's "host": its vector width and tuning), so that agent.trig's
-# passes run in its SIMD lanes: on this machine kind RK4 took 13 us for 1,000 robots so, against 18 for
+# passes run in its SIMD lanes: on this machine kind RK4 took 13 us for 1,000 robots so built, against 18 for
 # any portable x86-64 target (x86-64-v3 or v4). The bits are the same for any target (no fused multiply-add;
 # tests/test_trig.py), and the module's name has the CPU in it (cpu_key), so that a cache shared by machines of
 # other CPUs holds a module for each.
@@ -100,8 +100,8 @@ def cpu_key() -> str:
     except OSError:
         return ""
     fields_ = {k.strip(): v.strip() for k, v in (line.split(":", 1) for line in text.splitlines() if ":" in line)}
-    wanted = [fields_.get(k, "") for k in ("vendor_id", "cpu family", "model", "flags", "CPU implementer",
-                                                    "CPU part", "Features")]
+    wanted = [fields_.get(k, "") for k in ("vendor_id", "cpu family", "model", "flags",  # x86
+                                           "CPU implementer", "CPU part", "Features")]  # ARM
     return hashlib.sha256("|".join(wanted).encode()).hexdigest()[:12] if any(wanted) else ""
 
 

@@ -46,7 +46,6 @@ def load_kernel():
     return _kernel
 
 
-
 def _numpy_tanh_is_cheap() -> bool:
     """Whether numpy's float64 tanh takes its AVX-512 path here: about 1 ns a value, against 6-20 ns on AVX2, where
     taking it of the edges with a gain only pays (docs/bench.md, issue 19 ninth session). The bits are the same."""

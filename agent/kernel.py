@@ -155,8 +155,7 @@ def _law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, d
         sincos_into(theta_[:m], theta_sin, theta_cos)
         for k in range(m):
             j = start + k
-            fx, fy = force[j, 0], force[j, 1]
-            theta = state[j, 2]
+            fx, fy, theta = fx_[k], fy_[k], theta_[k]
             held = math.sqrt(fx * fx + fy * fy) < gains[HOLD, j]
             last_phi = mem[PHI, j]
             fallback = theta if last_phi != last_phi else last_phi

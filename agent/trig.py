@@ -42,12 +42,10 @@ A0, A1, A2, A3, A4, A5, A6, A7, A8, A9, A10 = (
     -1.11111104054623557880e-01, 9.09088713343650656196e-02, -7.69187620504482999495e-02,
     6.66107313738753120669e-02, -5.83357013379057348645e-02, 4.97687799461593236017e-02,
     -3.65315727442169155270e-02, 1.62858201153657823623e-02)
-ATAN_HI = (4.63647609000806093515e-01, 7.85398163397448278999e-01, 9.82793723247329054082e-01,
-           1.57079632679489655800e+00)  # atan(0.5), atan(1), atan(1.5), atan(inf)
-ATAN_LO = (2.26987774529616870924e-17, 3.06161699786838301793e-17, 1.39033110312309984516e-17,
-           6.12323399573676603587e-17)
-H0, H1, H2, H3 = ATAN_HI
-L0, L1, L2, L3 = ATAN_LO
+H0, H1, H2, H3 = (4.63647609000806093515e-01, 7.85398163397448278999e-01, 9.82793723247329054082e-01,
+                  1.57079632679489655800e+00)  # atan(0.5), atan(1), atan(1.5), atan(inf), and what they miss:
+L0, L1, L2, L3 = (2.26987774529616870924e-17, 3.06161699786838301793e-17, 1.39033110312309984516e-17,
+                  6.12323399573676603587e-17)
 PI = _double(0x400921FB54442D18)
 PI_LO = 1.2246467991473531772e-16
 PI_O_4 = _double(0x3FE921FB54442D18)
@@ -142,7 +140,6 @@ def atan2(y: float, x: float) -> float:
     return r if (x == x and y == y) else x + y
 
 
-
 @njit(nogil=True, error_model="numpy")
 def atan2_into(y, x, out) -> None:
     """out[i] = atan2(y[i], x[i]) for every i, one vectorizable pass (as sincos_into: contiguous blocks)."""
@@ -157,8 +154,7 @@ def sin_cos(x, s, c):
 
 def arctan2(y, x, out):
     """out = the angle of every (x, y), as the kernels' atan2."""
-    for i in range(len(x)):
-        out[i] = atan2(y[i], x[i])
+    atan2_into(y, x, out)
 
 
 _F1 = types.Array(types.float64, 1, "A", readonly=True)
