@@ -63,6 +63,9 @@ _PI = np.array(np.pi)
 _TWO_PI = np.array(2.0 * np.pi)
 
 
+_contiguous = np.ascontiguousarray
+
+
 def wrap_angle(a: FloatArray) -> FloatArray:
     """Wrap angles into (-pi, pi]."""
     return np.subtract(_PI, np.mod(np.subtract(_PI, a), _TWO_PI))
@@ -198,7 +201,7 @@ class ControllerConfig:
         if (last is not None and last.nb_owner is p.nb_owner and last.nb_robot is p.nb_robot
                 and last.ob_owner is p.ob_owner):
             return last
-        d, K = self.neighbour_terms(p.nb_owner, p.nb_robot, p.nb_subset)
+        d, K = map(_contiguous, self.neighbour_terms(p.nb_owner, p.nb_robot, p.nb_subset))  # for the edge kernels
         n_lead, ob = len(self.derived.lead), p.ob_owner
         ob_K = self.K_obstacle.take(ob)
         unlinked = 0 if _tanh_of_every_edge else (  # read only where control_step takes tanh of the linked ones
@@ -361,8 +364,11 @@ def control_step(cfg: ControllerConfig, mem: ControllerState,
     dv = cfg.derived
     b, n = p.size, len(p.nb_owner) + edges.n_extra
     diff, dist, q = cfg.scratch(n)  # only this step reads them
-    k.edge_errors(p.state, p.nb_owner, p.nb_pos, edges.d, dv.lead, dv.lead_target, dv.lead_d,
-                  p.ob_owner, p.ob_pos, edges.ob_d, diff, dist, q)
+    # The edge kernels take C-contiguous arrays (agent.kernel) and the compiled module does not check: a copy of
+    # any other (numpy's nonzero gives strided ones), else the same array.
+    state, nb_owner, ob_owner = _contiguous(p.state), _contiguous(p.nb_owner), _contiguous(p.ob_owner)
+    k.edge_errors(state, nb_owner, _contiguous(p.nb_pos), edges.d, dv.lead, dv.lead_target, dv.lead_d,
+                  ob_owner, _contiguous(p.ob_pos), edges.ob_d, diff, dist, q)
     if edges.unlinked and not _tanh_of_every_edge:  # tanh(q) of the edges with a gain only (agent.kernel.put_linked)
         t = cfg.scratch(n - edges.unlinked + 1, 1)[2]  # one more: pick_linked writes before it counts
         m = k.pick_linked(q, edges.K, dv.lead_K, edges.ob_K, t)
@@ -371,7 +377,7 @@ def control_step(cfg: ControllerConfig, mem: ControllerState,
     else:
         np.tanh(q, out=q)
     force, out, flags = np.empty((b, 2)), np.empty((OUTPUTS, b)), np.empty((FLAGS, b), dtype=bool)
-    k.control(p.state, p.nb_owner, edges.K, dv.lead, dv.lead_K, p.ob_owner, edges.ob_K, diff, dist, q,
+    k.control(state, nb_owner, edges.K, dv.lead, dv.lead_K, ob_owner, edges.ob_K, diff, dist, q,
               mem.values, mem.tracking, dv.gains, cfg.use_ddphi, dv.translation_first, cfg.use_safety, cfg.use_escape,
               cfg.dt, force, out, flags)
     return _output(force, out, flags)

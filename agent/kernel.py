@@ -39,6 +39,10 @@ _I1 = types.Array(types.intp, 1, "A", readonly=True)
 _B1 = types.Array(types.boolean, 1, "A", readonly=True)
 _OF1, _OF2 = types.Array(types.float64, 1, "A"), types.Array(types.float64, 2, "A")
 _OB1, _OB2 = types.Array(types.boolean, 1, "A"), types.Array(types.boolean, 2, "A")
+# The edge passes' arrays are C-contiguous (every caller's are): numba vectorizes no loop over an any-layout array.
+_C1, _C2 = types.Array(types.float64, 1, "C", readonly=True), types.Array(types.float64, 2, "C", readonly=True)
+_CI1 = types.Array(types.intp, 1, "C", readonly=True)
+_OC1, _OC2 = types.Array(types.float64, 1, "C"), types.Array(types.float64, 2, "C")
 _BOOL, _FLOAT = types.boolean, types.float64
 
 
@@ -95,42 +99,61 @@ def _wheels(u: float, tau: float, L: float, lim: float, translation_first: bool)
 
 
 @njit(inline="always")
-def _edge(state, o, px, py, d, one_sided, k, diff, dist, q):
-    """Edge k from robot o to the point (px, py): its vector, length and error q (one-sided: min(|diff| - d, 0))."""
-    dx = px - state[o, 0]
-    dy = py - state[o, 1]
-    diff[k, 0] = dx
-    diff[k, 1] = dy
-    r = math.sqrt(dx * dx + dy * dy)
-    dist[k] = r
-    q[k] = _minimum(r - d, 0.0) if one_sided else r - d
+def _lengths(diff, d, one_sided, dist, q):
+    """dist = |diff| and q = dist - d (one-sided: min(dist - d, 0)) of edges whose vectors are ``diff`` (2 n, flat)."""
+    for i in range(len(d)):
+        dx, dy = diff[2 * i], diff[2 * i + 1]
+        r = math.sqrt(dx * dx + dy * dy)
+        dist[i] = r
+        q[i] = _minimum(r - d[i], 0.0) if one_sided else r - d[i]
 
 
 def edge_errors(state, nb_owner, nb_pos, nb_d, lead, lead_target, lead_d, ob_owner, ob_pos, ob_d,
                 diff, dist, q):
     """Per edge (neighbours, the leaders' targets, obstacles, in that order): its vector, length and error q.
 
-    Obstacle edges are one-sided: q = min(|diff| - d, 0).
+    Obstacle edges are one-sided: q = min(|diff| - d, 0). Two passes per group: the vectors
+    (a gather of the owners' positions, which keeps a loop scalar), then the lengths in SIMD
+    lanes (a square root per edge: most of the time, where it ran in the scalar loop).
     """
+    own, width, flat = state.reshape(-1), state.shape[1], diff.reshape(-1)
     k = 0
     for group in range(3):
         owner, pos, d = (nb_owner, nb_pos, nb_d) if group == 0 else (
             (lead, lead_target, lead_d) if group == 1 else (ob_owner, ob_pos, ob_d))
-        for i in range(len(owner)):
-            _edge(state, owner[i], pos[i, 0], pos[i, 1], d[i], group == 2, k, diff, dist, q)
-            k += 1
+        n = len(owner)
+        to, vec = pos.reshape(-1), flat[2 * k: 2 * (k + n)]
+        for i in range(n):
+            o = owner[i] * width
+            vec[2 * i] = to[2 * i] - own[o]
+            vec[2 * i + 1] = to[2 * i + 1] - own[o + 1]
+        _lengths(vec, d, group == 2, dist[k: k + n], q[k: k + n])
+        k += n
 
 
 @njit(inline="always")
-def _add_forces(force, owner, K, diff, dist, tanh_q, k):
-    """Add edges k.. of ``owner`` to ``force``: K tanh(q) diff / |diff| (0 for coincident points); the next k."""
-    for i in range(len(owner)):
-        s = tanh_q[k] * K[i] / dist[k] if dist[k] > 0.0 else 0.0
-        o = owner[i]
-        force[o, 0] += diff[k, 0] * s
-        force[o, 1] += diff[k, 1] * s
-        k += 1
-    return k
+def _add_forces(force, owner, K, diff, dist, tanh_q, k, part):
+    """Add edges k.. of ``owner`` to ``force``: K tanh(q) diff / |diff| (0 for coincident points); the next k.
+
+    BLOCK edges at a time: their terms in SIMD lanes into ``part`` (2, BLOCK), then added
+    to their owners' sums one by one, in edge order.
+    """
+    total, sums, flat = len(owner), force.reshape(-1), diff.reshape(-1)
+    px, py = part[0], part[1]
+    for start in range(0, total, BLOCK):
+        m = min(BLOCK, total - start)
+        e = k + start
+        vec, r, t, gain = flat[2 * e: 2 * (e + m)], dist[e: e + m], tanh_q[e: e + m], K[start: start + m]
+        for i in range(m):
+            s = t[i] * gain[i] / r[i] if r[i] > 0.0 else 0.0
+            px[i] = vec[2 * i] * s
+            py[i] = vec[2 * i + 1] * s
+        rows = owner[start: start + m]
+        for i in range(m):
+            o = 2 * rows[i]
+            sums[o] += px[i]
+            sums[o + 1] += py[i]
+    return k + total
 
 
 @njit(inline="always")
@@ -272,11 +295,12 @@ def control(state, nb_owner, nb_K, lead, lead_K, ob_owner, ob_K, diff, dist, tan
     """
     b = len(state)
     force[:, :] = 0.0
-    k = _add_forces(force, nb_owner, nb_K, diff, dist, tanh_q, 0)
-    k = _add_forces(force, lead, lead_K, diff, dist, tanh_q, k)
+    part = np.empty((2, BLOCK))
+    k = _add_forces(force, nb_owner, nb_K, diff, dist, tanh_q, 0, part)
+    k = _add_forces(force, lead, lead_K, diff, dist, tanh_q, k, part)
     if len(ob_owner):  # without obstacle edges nothing is added (+0 would turn a -0 into +0)
         ob_sum = np.zeros((b, 2))
-        _add_forces(ob_sum, ob_owner, ob_K, diff, dist, tanh_q, k)
+        _add_forces(ob_sum, ob_owner, ob_K, diff, dist, tanh_q, k, part)
         force += ob_sum
     if not use_escape:
         _no_escape(out, flags)
@@ -342,9 +366,9 @@ def translation_first(u, tau, wheel_base, limit, u_c, tau_c):
 
 # The entry points and the one set of argument types each is compiled for (agent.compiled).
 SIGNATURES = {
-    "edge_errors": _sig(_F2, _I1, _F2, _F1, _I1, _F2, _F1, _I1, _F2, _F1, _OF2, _OF1, _OF1),
-    "control": _sig(_F2, _I1, _F1, _I1, _F1, _I1, _F1, _F2, _F1, _F1, _F2, _B1, _F2, _BOOL, _BOOL, _BOOL, _BOOL,
-                    _FLOAT, _OF2, _OF2, _OB2),
+    "edge_errors": _sig(_C2, _CI1, _C2, _C1, _CI1, _C2, _C1, _CI1, _C2, _C1, _OC2, _OC1, _OC1),
+    "control": _sig(_F2, _CI1, _C1, _CI1, _C1, _CI1, _C1, _C2, _C1, _C1, _F2, _B1, _F2, _BOOL, _BOOL, _BOOL, _BOOL,
+                    _FLOAT, _OC2, _OF2, _OB2),
     "pick_linked": types.intp(_F1, _F1, _F1, _F1, _OF1),
     "put_linked": _sig(_OF1, _F1, _F1, _F1, _F1),
     "law": _sig(_F2, _F2, _F2, _B1, _F2, _BOOL, _BOOL, _FLOAT, _OF2, _OB2),

@@ -34,11 +34,13 @@ def reference(cfg: ControllerConfig, mem: ControllerState, p) -> list[np.ndarray
     k, edges, dv = controller._kernel, cfg.edges(p), cfg.derived
     b, n = p.size, len(p.nb_owner) + edges.n_extra
     diff, dist, q = np.empty((n, 2)), np.empty(n), np.empty(n)
-    k.edge_errors(p.state, p.nb_owner, p.nb_pos, edges.d, dv.lead, dv.lead_target, dv.lead_d, p.ob_owner, p.ob_pos,
+    state, nb_owner, nb_pos, ob_owner, ob_pos = map(np.ascontiguousarray,  # as the edge kernels take them
+                                                    (p.state, p.nb_owner, p.nb_pos, p.ob_owner, p.ob_pos))
+    k.edge_errors(state, nb_owner, nb_pos, edges.d, dv.lead, dv.lead_target, dv.lead_d, ob_owner, ob_pos,
                   edges.ob_d, diff, dist, q)
     np.tanh(q, out=q)
     force, out, flags = np.empty((b, 2)), np.empty((OUTPUTS, b)), np.empty((FLAGS, b), dtype=bool)
-    k.control(p.state, p.nb_owner, edges.K, dv.lead, dv.lead_K, p.ob_owner, edges.ob_K, diff, dist, q, mem.values,
+    k.control(state, nb_owner, edges.K, dv.lead, dv.lead_K, ob_owner, edges.ob_K, diff, dist, q, mem.values,
               mem.tracking, dv.gains, cfg.use_ddphi, dv.translation_first, cfg.use_safety, cfg.use_escape, cfg.dt,
               force, out, flags)
     return [force, out, flags]
