@@ -24,11 +24,13 @@ from ..bus.recording import CONFIG_ATTACHMENT, TRUTH_TOPIC, Recorder, control_to
 from ..bus.scenario import Scenario
 from ..bus.wire import control_messages, perception_messages, truth_message
 from ..plant.world import World
+from .heap import keep_freed_blocks
 from .shards import Fleet, default_threads
 
 ProgressFn = Callable[[int], None]
 RecordMode = Literal["all", "truth", "none"]
 RECORD_MODES: tuple[RecordMode, ...] = ("all", "truth", "none")
+BIG_FLEET = 1000  # robots from which a run tells the allocator to keep freed blocks (tools.heap)
 
 
 def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = None,
@@ -41,7 +43,8 @@ def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = N
     (the plant truth of every ``record_every``-th step and the last, and the fleet as a point
     cloud at ``cloud_rate`` Hz for Foxglove: bus.foxglove.FleetViz), ``none`` (no file).
     ``threads``: the robots' control and integration in that many shards at once
-    (tools.shards; the same bits); default one per core for big fleets.
+    (tools.shards; the same bits); default one per core for big fleets. A fleet of BIG_FLEET
+    robots or more keeps the memory its steps free in the process (tools.heap).
     """
     if record not in RECORD_MODES:
         raise ValueError(f"record: {record!r} is not one of {', '.join(RECORD_MODES)}")
@@ -49,6 +52,8 @@ def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = N
         raise ValueError(f"record_every: {record_every} (decimation is for record='truth' only, >= 1)")
     if record != "none" and mcap_path is None:
         raise ValueError(f"record={record!r} needs an MCAP path")
+    if sc.n >= BIG_FLEET:
+        keep_freed_blocks()  # its steps' arrays from the heap, not faulted in afresh every step (tools.heap)
     world = World(sc)
     load_kernel()  # before the clock starts: built on this machine's first run (agent.compiled)
     start_ns = time.time_ns()
