@@ -39,15 +39,20 @@ def step(state: FloatArray, f1: FloatArray, f2: FloatArray, dt: float, mass: Flo
     (an (N, 5) array, not ``state``) where given.
     """
     n = len(state)
-    out = np.empty_like(state) if out is None else out
+    state = np.ascontiguousarray(state)  # the kernel's arrays are C-contiguous (plant.kernel): else a copy
+    into = np.empty_like(state) if out is None or not out.flags.c_contiguous else out
     (controller._kernel or controller.load_kernel()).rk4(
         state, _per_robot(f1, n), _per_robot(f2, n), float(dt), _per_robot(mass, n), _per_robot(inertia, n),
-        _per_robot(wheel_base, n), out)
+        _per_robot(wheel_base, n), into)
+    if out is None:
+        return into
+    if into is not out:
+        out[...] = into
     return out
 
 
 def _per_robot(x: FloatArray, n: int) -> FloatArray:
-    """``x`` as n float64 values (a view where it is one already)."""
-    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (n,):
+    """``x`` as n contiguous float64 values (itself where it is that already)."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (n,) and x.flags.c_contiguous:
         return x
-    return np.broadcast_to(np.asarray(x, dtype=np.float64), (n,))
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=np.float64), (n,)))

@@ -29,6 +29,11 @@ _OI1 = types.Array(types.intp, 1, "A")
 # only over them (select: 8.2 us against 17.6 for 13,800 candidates).
 _CB1, _CI1 = types.Array(types.boolean, 1, "C", readonly=True), types.Array(types.intp, 1, "C", readonly=True)
 _OCI1 = types.Array(types.intp, 1, "C")
+# RK4 and the drivers take C-contiguous arrays (plant.dynamics and plant.world hand them such): their loops
+# run in SIMD lanes over them and not over any-layout ones. The module does not check: a strided array is
+# read wrong.
+_C1, _C2 = types.Array(types.float64, 1, "C", readonly=True), types.Array(types.float64, 2, "C", readonly=True)
+_OC1, _OC2 = types.Array(types.float64, 1, "C"), types.Array(types.float64, 2, "C")
 
 
 @njit(inline="always")
@@ -37,30 +42,40 @@ def _rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
 
     Stage s's state is theta, v, omega of the start plus c_s times stage s-1's derivative
     (omega, a, alpha); x and y enter no stage. The increments are (k1 + 2 k2 + 2 k3 + k4),
-    summed left to right, times dt / 6. The stage angles of BLOCK robots are formed first and
-    their sines and cosines taken in one vectorized pass (agent.trig), then the stages summed.
+    summed left to right, times dt / 6. BLOCK robots at a time: their states' columns copied
+    into one contiguous block, their stage angles formed and their sines and cosines taken in
+    one vectorized pass (agent.trig), then the stages summed; every loop over contiguous rows
+    of one array runs in SIMD lanes (over the (N, 5) arrays themselves it did not: 13.3 us
+    against 8.1 for 1,000 robots).
     """
     half, full, sixth = 0.5 * dt, dt, dt / 6.0
     n = len(state)
     angle, sin, cos = np.empty(4 * BLOCK), np.empty(4 * BLOCK), np.empty(4 * BLOCK)
+    cols = np.empty(5 * BLOCK)  # x, y, theta, v, omega of the block's robots, column after column
+    src, dst = state.reshape(-1), out.reshape(-1)
     for start in range(0, n, BLOCK):
         m = min(BLOCK, n - start)
+        rows = src[5 * start: 5 * (start + m)]
         for k in range(m):
-            i = start + k
-            alpha = (wheel_base[i] * (f1[i] - f2[i])) / inertia[i]
-            th, om = state[i, 2], state[i, 4]
+            for c in range(5):
+                cols[c * BLOCK + k] = rows[5 * k + c]
+        w1, w2 = f1[start: start + m], f2[start: start + m]
+        base, mass_, inertia_ = wheel_base[start: start + m], mass[start: start + m], inertia[start: start + m]
+        for k in range(m):
+            alpha = (base[k] * (w1[k] - w2[k])) / inertia_[k]
+            th, om = cols[2 * BLOCK + k], cols[4 * BLOCK + k]
             angle[k] = th
             angle[BLOCK + k] = th + half * om
             angle[2 * BLOCK + k] = th + half * (om + half * alpha)
             angle[3 * BLOCK + k] = th + full * (om + half * alpha)
         sincos_into(angle, sin, cos)
+        new = dst[5 * start: 5 * (start + m)]
         for k in range(m):
-            i = start + k
-            u = f1[i] + f2[i]
-            tau = wheel_base[i] * (f1[i] - f2[i])
-            a = u / mass[i]
-            alpha = tau / inertia[i]
-            th, v, om = state[i, 2], state[i, 3], state[i, 4]
+            u = w1[k] + w2[k]
+            tau = base[k] * (w1[k] - w2[k])
+            a = u / mass_[k]
+            alpha = tau / inertia_[k]
+            th, v, om = cols[2 * BLOCK + k], cols[3 * BLOCK + k], cols[4 * BLOCK + k]
             v2, om2 = v + half * a, om + half * alpha
             v3, om3 = v + half * a, om + half * alpha
             v4, om4 = v + full * a, om + full * alpha
@@ -73,11 +88,11 @@ def _rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
             dth = ((om + om2 * 2.0) + om3 * 2.0) + om4
             dv = ((a + a * 2.0) + a * 2.0) + a
             dom = ((alpha + alpha * 2.0) + alpha * 2.0) + alpha
-            out[i, 0] = state[i, 0] + dx * sixth
-            out[i, 1] = state[i, 1] + dy * sixth
-            out[i, 2] = th + dth * sixth
-            out[i, 3] = v + dv * sixth
-            out[i, 4] = om + dom * sixth
+            new[5 * k] = cols[k] + dx * sixth
+            new[5 * k + 1] = cols[BLOCK + k] + dy * sixth
+            new[5 * k + 2] = th + dth * sixth
+            new[5 * k + 3] = v + dv * sixth
+            new[5 * k + 4] = om + dom * sixth
 
 
 def rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
@@ -188,11 +203,11 @@ def gather_rows(pos, index, out):
 
 # The entry points and the one set of argument types each is compiled for (agent.compiled).
 SIGNATURES = {
-    "rk4": types.void(_F2, _F1, _F1, types.float64, _F1, _F1, _F1, _OF2),
+    "rk4": types.void(_C2, _C1, _C1, types.float64, _C1, _C1, _C1, _OC2),
     "quantize": types.void(_F1, types.float64, types.float64, types.float64, types.float64, _OF1),
     "clip_forces": types.void(_F1, _F1, _F1, _OF1, _OF1),
-    "drive": types.void(_F1, _F1, types.float64, types.float64, types.float64, types.float64, _F1, _F2, types.float64,
-                        _F1, _F1, _F1, types.boolean, _OF1, _OF1, _OF2),
+    "drive": types.void(_C1, _C1, types.float64, types.float64, types.float64, types.float64, _C1, _C2, types.float64,
+                        _C1, _C1, _C1, types.boolean, _OC1, _OC1, _OC2),
     "moved_sq": types.float64(_F2, _F2),
     "verlet_inside": types.boolean(_F2, _I1, _I1, _I1, types.intp, types.float64, _B1, _B1, _OB1),
     "select": types.void(_CB1, _CI1, _CI1, _OCI1, _OCI1, _OCI1),

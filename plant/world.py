@@ -77,12 +77,16 @@ class World:
         offset, scale, low, top = force_quantum()
         state = self.state[rows]
         n = len(state)
-        if not (len(c1) == len(c2) == len(f1) == len(f2) == n and (out is None or out[rows].shape == state.shape)):
+        into = state if out is None else out[rows]
+        if not (len(c1) == len(c2) == len(f1) == len(f2) == n and into.shape == state.shape):
             # the kernel checks no bounds
             raise ValueError(f"drive: {n} robots, wheel forces of {len(c1)}, {len(c2)}, {len(f1)}, {len(f2)}")
+        if not (f1.flags.c_contiguous and f2.flags.c_contiguous and into.flags.c_contiguous):
+            raise ValueError("drive: f1, f2 and out must be C-contiguous arrays (the kernel writes them as such)")
+        c = np.ascontiguousarray  # the kernel reads C-contiguous arrays only (plant.kernel): else a copy
         (controller._kernel or controller.load_kernel()).drive(
-            c1, c2, offset, scale, low, top, self.force_limit[rows], state, self.dt, self.mass[rows],
-            self.inertia[rows], self.wheel_base[rows], out is not None, f1, f2, state if out is None else out[rows])
+            c(c1), c(c2), offset, scale, low, top, c(self.force_limit[rows]), c(state), self.dt, c(self.mass[rows]),
+            c(self.inertia[rows]), c(self.wheel_base[rows]), out is not None, f1, f2, into)
 
     def commit(self, state: FloatArray) -> None:
         """Move to the next step, whose state :meth:`integrate` wrote into ``state``."""

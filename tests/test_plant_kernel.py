@@ -100,6 +100,9 @@ def test_rk4_takes_any_layout_and_scalar_parameters(kernel) -> None:
     want = reference_step(np.ascontiguousarray(state), f1.copy(), f2, 0.005, np.full(7, 1.5), np.full(7, 0.3),
                           np.full(7, 0.5))
     assert _bits(dynamics.step(state, f1, f2, 0.005, 1.5, 0.3, np.float64(0.5))) == _bits(want)
+    out = np.zeros((7, 10))[:, ::2]  # strided: the kernel writes a contiguous array, then its values go here
+    assert dynamics.step(state, f1, f2, 0.005, 1.5, 0.3, np.float64(0.5), out=out) is out
+    assert _bits(np.ascontiguousarray(out)) == _bits(want)
 
 
 def reference_quantize(f: np.ndarray) -> np.ndarray:
@@ -168,6 +171,21 @@ def test_forces_of_other_lengths_are_refused_not_read_past(kernel) -> None:
         world.drive(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(2), None)
     with pytest.raises(ValueError, match="3 robots"):
         world.drive(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((2, 5)))
+
+
+def test_drive_reads_strided_commands_and_refuses_strided_outputs(kernel) -> None:
+    """The kernel takes C-contiguous arrays only and does not check: World.drive copies strided inputs and refuses
+    strided outputs (a copy of those would lose what the kernel writes)."""
+    world = World(_robots(4))
+    c = np.array([[1.0, 9.0], [-2.5, 9.0], [30.0, 9.0], [0.25, 9.0]])
+    f1, f2, want1, want2 = (np.empty(4) for _ in range(4))
+    world.drive(c[:, 0], c[:, 0] * 2, f1, f2, None)
+    world.drive(c[:, 0].copy(), c[:, 0] * 2, want1, want2, None)
+    assert _bits(f1) == _bits(want1) and _bits(f2) == _bits(want2)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        world.drive(c[:, 0], c[:, 0], np.empty(8)[::2], f2, None)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        world.drive(c[:, 0], c[:, 0], f1, f2, np.empty((4, 10))[:, ::2])
 
 
 def _robots(n: int):
