@@ -111,6 +111,53 @@ class _Bands:
         return int(self.ends[min(b, BANDS - 1)])
 
 
+class _Candidates:
+    """Candidate pairs of a :class:`NeighbourSearch` since its rebuild (all of them, or those of some robots' rows),
+    with their bands and the last answer per reach: what :meth:`NeighbourSearch.within` works on."""
+
+    def __init__(self, search: "NeighbourSearch", ci: IntArray, cj: IntArray, ref_d2: FloatArray,
+                 owner: IntArray) -> None:
+        self.search = search
+        self.ci, self.cj, self.ref_d2 = ci, cj, ref_d2  # pairs (fleet indices) and their d^2 at the rebuild
+        self.owner = owner  # ci as the answers name it: fleet indices, or rows of a part
+        self._bands: dict[float, _Bands] = {}  # per reach
+        self._kept: dict[float, tuple[np.ndarray, IntArray, IntArray, EdgeSubset]] = {}  # per reach: the last answer
+
+    def _bands_of(self, reach: float) -> _Bands:
+        bands = self._bands.get(reach)
+        if bands is None:
+            bands = self._bands[reach] = _Bands.of(self.ref_d2, reach, self.search.skin, self.ci, self.cj)
+        return bands
+
+    def _inside(self, pos: FloatArray, reach: float, last: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Which candidates are within ``reach`` (<= radius) at ``pos``, and whether that is ``last``."""
+        bands, search = self._bands_of(reach), self.search
+        # Rounding room: distances here are computed to ~1e-16 relative, the margin is 1e-9.
+        k = bands.reaching(2.0 * search._moved + 1e-9 * (search.radius + search.skin))
+        inside = np.empty_like(bands.inside)
+        # inside = the rebuild's, the first k of the bands checked again: dx^2 + dy^2 <= reach^2 (_squared_distances)
+        same = _kernel().verlet_inside(pos, bands.i, bands.j, bands.index, k, reach * reach, bands.inside, last, inside)
+        return inside, same
+
+    def within(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
+        """The candidates within ``reach`` at ``pos`` as (owner, j), sorted; the same arrays while they are the same."""
+        last = self._kept.get(reach)
+        inside, same = self._inside(pos, reach, _NONE if last is None else last[0])
+        if same:
+            return last[1], last[2]  # the same pairs as before: the same arrays (callers cache by them)
+        count = int(np.count_nonzero(inside))
+        out = np.empty((3, count + 1), dtype=np.intp)  # one more: kernel.select writes before it counts
+        _kernel().select(inside, self.owner, self.cj, out[0], out[1], out[2])  # flatnonzero(inside), owner, cj by it
+        keep, i, j = out[0, :count], out[1, :count], out[2, :count]
+        self._kept[reach] = (inside, i, j, EdgeSubset(self.owner, self.cj, keep))
+        return i, j
+
+    def subset(self, reach: float) -> EdgeSubset | None:
+        """Which candidates the last :meth:`within` for ``reach`` kept (None before one)."""
+        last = self._kept.get(reach)
+        return None if last is None else last[3]
+
+
 class NeighbourSearch:
     """:func:`close_pairs` for a fleet that moves a little each step: a Verlet list.
 
@@ -123,7 +170,9 @@ class NeighbourSearch:
     starts with a few pairs after each rebuild and grows as the robots move). Pairs are
     those with dx^2 + dy^2 <= r^2, the k-d tree's test. While the pairs within a reach stay
     the same, :meth:`within` returns the same arrays, so that per-edge constants computed
-    from them can be kept (agent.controller).
+    from them can be kept (agent.controller). :meth:`part` answers for some robots' rows
+    alone (their candidates are a slice: sorted by owner), so that parts of a fleet can be
+    sensed at once, on threads (tools.shards), after one :meth:`update`.
     """
 
     def __init__(self, radius: float, skin: float | None = None) -> None:
@@ -132,10 +181,9 @@ class NeighbourSearch:
         self.rebuilds = 0
         self._ref: FloatArray | None = None
         self._moved = 0.0  # largest distance a robot has moved since the rebuild (at the last update)
-        self._ci = self._cj = np.zeros(0, dtype=np.intp)
-        self._ref_d2 = np.zeros(0)
-        self._bands: dict[float, _Bands] = {}  # per reach, since the rebuild
-        self._kept: dict[float, tuple[np.ndarray, IntArray, IntArray, EdgeSubset]] = {}  # per reach: the last answer
+        empty = np.zeros(0, dtype=np.intp)
+        self._all = _Candidates(self, empty, empty, np.zeros(0), empty)
+        self._parts: dict[tuple[int, int], _Candidates] = {}  # robots [a, b): their candidates, since the rebuild
         self._dense: tuple[bytes, FloatArray] | None = None  # a small fleet's positions (bytes) and distances
 
     def update(self, pos: FloatArray) -> bool:
@@ -146,48 +194,32 @@ class NeighbourSearch:
             if moved2 <= (0.49 * self.skin) ** 2:
                 self._moved = moved2 ** 0.5
                 return False
-        self._ci, self._cj = _tree_pairs(pos, self.radius + self.skin)
+        ci, cj = _tree_pairs(pos, self.radius + self.skin)
         self._ref = pos.copy()
         self._moved = 0.0
-        self._ref_d2 = _squared_distances(pos, self._ci, self._cj)
-        self._bands = {}
-        self._kept = {}
+        self._all = _Candidates(self, ci, cj, _squared_distances(pos, ci, cj), ci)
+        self._parts = {}
         self.rebuilds += 1
         return True
 
-    def _bands_of(self, reach: float) -> "_Bands":
-        bands = self._bands.get(reach)
-        if bands is None:
-            bands = self._bands[reach] = _Bands.of(self._ref_d2, reach, self.skin, self._ci, self._cj)
-        return bands
-
-    def _inside(self, pos: FloatArray, reach: float, last: np.ndarray) -> tuple[np.ndarray, bool]:
-        """Which candidates are within ``reach`` (<= radius) at ``pos``, and whether that is ``last``."""
-        bands = self._bands_of(reach)
-        # Rounding room: distances here are computed to ~1e-16 relative, the margin is 1e-9.
-        k = bands.reaching(2.0 * self._moved + 1e-9 * (self.radius + self.skin))
-        inside = np.empty_like(bands.inside)
-        # inside = the rebuild's, the first k of the bands checked again: dx^2 + dy^2 <= reach^2 (_squared_distances)
-        same = _kernel().verlet_inside(pos, bands.i, bands.j, bands.index, k, reach * reach, bands.inside, last, inside)
-        return inside, same
-
     def within(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
         """Ordered pairs (i, j) with |r_i - r_j| <= reach (<= radius), sorted; after :meth:`update`."""
-        last = self._kept.get(reach)
-        inside, same = self._inside(pos, reach, _NONE if last is None else last[0])
-        if same:
-            return last[1], last[2]  # the same pairs as before: the same arrays (callers cache by them)
-        count = int(np.count_nonzero(inside))
-        out = np.empty((3, count + 1), dtype=np.intp)  # one more: kernel.select writes before it counts
-        _kernel().select(inside, self._ci, self._cj, out[0], out[1], out[2])  # np.flatnonzero(inside), ci, cj by it
-        keep, i, j = out[0, :count], out[1, :count], out[2, :count]
-        self._kept[reach] = (inside, i, j, EdgeSubset(self._ci, self._cj, keep))
-        return i, j
+        return self._all.within(pos, reach)
 
     def subset(self, reach: float) -> EdgeSubset | None:
         """Which candidates the last :meth:`within` for ``reach`` kept (None before one)."""
-        last = self._kept.get(reach)
-        return None if last is None else last[3]
+        return self._all.subset(reach)
+
+    def part(self, a: int, b: int) -> _Candidates:
+        """The candidates of robots [a, b), owners as rows from a: their ``within`` answers for those robots (a
+        slice of :meth:`within`'s pairs, owner - a) and ``subset`` as their own; after :meth:`update`."""
+        part = self._parts.get((a, b))
+        if part is None:
+            every = self._all
+            ca, cb = np.searchsorted(every.ci, (a, b))
+            ci = every.ci[ca:cb]
+            part = self._parts[(a, b)] = _Candidates(self, ci, every.cj[ca:cb], every.ref_d2[ca:cb], ci - a)
+        return part
 
     def pairs(self, pos: FloatArray) -> tuple[IntArray, IntArray]:
         """What :func:`close_pairs` (pos, radius) gives, sorted by (i, j)."""
@@ -271,3 +303,19 @@ def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArr
         ob_pos=ob_pos,
         nb_subset=subset,
     )
+
+
+def sense_rows(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArray, search: NeighbourSearch,
+               a: int, b: int) -> PerceptionBatch:
+    """What robots [a, b) perceive (owners as rows from a): the rows of :func:`sense`'s batch, bit for bit.
+
+    After ``search.update`` for ``state``'s positions (a search that :meth:`NeighbourSearch.covers` the
+    radius); parts of a fleet can be sensed so at once, on threads (tools.shards).
+    """
+    pos = state[:, :2]
+    part = search.part(a, b)
+    owner, nb = part.within(pos, radius)
+    ob_owner, ob_id, ob_pos = obstacle_points(pos[a:b], radius, centers, radii)
+    return PerceptionBatch(robots=np.arange(a, b, dtype=np.intp), state=state[a:b].copy(), nb_owner=owner,
+                           nb_robot=nb, nb_pos=_rows(pos, nb), ob_owner=ob_owner, ob_obstacle=ob_id, ob_pos=ob_pos,
+                           nb_subset=part.subset(radius))

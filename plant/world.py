@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from ..agent import controller
@@ -44,6 +46,18 @@ class World:
         """What every robot perceives in the current state."""
         return sensing.sense(self.state, self.sensing_radius, self.obstacle_centers, self.obstacle_radii,
                              self.search)
+
+    def sensing_by_rows(self) -> Callable[[int, int], PerceptionBatch] | None:
+        """What robots [a, b) perceive in the current state, as a function that parts of the fleet can call at once
+        (on threads: tools.shards), each getting the rows of :meth:`sense`; None where the fleet is only sensed
+        whole (up to sensing.DENSE_LIMIT robots, or an infinite radius). The neighbour search is updated here."""
+        pos = self.state[:, :2]
+        if not self.search.covers(len(pos), self.sensing_radius):
+            return None
+        self.search.update(pos)
+        state, radius, centers, radii, search = (self.state, self.sensing_radius, self.obstacle_centers,
+                                                 self.obstacle_radii, self.search)
+        return lambda a, b: sensing.sense_rows(state, radius, centers, radii, search, a, b)
 
     def contacts(self) -> contacts.Contacts:
         """Overlaps in the current state (robot pairs from the sensing candidates where they cover the reach)."""

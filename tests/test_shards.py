@@ -46,6 +46,70 @@ def test_shards_give_the_bits_of_one_batch(name: str, sets: list[str], threads: 
         assert a[topic] == b[topic], topic
 
 
+LATTICE_WITH_AN_OBSTACLE = (SCENARIOS / "lattice.toml").read_text() + """
+[[obstacles]]
+center = [6.3, 7.1]
+radius = 1.2
+"""
+
+
+@pytest.mark.parametrize("sets,threads", [
+    (["formation.lattice.count=300", "duration=1.5"], 2),  # neighbour lists rebuilt and changed as the robots move
+    (["formation.lattice.count=250", "duration=1"], 3),
+    (["formation.lattice.count=3", "duration=0.2"], 2),  # all pairs: the fleet sensed whole, then split
+])
+@pytest.mark.parametrize("obstacle", [False, True])
+def test_shards_sensing_their_own_robots_give_the_bits_of_one_batch(sets: list[str], threads: int, obstacle: bool,
+                                                                   tmp_path: Path) -> None:
+    """With nothing but the truth recorded, each shard senses its own robots (World.sensing_by_rows)."""
+    path = tmp_path / "lattice.toml"
+    path.write_text(LATTICE_WITH_AN_OBSTACLE if obstacle else (SCENARIOS / "lattice.toml").read_text())
+    sc, _ = read_scenario(path, sets)
+    one = run_sim(sc, tmp_path / "one.mcap", threads=1, record="truth")
+    many = run_sim(sc, tmp_path / "many.mcap", threads=threads, record="truth")
+    assert one.state.tobytes() == many.state.tobytes()
+    assert _messages(tmp_path / "one.mcap") == _messages(tmp_path / "many.mcap")
+    if sc.n > 64:
+        assert many.search.rebuilds >= 2, "the test should see the neighbour list rebuilt"
+
+
+def test_sense_rows_are_the_rows_of_the_fleets_perception() -> None:
+    """plant.sensing.sense_rows of robots [a, b) equals tools.shards' rows of World.sense's batch, array for array,
+    step after step, and keeps its arrays while its pairs stay the same (the controller caches by them)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "lattice.toml"
+        path.write_text(LATTICE_WITH_AN_OBSTACLE)
+        sc, _ = read_scenario(path, ["formation.lattice.count=200", "duration=1"])
+    world, whole = World(sc), World(sc)
+    fleet = Fleet(sc, world, 3)
+    try:
+        kept = 0
+        last: list = [None] * 3
+        for k in range(sc.steps):
+            p = whole.sense()
+            rows = world.sensing_by_rows()
+            assert rows is not None
+            for i, shard in enumerate(fleet.shards):
+                want, got = shard.perception(p), rows(shard.a, shard.b)
+                for name in ("robots", "state", "nb_owner", "nb_robot", "nb_pos", "ob_owner", "ob_obstacle", "ob_pos"):
+                    assert getattr(got, name).tobytes() == getattr(want, name).tobytes(), (k, i, name)
+                for name in ("cand_owner", "cand_robot", "keep"):
+                    assert getattr(got.nb_subset, name).tobytes() == getattr(want.nb_subset, name).tobytes()
+                same = got.nb_owner.tobytes() + got.nb_robot.tobytes()
+                if last[i] is not None and last[i][:2] == (same, world.search.rebuilds):
+                    assert got.nb_robot is last[i][2]  # the same pairs since the rebuild: the same array
+                    kept += 1
+                last[i] = (same, world.search.rebuilds, got.nb_robot)
+            res = fleet.step(p, integrate=True)
+            world.commit(res.state)
+            whole.commit(res.state.copy())
+        assert kept > 0 and world.search.rebuilds >= 2
+    finally:
+        fleet.close()
+
+
 def test_a_failing_shard_raises_in_the_caller_and_the_fleet_goes_on(monkeypatch: pytest.MonkeyPatch) -> None:
     sc, _ = read_scenario(SCENARIOS / "lattice.toml", ["formation.lattice.count=20"])
     world = World(sc)

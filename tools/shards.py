@@ -6,13 +6,15 @@ agent.controller's ``control_step``, the CAN quantization, the motor drivers and
 plant.dynamics, on its own rows: the same functions on fewer rows, and the same bits (the
 distributed runtime runs them one robot per process). The compiled kernels and numpy's
 elementwise functions let the GIL go while they work (agent.compiled), so the shards run at
-once, one per core. Sensing the whole fleet stays on the calling thread, between the steps.
+once, one per core. Each shard senses its own robots too (World.sensing_by_rows: their rows of
+the fleet's perception), unless the caller hands the fleet's perception in (it records it).
 """
 
 from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -99,9 +101,14 @@ class _Shard:
                                  subset.cand_robot[ca:cb], ca)
         return cand
 
-    def step(self, world: World, p: PerceptionBatch, res: StepResult, keep_output: bool) -> ControlOutput | None:
-        """Control, command and (if ``res.state`` is there) integrate this shard's robots into ``res``'s rows."""
-        out, self.mem = control_step(self.cfg, self.mem, self.perception(p))
+    def step(self, world: World, p: PerceptionBatch | Callable[[int, int], PerceptionBatch], res: StepResult,
+             keep_output: bool) -> ControlOutput | None:
+        """Control, command and (if ``res.state`` is there) integrate this shard's robots into ``res``'s rows.
+
+        ``p``: the fleet's perception, or a function that senses robots [a, b) (World.sensing_by_rows).
+        """
+        mine = self.perception(p) if isinstance(p, PerceptionBatch) else p(self.a, self.b)
+        out, self.mem = control_step(self.cfg, self.mem, mine)
         rows = self.rows
         world.drive(out.f1, out.f2, res.f1[rows], res.f2[rows], res.state, rows)
         return out if keep_output else None
@@ -150,10 +157,16 @@ class Fleet:
                 self._errors[i] = err
             done.release()
 
-    def step(self, p: PerceptionBatch, integrate: bool, keep_output: bool = False) -> StepResult:
-        """One step of every robot from the fleet's perception ``p``; the world is not changed (World.commit)."""
+    def step(self, p: PerceptionBatch | None, integrate: bool, keep_output: bool = False) -> StepResult:
+        """One step of every robot from the fleet's perception ``p``; the world is not changed (World.commit).
+
+        ``p`` None: every shard senses its own robots, at once (World.sensing_by_rows; the same bits as
+        World.sense's batch), or the world is sensed whole here where it cannot be sensed so.
+        """
         if self._closed:
             raise RuntimeError("the fleet's threads are closed")
+        if p is None:
+            p = (self.world.sensing_by_rows() if self.threads > 1 else None) or self.world.sense()
         n = len(self.world.state)
         res = StepResult(np.empty(n), np.empty(n), None, np.empty_like(self.world.state) if integrate else None)
         self._job = (p, res, keep_output)

@@ -75,7 +75,7 @@ def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = N
         for k in range(sc.steps + 1):
             t = world.time
             log_ns = start_ns + k * dt_ns
-            p = world.sense()
+            p = world.sense() if viz is not None else None  # None: the fleet's shards sense their own robots
             # Each robot's control, what its CAN frame carries, what its motor drivers apply, its next state.
             res = fleet.step(p, integrate=k < sc.steps, keep_output=viz is not None)
             f1, f2, out = res.f1, res.f2, res.output
