@@ -8,7 +8,10 @@ when they are freed, so every step faulted its memory in again and the kernel ze
 (docs/bench.md, issue 19 tenth session). :func:`keep_freed_blocks` sets the thresholds once
 (``mallopt``), so that blocks up to 32 MB come from the heap and the heap keeps what is freed
 for the next step: memory is not given back to the system until the process ends, which is
-what a run that allocates the same sizes every step wants.
+what a run that allocates the same sizes every step wants. Every thread allocates from that one
+heap (one arena): the shards' threads (tools.shards) make their own big arrays each step, and an
+arena of a thread's own maps and trims its memory on its own terms (at 100,000 robots on two
+threads: 430-1,000 faults a step with them, 270-290 without, most of those the k-d tree's).
 
 It changes nothing where the C library is not glibc, or where the user set glibc's malloc
 settings already (``MALLOC_*_`` variables or ``GLIBC_TUNABLES``): theirs stand.
@@ -20,7 +23,7 @@ import ctypes
 import os
 import platform
 
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's <malloc.h>
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_ARENA_MAX = -1, -3, -8  # glibc's <malloc.h>
 MMAP_THRESHOLD = 32 * 2**20  # the largest glibc takes (HEAP_MAX_SIZE / 2 on 64-bit)
 TRIM_THRESHOLD = 2**31 - 1  # free memory at the top of the heap kept up to this (an int)
 _ENV = ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP_PAD_", "MALLOC_ARENA_MAX")
@@ -37,8 +40,8 @@ def keep_freed_blocks() -> bool:
         if platform.libc_ver()[0] == "glibc" and not user_set:
             try:
                 libc = ctypes.CDLL(None)
-                _done = bool(libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(
-                    libc.mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD))
+                _done = all(libc.mallopt(option, value) for option, value in (
+                    (M_MMAP_THRESHOLD, MMAP_THRESHOLD), (M_TRIM_THRESHOLD, TRIM_THRESHOLD), (M_ARENA_MAX, 1)))
             except (OSError, AttributeError):  # no mallopt in this process's C library
                 _done = False
     return _done
