@@ -28,7 +28,7 @@ _OI1 = types.Array(types.intp, 1, "A")
 # C-contiguous only, for an entry point whose one caller always has such arrays and whose loop numba vectorizes
 # only over them (select: 8.2 us against 17.6 for 13,800 candidates).
 _CB1, _CI1 = types.Array(types.boolean, 1, "C", readonly=True), types.Array(types.intp, 1, "C", readonly=True)
-_OCI1 = types.Array(types.intp, 1, "C")
+_OCI1, _OCB1 = types.Array(types.intp, 1, "C"), types.Array(types.boolean, 1, "C")
 # RK4 and the drivers take C-contiguous arrays (plant.dynamics and plant.world hand them such): their loops
 # run in SIMD lanes over them and not over any-layout ones. The module does not check: a strided array is
 # read wrong.
@@ -162,7 +162,8 @@ def moved_sq(pos, ref):
 
 def verlet_inside(pos, i, j, index, count, reach_sq, base, last, out):
     """``out`` = ``base`` with ``out[index[t]]`` = (|pos[j[t]] - pos[i[t]]|^2 <= reach_sq) for t < count;
-    whether ``out`` equals ``last`` (of the same length)."""
+    whether ``out`` equals ``last`` (of the same length). All but ``pos`` contiguous (the copy and the comparison
+    then run in SIMD lanes; NeighbourSearch's arrays are)."""
     n = len(base)
     for t in range(n):
         out[t] = base[t]
@@ -209,7 +210,7 @@ SIGNATURES = {
     "drive": types.void(_C1, _C1, types.float64, types.float64, types.float64, types.float64, _C1, _C2, types.float64,
                         _C1, _C1, _C1, types.boolean, _OC1, _OC1, _OC2),
     "moved_sq": types.float64(_F2, _F2),
-    "verlet_inside": types.boolean(_F2, _I1, _I1, _I1, types.intp, types.float64, _B1, _B1, _OB1),
+    "verlet_inside": types.boolean(_F2, _CI1, _CI1, _CI1, types.intp, types.float64, _CB1, _CB1, _OCB1),
     "select": types.void(_CB1, _CI1, _CI1, _OCI1, _OCI1, _OCI1),
     "gather_rows": types.void(_F2, _I1, _OF2),
 }
