@@ -115,10 +115,9 @@ class _Candidates:
     """Candidate pairs of a :class:`NeighbourSearch` since its rebuild (all of them, or those of some robots' rows),
     with their bands and the last answer per reach: what :meth:`NeighbourSearch.within` works on."""
 
-    def __init__(self, search: "NeighbourSearch", ci: IntArray, cj: IntArray, ref_d2: FloatArray,
-                 owner: IntArray) -> None:
-        self.search = search
+    def __init__(self, ci: IntArray, cj: IntArray, ref_d2: FloatArray, owner: IntArray, skin: float) -> None:
         self.ci, self.cj, self.ref_d2 = ci, cj, ref_d2  # pairs (fleet indices) and their d^2 at the rebuild
+        self.skin = skin
         self.owner = owner  # ci as the answers name it: fleet indices, or rows of a part
         self._bands: dict[float, _Bands] = {}  # per reach
         self._kept: dict[float, tuple[np.ndarray, IntArray, IntArray, EdgeSubset]] = {}  # per reach: the last answer
@@ -126,23 +125,23 @@ class _Candidates:
     def _bands_of(self, reach: float) -> _Bands:
         bands = self._bands.get(reach)
         if bands is None:
-            bands = self._bands[reach] = _Bands.of(self.ref_d2, reach, self.search.skin, self.ci, self.cj)
+            bands = self._bands[reach] = _Bands.of(self.ref_d2, reach, self.skin, self.ci, self.cj)
         return bands
 
-    def _inside(self, pos: FloatArray, reach: float, last: np.ndarray) -> tuple[np.ndarray, bool]:
-        """Which candidates are within ``reach`` (<= radius) at ``pos``, and whether that is ``last``."""
-        bands, search = self._bands_of(reach), self.search
-        # Rounding room: distances here are computed to ~1e-16 relative, the margin is 1e-9.
-        k = bands.reaching(2.0 * search._moved + 1e-9 * (search.radius + search.skin))
+    def _inside(self, pos: FloatArray, reach: float, gap: float, last: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Which candidates are within ``reach`` (<= radius) at ``pos``, and whether that is ``last``; those within
+        ``gap`` of the reach at the rebuild are checked (NeighbourSearch.gap)."""
+        bands = self._bands_of(reach)
+        k = bands.reaching(gap)
         inside = np.empty_like(bands.inside)
         # inside = the rebuild's, the first k of the bands checked again: dx^2 + dy^2 <= reach^2 (_squared_distances)
         same = _kernel().verlet_inside(pos, bands.i, bands.j, bands.index, k, reach * reach, bands.inside, last, inside)
         return inside, same
 
-    def within(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
+    def within(self, pos: FloatArray, reach: float, gap: float) -> tuple[IntArray, IntArray]:
         """The candidates within ``reach`` at ``pos`` as (owner, j), sorted; the same arrays while they are the same."""
         last = self._kept.get(reach)
-        inside, same = self._inside(pos, reach, _NONE if last is None else last[0])
+        inside, same = self._inside(pos, reach, gap, _NONE if last is None else last[0])
         if same:
             return last[1], last[2]  # the same pairs as before: the same arrays (callers cache by them)
         count = int(np.count_nonzero(inside))
@@ -182,7 +181,7 @@ class NeighbourSearch:
         self._ref: FloatArray | None = None
         self._moved = 0.0  # largest distance a robot has moved since the rebuild (at the last update)
         empty = np.zeros(0, dtype=np.intp)
-        self._all = _Candidates(self, empty, empty, np.zeros(0), empty)
+        self._all = _Candidates(empty, empty, np.zeros(0), empty, self.skin)
         self._parts: dict[tuple[int, int], _Candidates] = {}  # robots [a, b): their candidates, since the rebuild
         self._dense: tuple[bytes, FloatArray] | None = None  # a small fleet's positions (bytes) and distances
 
@@ -197,28 +196,35 @@ class NeighbourSearch:
         ci, cj = _tree_pairs(pos, self.radius + self.skin)
         self._ref = pos.copy()
         self._moved = 0.0
-        self._all = _Candidates(self, ci, cj, _squared_distances(pos, ci, cj), ci)
+        self._all = _Candidates(ci, cj, _squared_distances(pos, ci, cj), ci, self.skin)
         self._parts = {}
         self.rebuilds += 1
         return True
 
+    def gap(self) -> float:
+        """How far from a reach a pair's distance at the rebuild may be for it to have crossed it since."""
+        # Rounding room: distances here are computed to ~1e-16 relative, the margin is 1e-9.
+        return 2.0 * self._moved + 1e-9 * (self.radius + self.skin)
+
     def within(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
         """Ordered pairs (i, j) with |r_i - r_j| <= reach (<= radius), sorted; after :meth:`update`."""
-        return self._all.within(pos, reach)
+        return self._all.within(pos, reach, self.gap())
 
     def subset(self, reach: float) -> EdgeSubset | None:
         """Which candidates the last :meth:`within` for ``reach`` kept (None before one)."""
         return self._all.subset(reach)
 
     def part(self, a: int, b: int) -> _Candidates:
-        """The candidates of robots [a, b), owners as rows from a: their ``within`` answers for those robots (a
-        slice of :meth:`within`'s pairs, owner - a) and ``subset`` as their own; after :meth:`update`."""
+        """The candidates of robots [a, b), owners as rows from a: their ``within`` (with :meth:`gap`) answers for
+        those robots (a slice of :meth:`within`'s pairs, owner - a) and ``subset`` as their own; after
+        :meth:`update`. (No reference back to the search: a cycle would keep a big fleet's arrays until the
+        garbage collector's next pass.)"""
         part = self._parts.get((a, b))
         if part is None:
             every = self._all
             ca, cb = np.searchsorted(every.ci, (a, b))
             ci = every.ci[ca:cb]
-            part = self._parts[(a, b)] = _Candidates(self, ci, every.cj[ca:cb], every.ref_d2[ca:cb], ci - a)
+            part = self._parts[(a, b)] = _Candidates(ci, every.cj[ca:cb], every.ref_d2[ca:cb], ci - a, self.skin)
         return part
 
     def pairs(self, pos: FloatArray) -> tuple[IntArray, IntArray]:
@@ -314,7 +320,7 @@ def sense_rows(state: FloatArray, radius: float, centers: FloatArray, radii: Flo
     """
     pos = state[:, :2]
     part = search.part(a, b)
-    owner, nb = part.within(pos, radius)
+    owner, nb = part.within(pos, radius, search.gap())
     ob_owner, ob_id, ob_pos = obstacle_points(pos[a:b], radius, centers, radii)
     return PerceptionBatch(robots=np.arange(a, b, dtype=np.intp), state=state[a:b].copy(), nb_owner=owner,
                            nb_robot=nb, nb_pos=_rows(pos, nb), ob_owner=ob_owner, ob_obstacle=ob_id, ob_pos=ob_pos,

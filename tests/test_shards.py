@@ -110,6 +110,25 @@ def test_sense_rows_are_the_rows_of_the_fleets_perception() -> None:
         fleet.close()
 
 
+def test_a_finished_run_leaves_no_cycle_holding_its_arrays() -> None:
+    """A big fleet's arrays go when its world does, not at the garbage collector's next pass (a cycle between the
+    neighbour search and its parts held 93 MB of a 100,000-robot run after it had ended)."""
+    import gc
+    import weakref
+
+    sc, _ = read_scenario(SCENARIOS / "lattice.toml", ["formation.lattice.count=300", "duration=0.2"])
+    gc.collect()
+    gc.disable()
+    try:
+        world = run_sim(sc, None, record="none", threads=2)
+        assert world.search.rebuilds >= 1 and world.search._parts  # the shards sensed their own robots
+        search = weakref.ref(world.search)
+        del world
+        assert search() is None
+    finally:
+        gc.enable()
+
+
 def test_a_failing_shard_raises_in_the_caller_and_the_fleet_goes_on(monkeypatch: pytest.MonkeyPatch) -> None:
     sc, _ = read_scenario(SCENARIOS / "lattice.toml", ["formation.lattice.count=20"])
     world = World(sc)
