@@ -50,7 +50,7 @@ log = logging.getLogger("formation.kernel")
 # The kernel modules (package-relative) and their entry points, all in one extension module.
 KERNELS = {"..agent.trig": ("sin_cos", "arctan2"),
            "..agent.kernel": ("edge_errors", "pick_linked", "put_linked", "control", "law",
-                               "wheels", "translation_first"),
+                               "wheels", "translation_first", "take_two"),
            "..plant.kernel": ("rk4", "quantize", "clip_forces", "drive", "moved_sq", "verlet_inside", "select",
                               "gather_rows")}
 ENTRY_POINTS = tuple(e for entries in KERNELS.values() for e in entries)

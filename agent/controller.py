@@ -189,9 +189,13 @@ class ControllerConfig:
         else:
             cand = self._last[1]
             if cand is None or cand[0] is not subset.cand_owner or cand[1] is not subset.cand_robot:
-                cand = (subset.cand_owner, subset.cand_robot, self.pair_terms(subset.cand_owner, subset.cand_robot))
+                terms = self.pair_terms(subset.cand_owner, subset.cand_robot)
+                both = tuple(_contiguous(t, dtype=np.float64) for t in terms)  # as take_two reads them
+                cand = (subset.cand_owner, subset.cand_robot, both)
                 self._last[1] = cand
-            terms = (cand[2][0].take(subset.keep), cand[2][1].take(subset.keep))
+            keep = _contiguous(subset.keep)
+            terms = (np.empty(len(keep)), np.empty(len(keep)))
+            (_kernel or load_kernel()).take_two(*cand[2], keep, *terms)  # both takes in one pass
         self._last[0] = (owner, robot, terms)
         return terms
 

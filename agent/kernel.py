@@ -346,6 +346,15 @@ def put_linked(q, nb_K, lead_K, ob_K, t):
             e += 1
 
 
+def take_two(a, b, index, out_a, out_b):
+    """out_a, out_b = a[index], b[index] in one pass: the kept candidates' d_ij and K_ij (agent.controller
+    neighbour_terms; numpy's take twice read the indices twice). The indices are the caller's, unchecked."""
+    for t in range(len(index)):
+        k = index[t]
+        out_a[t] = a[k]
+        out_b[t] = b[k]
+
+
 def law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags):
     """The law of every robot of a batch from given synthesized forces (agent.controller.estimate_heading)."""
     _no_escape(out, flags)
@@ -372,6 +381,7 @@ SIGNATURES = {
     "pick_linked": types.intp(_F1, _F1, _F1, _F1, _OF1),
     "put_linked": _sig(_OF1, _F1, _F1, _F1, _F1),
     "law": _sig(_F2, _F2, _F2, _B1, _F2, _BOOL, _BOOL, _FLOAT, _OF2, _OB2),
+    "take_two": _sig(_C1, _C1, _CI1, _OC1, _OC1),
     "wheels": _sig(_F1, _F1, _F1, _F1, _BOOL, _OF1, _OF1, _OB1),
     "translation_first": _sig(_F1, _F1, _F1, _F1, _OF1, _OF1),
 }

@@ -247,3 +247,14 @@ def test_neighbour_search_equals_close_pairs_at_the_radius_and_at_one_point(kern
         assert np.array_equal(i, want[0]) and np.array_equal(j, want[1]), step
         pos = pos + rng.normal(scale=0.004, size=pos.shape) * (g % 3 == 0)[:, None]
     assert search.rebuilds >= 1
+
+
+@settings(max_examples=100, deadline=None)
+@given(data=st.data(), n=st.integers(0, 40))
+def test_take_two_is_two_numpy_takes(kernel, data, n: int) -> None:
+    """agent.kernel.take_two (the kept candidates' d_ij and K_ij, agent.controller.neighbour_terms) in one pass."""
+    a, b = (data.draw(hnp.arrays(np.float64, n, elements=odd)) for _ in range(2))
+    index = np.array(data.draw(st.lists(st.integers(0, n - 1), max_size=60)) if n else [], dtype=np.intp)
+    got_a, got_b = np.empty(len(index)), np.empty(len(index))
+    kernel.take_two(a, b, index, got_a, got_b)
+    assert _bits(got_a) == _bits(a.take(index)) and _bits(got_b) == _bits(b.take(index))
