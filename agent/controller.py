@@ -61,9 +61,7 @@ _tanh_of_every_edge = _numpy_tanh_is_cheap()  # control_step: np.tanh of all edg
 # 0-d array operands: no conversion of a Python float at every call (one of the costs of a batch of one)
 _PI = np.array(np.pi)
 _TWO_PI = np.array(2.0 * np.pi)
-
-
-_contiguous = np.ascontiguousarray
+_contiguous = np.ascontiguousarray  # what the edge kernels take (agent.kernel: C-contiguous arrays only)
 
 
 def wrap_angle(a: FloatArray) -> FloatArray:
@@ -185,13 +183,11 @@ class ControllerConfig:
         if last is not None and last[0] is owner and last[1] is robot:
             return last[2]
         if subset is None:
-            terms = self.pair_terms(owner, robot)
+            terms = self._float_terms(owner, robot)
         else:
             cand = self._last[1]
             if cand is None or cand[0] is not subset.cand_owner or cand[1] is not subset.cand_robot:
-                terms = self.pair_terms(subset.cand_owner, subset.cand_robot)
-                both = tuple(_contiguous(t, dtype=np.float64) for t in terms)  # as take_two reads them
-                cand = (subset.cand_owner, subset.cand_robot, both)
+                cand = (subset.cand_owner, subset.cand_robot, self._float_terms(subset.cand_owner, subset.cand_robot))
                 self._last[1] = cand
             keep = _contiguous(subset.keep)
             terms = (np.empty(len(keep)), np.empty(len(keep)))
@@ -199,13 +195,18 @@ class ControllerConfig:
         self._last[0] = (owner, robot, terms)
         return terms
 
+    def _float_terms(self, rows: IntArray, robots: IntArray) -> tuple[FloatArray, FloatArray]:
+        """:meth:`pair_terms` as the kernels read them (take_two, the edge kernels): contiguous float64 arrays."""
+        d, K = self.pair_terms(rows, robots)
+        return _contiguous(d, dtype=np.float64), _contiguous(K, dtype=np.float64)
+
     def edges(self, p: PerceptionBatch) -> _Edges:
         """The edge constants of ``p``, kept while ``p``'s index arrays are the same arrays."""
         last = self._last[2]
         if (last is not None and last.nb_owner is p.nb_owner and last.nb_robot is p.nb_robot
                 and last.ob_owner is p.ob_owner):
             return last
-        d, K = map(_contiguous, self.neighbour_terms(p.nb_owner, p.nb_robot, p.nb_subset))  # for the edge kernels
+        d, K = self.neighbour_terms(p.nb_owner, p.nb_robot, p.nb_subset)
         n_lead, ob = len(self.derived.lead), p.ob_owner
         ob_K = self.K_obstacle.take(ob)
         unlinked = 0 if _tanh_of_every_edge else (  # read only where control_step takes tanh of the linked ones

@@ -89,17 +89,17 @@ class World:
         f1 and f2 (quantize_force, then :meth:`apply_commands`), and, into ``out``'s rows unless it is None, their
         next state (:meth:`integrate`). One kernel call for the three (plant.kernel.drive), the same bits."""
         offset, scale, low, top = force_quantum()
-        state = self.state[rows]
+        c = np.ascontiguousarray  # the kernel reads C-contiguous arrays only (plant.kernel): else a copy
+        state = c(self.state[rows])
         n = len(state)
-        into = state if out is None else out[rows]
+        into = state if out is None else out[rows]  # not written where out is None (nothing integrated)
         if not (len(c1) == len(c2) == len(f1) == len(f2) == n and into.shape == state.shape):
             # the kernel checks no bounds
             raise ValueError(f"drive: {n} robots, wheel forces of {len(c1)}, {len(c2)}, {len(f1)}, {len(f2)}")
         if not (f1.flags.c_contiguous and f2.flags.c_contiguous and into.flags.c_contiguous):
             raise ValueError("drive: f1, f2 and out must be C-contiguous arrays (the kernel writes them as such)")
-        c = np.ascontiguousarray  # the kernel reads C-contiguous arrays only (plant.kernel): else a copy
         (controller._kernel or controller.load_kernel()).drive(
-            c(c1), c(c2), offset, scale, low, top, c(self.force_limit[rows]), c(state), self.dt, c(self.mass[rows]),
+            c(c1), c(c2), offset, scale, low, top, c(self.force_limit[rows]), state, self.dt, c(self.mass[rows]),
             c(self.inertia[rows]), c(self.wheel_base[rows]), out is not None, f1, f2, into)
 
     def commit(self, state: FloatArray) -> None:
