@@ -73,6 +73,28 @@ def test_shards_sensing_their_own_robots_give_the_bits_of_one_batch(sets: list[s
         assert many.search.rebuilds >= 2, "the test should see the neighbour list rebuilt"
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("record", ["truth", "all"])
+def test_each_thread_stepping_several_shards_gives_the_bits_of_one_batch(threads: int, record: str, tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """A thread takes its robots SHARD_ROBOTS at a time (its shards in turn); perceptions and controls recorded
+    (``all``: the fleet sensed whole, then split) or each shard sensing its own robots (``truth``)."""
+    path = tmp_path / "lattice.toml"
+    path.write_text(LATTICE_WITH_AN_OBSTACLE)
+    sc, _ = read_scenario(path, ["formation.lattice.count=300", "duration=1"])
+    one = run_sim(sc, tmp_path / "one.mcap", threads=1, record=record)
+    monkeypatch.setattr(shards, "SHARD_ROBOTS", 40)
+    fleet = Fleet(sc, World(sc), threads)
+    fleet.close()
+    assert len(fleet.shards) == threads * (8 // threads)  # 300 robots: ceil(300 / (threads * 40)) shards a thread
+    assert [s.a for s in fleet.shards[1:]] == [s.b for s in fleet.shards[:-1]] and fleet.shards[-1].b == 300
+    many = run_sim(sc, tmp_path / "many.mcap", threads=threads, record=record)
+    assert one.state.tobytes() == many.state.tobytes()
+    assert _messages(tmp_path / "one.mcap") == _messages(tmp_path / "many.mcap")
+    assert many.search.rebuilds >= 2
+    assert len(many.search._parts) == (len(fleet.shards) if record == "truth" else 0)  # which way they sensed
+
+
 def test_sense_rows_are_the_rows_of_the_fleets_perception() -> None:
     """plant.sensing.sense_rows of robots [a, b) equals tools.shards' rows of World.sense's batch, array for array,
     step after step, and keeps its arrays while its pairs stay the same (the controller caches by them)."""

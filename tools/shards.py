@@ -7,7 +7,9 @@ plant.dynamics, on its own rows: the same functions on fewer rows, and the same 
 distributed runtime runs them one robot per process). The compiled kernels and numpy's
 elementwise functions let the GIL go while they work (agent.compiled), so the shards run at
 once, one per core. Each shard senses its own robots too (World.sensing_by_rows: their rows of
-the fleet's perception), unless the caller hands the fleet's perception in (it records it).
+the fleet's perception), unless the caller hands the fleet's perception in (it records it). A
+thread takes its robots SHARD_ROBOTS at a time, so that a shard's edges stay in the core's cache
+from one pass of the step to the next instead of going through memory between them.
 """
 
 from __future__ import annotations
@@ -29,6 +31,10 @@ from ..plant.world import World
 # Robots per shard below which another thread costs more than it takes (docs/bench.md: a 1,000-robot lattice
 # ran 25 % slower in two shards, 2,000 robots 14 % faster).
 MIN_SHARD_ROBOTS = 1000
+# Robots a thread steps at a time: 5,000 robots' edges of a step (sensing, the edge errors, tanh, the law, the
+# drivers) fit a core's L2 cache, and a 100,000-robot lattice ran 9-25 % faster in shards of 5,000 than in one per
+# thread (2,500: 5 % slower than 5,000, from each shard's Python; docs/bench.md, issue 19 eleventh session).
+SHARD_ROBOTS = 5000
 MAX_THREADS = 256  # more shards than any machine has cores would only cost hand-offs (and threads)
 
 
@@ -115,10 +121,11 @@ class _Shard:
 
 
 class Fleet:
-    """Every robot of a world, controlled and integrated a step at a time, in ``threads`` shards.
+    """Every robot of a world, controlled and integrated a step at a time, on ``threads`` threads.
 
-    The first shard runs on the calling thread, each other on a thread of its own that
-    waits for the next step; :meth:`close` ends them.
+    The robots are in shards of at most SHARD_ROBOTS, each thread stepping as many consecutive
+    shards in turn. The first thread is the calling one, each other waits for the next step;
+    :meth:`close` ends them.
     """
 
     def __init__(self, sc: Scenario, world: World, threads: int = 1) -> None:
@@ -126,12 +133,15 @@ class Fleet:
             raise ValueError(f"threads: {threads} (1 to {MAX_THREADS})")
         n = sc.n
         threads = max(1, min(threads, n))
-        bounds = [round(i * n / threads) for i in range(threads + 1)]
+        per = max(1, -(-n // (threads * SHARD_ROBOTS)))  # shards per thread
+        parts = threads * per
+        bounds = [round(i * n / parts) for i in range(parts + 1)]
         self.world = world
-        self.shards = [_Shard(sc, a, b, whole=threads == 1) for a, b in zip(bounds, bounds[1:])]
+        self.shards = [_Shard(sc, a, b, whole=parts == 1) for a, b in zip(bounds, bounds[1:])]
         self.threads = threads
+        self._per = per
         self._job: tuple | None = None
-        self._outputs: list[ControlOutput | None] = [None] * threads
+        self._outputs: list[ControlOutput | None] = [None] * parts
         self._errors: list[BaseException | None] = [None] * threads
         self._go = [threading.Lock() for _ in range(threads)]
         self._done = [threading.Lock() for _ in range(threads)]
@@ -152,7 +162,7 @@ class Fleet:
             if self._closed:
                 return
             try:
-                self._outputs[i] = self.shards[i].step(self.world, *self._job)
+                self._run(i, *self._job)
             except BaseException as err:  # noqa: BLE001 - handed to the calling thread, raised there
                 self._errors[i] = err
             done.release()
@@ -166,14 +176,14 @@ class Fleet:
         if self._closed:
             raise RuntimeError("the fleet's threads are closed")
         if p is None:
-            p = (self.world.sensing_by_rows() if self.threads > 1 else None) or self.world.sense()
+            p = (self.world.sensing_by_rows() if len(self.shards) > 1 else None) or self.world.sense()
         n = len(self.world.state)
         res = StepResult(np.empty(n), np.empty(n), None, np.empty_like(self.world.state) if integrate else None)
         self._job = (p, res, keep_output)
         for go in self._go[1:]:
             go.release()
         try:
-            self._outputs[0] = self.shards[0].step(self.world, p, res, keep_output)
+            self._run(0, p, res, keep_output)
         finally:
             for done in self._done[1:]:
                 done.acquire()
@@ -183,8 +193,14 @@ class Fleet:
                 self._errors[i] = None
                 raise err
         if keep_output:
-            res.output = self._outputs[0] if self.threads == 1 else _joined(self._outputs)
+            res.output = self._outputs[0] if len(self._outputs) == 1 else _joined(self._outputs)
         return res
+
+    def _run(self, i: int, p: PerceptionBatch | Callable[[int, int], PerceptionBatch], res: StepResult,
+             keep_output: bool) -> None:
+        """Thread i's shards, one after the other."""
+        for s in range(i * self._per, (i + 1) * self._per):
+            self._outputs[s] = self.shards[s].step(self.world, p, res, keep_output)
 
     def close(self) -> None:
         """End the shards' threads (a no-op the second time)."""
