@@ -202,6 +202,90 @@ def gather_rows(pos, index, out):
         out[t, 1] = pos[r, 1]
 
 
+def grid_cells(x, y, x0, y0, inv_w, ncy, cell, start, order, xs, ys):
+    """The points in square cells of width 1 / inv_w from (x0, y0), ncy to a column: each point's ``cell``, the
+    points cell by cell in ``order`` (a cell's in index order), their x and y so in ``xs``, ``ys``, and where each
+    cell's begin in ``start`` (one more than there are cells, the last the count). x - x0, y - y0 >= 0
+    (plant.sensing.grid_pairs)."""
+    ncell = len(start) - 1
+    ncx = ncell // ncy
+    for c in range(ncell + 1):
+        start[c] = 0
+    for i in range(len(x)):
+        cx = min(int((x[i] - x0) * inv_w), ncx - 1)
+        cy = min(int((y[i] - y0) * inv_w), ncy - 1)
+        cell[i] = cx * ncy + cy
+        start[cell[i] + 1] += 1
+    for c in range(ncell):
+        start[c + 1] += start[c]
+    fill = start[:ncell].copy()
+    for i in range(len(x)):
+        t = fill[cell[i]]
+        order[t] = i
+        xs[t] = x[i]
+        ys[t] = y[i]
+        fill[cell[i]] += 1
+
+
+# grid_count and grid_fill scan the 3 x 3 cells around a point with the loop written out in each: as an inlined
+# helper the same loop took twice as long (numba's inlining; 1.2 against 0.6 ms for 10,000 robots).
+def grid_count(x, y, r2, ncy, cell, start, xs, ys, counts):
+    """``counts[i]``: the points j != i with dx^2 + dy^2 <= r2 from point i (after grid_cells); their total.
+
+    The 3 x 3 cells around a point's: each column's three cells are one run of the cell order.
+    """
+    ncx = (len(start) - 1) // ncy
+    total = 0
+    for i in range(len(x)):
+        cx, cy = cell[i] // ncy, cell[i] % ncy
+        lo_y, hi_y = max(cy - 1, 0), min(cy + 2, ncy)
+        xi, yi = x[i], y[i]
+        m = 0
+        for gx in range(max(cx - 1, 0), min(cx + 2, ncx)):
+            for t in range(start[gx * ncy + lo_y], start[gx * ncy + hi_y]):
+                dx = xs[t] - xi
+                dy = ys[t] - yi
+                m += dx * dx + dy * dy <= r2  # a bool added: no branch (a conditional expression is one)
+        counts[i] = m - 1  # not i itself
+        total += m - 1
+    return total
+
+
+def grid_fill(x, y, r2, ncy, cell, start, order, xs, ys, room, ci, cj, d2):
+    """The pairs grid_count counted, sorted by (i, j), into ``ci``, ``cj``, with their dx^2 + dy^2 (dx = x[j] -
+    x[i]) into ``d2``; ``room``: the most points in any 3 x 3 cells (each is written, kept or not)."""
+    ncx = (len(start) - 1) // ncy
+    buf = np.empty(room + 1, dtype=np.intp)
+    e = 0
+    for i in range(len(x)):
+        cx, cy = cell[i] // ncy, cell[i] % ncy
+        lo_y, hi_y = max(cy - 1, 0), min(cy + 2, ncy)
+        xi, yi = x[i], y[i]
+        m = 0
+        for gx in range(max(cx - 1, 0), min(cx + 2, ncx)):
+            for t in range(start[gx * ncy + lo_y], start[gx * ncy + hi_y]):
+                dx = xs[t] - xi
+                dy = ys[t] - yi
+                buf[m] = order[t]
+                m += dx * dx + dy * dy <= r2
+        for a in range(1, m):  # insertion sort: a few tens of neighbours
+            v = buf[a]
+            b = a - 1
+            while b >= 0 and buf[b] > v:
+                buf[b + 1] = buf[b]
+                b -= 1
+            buf[b + 1] = v
+        for a in range(m):
+            j = buf[a]
+            if j != i:
+                dx = x[j] - xi
+                dy = y[j] - yi
+                ci[e] = i
+                cj[e] = j
+                d2[e] = dx * dx + dy * dy
+                e += 1
+
+
 # The entry points and the one set of argument types each is compiled for (agent.compiled).
 SIGNATURES = {
     "rk4": types.void(_C2, _C1, _C1, types.float64, _C1, _C1, _C1, _OC2),
@@ -213,4 +297,9 @@ SIGNATURES = {
     "verlet_inside": types.boolean(_F2, _CI1, _CI1, _CI1, types.intp, types.float64, _CB1, _CB1, _OCB1),
     "select": types.void(_CB1, _CI1, _CI1, _OCI1, _OCI1, _OCI1),
     "gather_rows": types.void(_F2, _I1, _OF2),
+    "grid_cells": types.void(_C1, _C1, types.float64, types.float64, types.float64, types.intp, _OCI1, _OCI1, _OCI1,
+                             _OC1, _OC1),
+    "grid_count": types.intp(_C1, _C1, types.float64, types.intp, _CI1, _CI1, _C1, _C1, _OCI1),
+    "grid_fill": types.void(_C1, _C1, types.float64, types.intp, _CI1, _CI1, _CI1, _C1, _C1, types.intp, _OCI1,
+                            _OCI1, _OC1),
 }

@@ -12,6 +12,7 @@ from ..agent.perception import EdgeSubset, PerceptionBatch
 from ..agent.potential import FloatArray, IntArray
 
 DENSE_LIMIT = 64  # below this many robots all pairs are cheaper than a k-d tree
+GRID_CELLS = 4  # cells per robot up to which grid_pairs bins the robots (beyond, a k-d tree: no empty cells to scan)
 SKIN = 0.1  # share of the radius added to the cached candidate pairs of NeighbourSearch
 BANDS = 8  # bands of distance from the reach the candidates are kept in (NeighbourSearch)
 _NONE = np.zeros(0, dtype=bool)
@@ -52,6 +53,53 @@ def _pairs_within(dist: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
 
 
 def _tree_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
+    """Ordered pairs (i, j), i != j, with dx^2 + dy^2 <= radius^2, sorted by (i, j): from a grid of cells
+    (:func:`grid_pairs`), or from scipy's k-d tree where the robots are too spread out for one."""
+    pairs = grid_pairs(pos, radius)
+    return pairs[0], pairs[1]
+
+
+def grid_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray, FloatArray]:
+    """:func:`_tree_pairs` with each pair's dx^2 + dy^2 (those of :func:`_squared_distances`, bit for bit).
+
+    The robots in square cells a little wider than ``radius``, so that a pair within it is in one
+    cell or two that touch: plant.kernel's grid_cells, grid_count and grid_fill, 5-8 times faster
+    than the k-d tree for a lattice (docs/bench.md, issue 19 eleventh session). Robots spread over
+    more than GRID_CELLS cells per robot (or positions that are not finite) go to the k-d tree.
+    """
+    n = len(pos)
+    x, y = np.ascontiguousarray(pos[:, 0], dtype=np.float64), np.ascontiguousarray(pos[:, 1], dtype=np.float64)
+    if n < 2:
+        empty = np.zeros(0, dtype=np.intp)
+        return empty, empty, np.zeros(0)
+    x0, y0 = float(x.min()), float(y.min())
+    width = radius * (1.0 + 1e-9)  # rounding in the cell of x - x0 is ~1e-16 of it: no pair within radius spans 3
+    if 0.0 < width < math.inf:
+        span_x, span_y = (float(x.max()) - x0) / width, (float(y.max()) - y0) / width  # NaN or inf if a robot is
+        if (span_x + 1.0) * (span_y + 1.0) <= GRID_CELLS * n + 64:  # never so for NaN
+            ncx, ncy = int(span_x) + 1, int(span_y) + 1
+            return _grid(x, y, x0, y0, 1.0 / width, ncx, ncy, radius * radius)
+    i, j = _kd_tree_pairs(pos, radius)
+    return i, j, _squared_distances(pos, i, j)
+
+
+def _grid(x: FloatArray, y: FloatArray, x0: float, y0: float, inv_w: float, ncx: int, ncy: int,
+          r2: float) -> tuple[IntArray, IntArray, FloatArray]:
+    """grid_pairs in ncx x ncy cells of width 1 / inv_w from (x0, y0)."""
+    k = _kernel()
+    n = len(x)
+    cell, order, counts = np.empty(n, dtype=np.intp), np.empty(n, dtype=np.intp), np.empty(n, dtype=np.intp)
+    xs, ys = np.empty(n), np.empty(n)
+    start = np.empty(ncx * ncy + 1, dtype=np.intp)
+    k.grid_cells(x, y, x0, y0, inv_w, ncy, cell, start, order, xs, ys)
+    total = k.grid_count(x, y, r2, ncy, cell, start, xs, ys, counts)
+    ci, cj, d2 = np.empty(total, dtype=np.intp), np.empty(total, dtype=np.intp), np.empty(total)
+    room = 9 * int(np.diff(start).max())  # the most robots 3 x 3 cells can hold
+    k.grid_fill(x, y, r2, ncy, cell, start, order, xs, ys, room, ci, cj, d2)
+    return ci, cj, d2
+
+
+def _kd_tree_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     """The k-d tree's pairs within ``radius`` in both orders, sorted by (i, j).
 
     Sorted as one key i * n + j (unique per pair): the order of a lexsort by (i, j), five
@@ -193,10 +241,10 @@ class NeighbourSearch:
             if moved2 <= (0.49 * self.skin) ** 2:
                 self._moved = moved2 ** 0.5
                 return False
-        ci, cj = _tree_pairs(pos, self.radius + self.skin)
+        ci, cj, d2 = grid_pairs(pos, self.radius + self.skin)
         self._ref = pos.copy()
         self._moved = 0.0
-        self._all = _Candidates(ci, cj, _squared_distances(pos, ci, cj), ci, self.skin)
+        self._all = _Candidates(ci, cj, d2, ci, self.skin)
         self._parts = {}
         self.rebuilds += 1
         return True

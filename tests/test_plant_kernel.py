@@ -258,3 +258,49 @@ def test_take_two_is_two_numpy_takes(kernel, data, n: int) -> None:
     got_a, got_b = np.empty(len(index)), np.empty(len(index))
     kernel.take_two(a, b, index, got_a, got_b)
     assert _bits(got_a) == _bits(a.take(index)) and _bits(got_b) == _bits(b.take(index))
+
+
+def _tree(pos: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """scipy's k-d tree's pairs (plant.sensing's fallback) and their dx^2 + dy^2: what grid_pairs must give."""
+    i, j = sensing._kd_tree_pairs(pos, radius)
+    return i, j, sensing._squared_distances(pos, i, j)
+
+
+@settings(max_examples=150, deadline=None)
+@given(data=st.data(), n=st.integers(2, 200), radius=st.floats(0.01, 30.0))
+def test_grid_pairs_are_the_k_d_trees(kernel, data, n: int, radius: float) -> None:
+    """plant.sensing.grid_pairs (the Verlet list's rebuild) lists the k-d tree's pairs, sorted, with the same d^2,
+    on random fleets: spread or bunched, some at one point, some on a grid at exactly the radius."""
+    xy = data.draw(hnp.arrays(np.float64, (n, 2), elements=st.floats(-50, 50)))
+    if data.draw(st.booleans()):  # a grid of spacing radius: pairs at exactly it
+        g = np.arange(n)
+        xy = np.stack([g % 7, g // 7], axis=1) * radius + data.draw(st.sampled_from([0.0, 3.3, -1e3]))
+    same = data.draw(st.lists(st.integers(0, n - 1), max_size=5))
+    xy[same] = xy[0]
+    got, want = sensing.grid_pairs(xy, radius), _tree(xy, radius)
+    for g, w in zip(got, want):
+        assert _bits(g) == _bits(w)
+
+
+def test_grid_pairs_of_a_lattice_and_the_fleets_the_grid_leaves_to_the_tree(kernel,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """A 3,000-robot lattice moved a little (in the grid, not the tree); robots spread over far more cells than
+    there are robots (the k-d tree's); non-finite positions raise as the tree does; fewer than two robots have no
+    pairs."""
+    rng = np.random.default_rng(7)
+    g = np.arange(3000)
+    pos = np.stack([g % 55, g // 55], axis=1) + rng.normal(scale=0.05, size=(3000, 2))
+    want = _tree(pos, 1.65)
+    with monkeypatch.context() as m:
+        m.setattr(sensing, "_kd_tree_pairs", None)  # the grid's own answer
+        got = sensing.grid_pairs(pos, 1.65)
+    assert all(_bits(a) == _bits(b) for a, b in zip(got, want)) and len(got[0]) > 7 * 3000
+    sparse = rng.uniform(-1e9, 1e9, size=(300, 2))
+    sparse[1] = sparse[0] + 0.5
+    assert [a.tolist() for a in sensing.grid_pairs(sparse, 1.0)[:2]] == [[0, 1], [1, 0]]
+    for bad in (np.nan, np.inf):
+        pos[17, 1] = bad
+        with pytest.raises(ValueError, match="finite"):
+            sensing.grid_pairs(pos, 1.65)
+    for few in (np.zeros((0, 2)), np.zeros((1, 2))):
+        assert all(len(a) == 0 for a in sensing.grid_pairs(few, 1.0))
