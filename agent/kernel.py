@@ -136,10 +136,14 @@ def _add_forces(force, owner, K, diff, dist, tanh_q, k, part):
     """Add edges k.. of ``owner`` to ``force``: K tanh(q) diff / |diff| (0 for coincident points); the next k.
 
     BLOCK edges at a time: their terms in SIMD lanes into ``part`` (2, BLOCK), then added
-    to their owners' sums one by one, in edge order.
+    to their owners' sums one by one, in edge order. An owner's sum stays in a register
+    while its edges follow one another (they do: sorted by owner), not stored and loaded
+    again for each edge; the same additions in the same order.
     """
     total, sums, flat = len(owner), force.reshape(-1), diff.reshape(-1)
     px, py = part[0], part[1]
+    o = -1
+    sx = sy = 0.0
     for start in range(0, total, BLOCK):
         m = min(BLOCK, total - start)
         e = k + start
@@ -150,9 +154,15 @@ def _add_forces(force, owner, K, diff, dist, tanh_q, k, part):
             py[i] = vec[2 * i + 1] * s
         rows = owner[start: start + m]
         for i in range(m):
-            o = 2 * rows[i]
-            sums[o] += px[i]
-            sums[o + 1] += py[i]
+            if rows[i] != o:
+                if o >= 0:
+                    sums[2 * o], sums[2 * o + 1] = sx, sy
+                o = rows[i]
+                sx, sy = sums[2 * o], sums[2 * o + 1]
+            sx += px[i]
+            sy += py[i]
+    if o >= 0:
+        sums[2 * o], sums[2 * o + 1] = sx, sy
     return k + total
 
 

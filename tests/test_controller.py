@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
-from formation.agent.controller import (ControllerConfig, ControllerState, control_step, estimate_heading,
-                                        wrap_angle)
+from formation.agent.controller import (FLAGS, MEMORY, OUTPUTS, ControllerConfig, ControllerState, control_step,
+                                        estimate_heading, wrap_angle)
 from formation.plant.world import World
 
 from conftest import make_scenario
@@ -85,3 +88,27 @@ def test_controller_uses_eq13_and_eq14() -> None:
     assert np.allclose(out.u, u) and np.allclose(out.e, e) and np.allclose(out.tau, tau)
     L = sc.robot.wheel_base
     assert np.allclose(out.f1, (u + tau / L) / 2) and np.allclose(out.f2, (u - tau / L) / 2)
+
+
+@settings(max_examples=100, deadline=None)
+@given(data=st.data(), b=st.integers(1, 12), n=st.integers(0, 80))
+def test_the_kernels_force_sums_are_numpys_in_edge_order_for_owners_in_any_order(kernel, data, b: int,
+                                                                                  n: int) -> None:
+    """agent.kernel.control's F: each edge's K tanh(q) diff / |diff| (0 where |diff| = 0) summed per owner in edge
+    order from +0, as numpy.bincount sums them, also where an owner's edges do not follow one another (the kernel
+    keeps a sum in a register while they do)."""
+    owner = np.array(data.draw(st.lists(st.integers(0, b - 1), min_size=n, max_size=n)), dtype=np.intp)
+    real = st.floats(-1e3, 1e3)
+    diff = data.draw(hnp.arrays(np.float64, (n, 2), elements=real))
+    if n and data.draw(st.booleans()):
+        diff[: n // 3] = 0.0  # coincident points
+    K, t = (data.draw(hnp.arrays(np.float64, n, elements=real)) for _ in range(2))
+    dist = np.hypot(diff[:, 0], diff[:, 1])
+    s = np.where(dist > 0.0, t * K / np.where(dist > 0.0, dist, 1.0), 0.0)
+    want = np.stack([np.bincount(owner, diff[:, c] * s, minlength=b) for c in range(2)], axis=1)
+    state, none, gains = np.zeros((b, 5)), np.zeros(0, dtype=np.intp), np.ones((26, b))
+    force, out, flags = np.empty((b, 2)), np.empty((OUTPUTS, b)), np.empty((FLAGS, b), dtype=bool)
+    mem, tracking = np.zeros((MEMORY, b)), np.zeros(b, dtype=bool)
+    kernel.control(state, owner, K, none, np.zeros(0), none, np.zeros(0), np.ascontiguousarray(diff), dist, t, mem,
+                   tracking, gains, False, False, False, False, 0.005, force, out, flags)
+    assert force.tobytes() == want.tobytes()
