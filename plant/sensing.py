@@ -34,7 +34,8 @@ def close_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
         return empty, empty
     if n <= DENSE_LIMIT or not math.isfinite(radius):
         return _pairs_within(_distances(pos), radius)
-    return _tree_pairs(pos, radius)
+    i, j, _ = grid_pairs(pos, radius)
+    return i, j
 
 
 def _distances(pos: FloatArray) -> FloatArray:
@@ -52,18 +53,12 @@ def _pairs_within(dist: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     return (dist <= radius).nonzero()
 
 
-def _tree_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
-    """Ordered pairs (i, j), i != j, with dx^2 + dy^2 <= radius^2, sorted by (i, j): from a grid of cells
-    (:func:`grid_pairs`), or from scipy's k-d tree where the robots are too spread out for one."""
-    pairs = grid_pairs(pos, radius)
-    return pairs[0], pairs[1]
-
-
 def grid_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray, FloatArray]:
-    """:func:`_tree_pairs` with each pair's dx^2 + dy^2 (those of :func:`_squared_distances`, bit for bit).
+    """Ordered pairs (i, j), i != j, with dx^2 + dy^2 <= radius^2, sorted by (i, j), and each pair's dx^2 + dy^2
+    (those of :func:`_squared_distances`, bit for bit): :func:`close_pairs` above DENSE_LIMIT robots.
 
     The robots in square cells a little wider than ``radius``, so that a pair within it is in one
-    cell or two that touch: plant.kernel's grid_cells, grid_count and grid_fill, 5-8 times faster
+    cell or two that touch: plant.kernel's grid_cells, grid_count and grid_fill, 2-4 times faster
     than the k-d tree for a lattice (docs/bench.md, issue 19 eleventh session). Robots spread over
     more than GRID_CELLS cells per robot (or positions that are not finite) go to the k-d tree.
     """
@@ -208,14 +203,14 @@ class _Candidates:
 class NeighbourSearch:
     """:func:`close_pairs` for a fleet that moves a little each step: a Verlet list.
 
-    Above DENSE_LIMIT robots a k-d tree lists the candidate pairs within ``radius + skin``
-    once, sorted, and the tree is rebuilt when some robot has moved more than ``skin / 2``
+    Above DENSE_LIMIT robots :func:`grid_pairs` lists the candidate pairs within ``radius +
+    skin`` once, sorted, and they are listed again when some robot has moved more than ``skin / 2``
     since, so no pair within ``radius`` can be missing. While no robot has moved more than
     ``m`` since the rebuild, no pair's distance has changed by more than ``2 m``: only the
     pairs whose distance at the rebuild was within ``2 m`` of the reach can have crossed it,
     and only theirs are checked (they are kept in bands of that distance, so the check
     starts with a few pairs after each rebuild and grows as the robots move). Pairs are
-    those with dx^2 + dy^2 <= r^2, the k-d tree's test. While the pairs within a reach stay
+    those with dx^2 + dy^2 <= r^2, grid_pairs' test. While the pairs within a reach stay
     the same, :meth:`within` returns the same arrays, so that per-edge constants computed
     from them can be kept (agent.controller). :meth:`part` answers for some robots' rows
     alone (their candidates are a slice: sorted by owner), so that parts of a fleet can be
@@ -234,10 +229,10 @@ class NeighbourSearch:
         self._dense: tuple[bytes, FloatArray] | None = None  # a small fleet's positions (bytes) and distances
 
     def update(self, pos: FloatArray) -> bool:
-        """Make the candidates valid for ``pos``; True if the tree was (re)built."""
+        """Make the candidates valid for ``pos``; True if they were listed (again)."""
         if self._ref is not None and self._ref.shape == pos.shape and len(pos):
             moved2 = _kernel().moved_sq(pos, self._ref)  # max over robots of dx^2 + dy^2 (NaN if any is)
-            # 0.49, not 0.5: room for rounding in the tree's own distance test.
+            # 0.49, not 0.5: room for rounding in grid_pairs' own distance test.
             if moved2 <= (0.49 * self.skin) ** 2:
                 self._moved = moved2 ** 0.5
                 return False

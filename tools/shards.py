@@ -31,9 +31,10 @@ from ..plant.world import World
 # Robots per shard below which another thread costs more than it takes (docs/bench.md: a 1,000-robot lattice
 # ran 25 % slower in two shards, 2,000 robots 14 % faster).
 MIN_SHARD_ROBOTS = 1000
-# Robots a thread steps at a time: 5,000 robots' edges of a step (sensing, the edge errors, tanh, the law, the
-# drivers) fit a core's L2 cache, and a 100,000-robot lattice ran 9-25 % faster in shards of 5,000 than in one per
-# thread (2,500: 5 % slower than 5,000, from each shard's Python; docs/bench.md, issue 19 eleventh session).
+# Robots a thread steps at a time, so that their edges stay in the cache from one pass of the step to the next: a
+# 100,000-robot lattice ran up to 25 % faster in shards of 5,000 than in one a thread while the machine was
+# contended, as fast while it was quiet; in shards of 2,500 about 4 % slower than of 5,000, from each shard's Python
+# (docs/bench.md, issue 19 eleventh session).
 SHARD_ROBOTS = 5000
 MAX_THREADS = 256  # more shards than any machine has cores would only cost hand-offs (and threads)
 
