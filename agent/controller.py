@@ -61,7 +61,7 @@ _tanh_of_every_edge = _numpy_tanh_is_cheap()  # control_step: np.tanh of all edg
 # 0-d array operands: no conversion of a Python float at every call (one of the costs of a batch of one)
 _PI = np.array(np.pi)
 _TWO_PI = np.array(2.0 * np.pi)
-_contiguous = np.ascontiguousarray  # what the edge kernels take (agent.kernel: C-contiguous arrays only)
+_contiguous = np.ascontiguousarray  # what the kernels take (agent.kernel: C-contiguous arrays only, unchecked)
 
 
 def wrap_angle(a: FloatArray) -> FloatArray:
@@ -383,8 +383,8 @@ def control_step(cfg: ControllerConfig, mem: ControllerState,
         np.tanh(q, out=q)
     force, out, flags = np.empty((b, 2)), np.empty((OUTPUTS, b)), np.empty((FLAGS, b), dtype=bool)
     k.control(state, nb_owner, edges.K, dv.lead, dv.lead_K, ob_owner, edges.ob_K, diff, dist, q,
-              mem.values, mem.tracking, dv.gains, cfg.use_ddphi, dv.translation_first, cfg.use_safety, cfg.use_escape,
-              cfg.dt, force, out, flags)
+              _contiguous(mem.values), _contiguous(mem.tracking), dv.gains, cfg.use_ddphi, dv.translation_first,
+              cfg.use_safety, cfg.use_escape, cfg.dt, force, out, flags)
     return _output(force, out, flags)
 
 
@@ -407,7 +407,7 @@ def estimate_heading(cfg: ControllerConfig, mem: ControllerState, force: FloatAr
     state[:, THETA] = theta
     out, flags = np.empty((OUTPUTS, b)), np.empty((FLAGS, b), dtype=bool)
     dv = cfg.derived
-    load_kernel().law(state, np.ascontiguousarray(force, dtype=float), mem.values, mem.tracking, dv.gains,
-                      cfg.use_ddphi, dv.translation_first, cfg.dt, out, flags)
+    load_kernel().law(state, _contiguous(force, dtype=float), _contiguous(mem.values), _contiguous(mem.tracking),
+                      dv.gains, cfg.use_ddphi, dv.translation_first, cfg.dt, out, flags)
     o, mem = _output(np.asarray(force), out, flags)
     return o.phi, o.phi_held, o.dphi, o.ddphi, mem

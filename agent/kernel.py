@@ -28,7 +28,7 @@ from .trig import atan2_into, sincos, sincos_into
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
-BLOCK = 256  # robots whose heading angles go through one vectorized pass (agent.trig) before their law
+BLOCK = 256  # robots whose law runs as one block (_law), edges whose force terms are formed at once (_add_forces)
 MIN_GAP = 1e-3  # m: the safety repulsion's gap never counts as less (at and past contact: its largest push)
 
 
@@ -39,6 +39,7 @@ _I1 = types.Array(types.intp, 1, "A", readonly=True)
 _B1 = types.Array(types.boolean, 1, "A", readonly=True)
 _OF1, _OF2 = types.Array(types.float64, 1, "A"), types.Array(types.float64, 2, "A")
 _OB1, _OB2 = types.Array(types.boolean, 1, "A"), types.Array(types.boolean, 2, "A")
+_CB1, _OCB2 = types.Array(types.boolean, 1, "C", readonly=True), types.Array(types.boolean, 2, "C")
 # The edge passes' arrays are C-contiguous (every caller's are): numba vectorizes no loop over an any-layout array.
 _C1, _C2 = types.Array(types.float64, 1, "C", readonly=True), types.Array(types.float64, 2, "C", readonly=True)
 _CI1 = types.Array(types.intp, 1, "C", readonly=True)
@@ -88,12 +89,11 @@ def _wheels(u: float, tau: float, L: float, lim: float, translation_first: bool)
     t = tau / L
     w1 = (u + t) * 0.5
     w2 = (u - t) * 0.5
-    saturated = abs(w1) > lim or abs(w2) > lim
-    if translation_first:
-        u, tau = _translation_first(u, tau, L, lim)
-        t = tau / L
-        w1 = (u + t) * 0.5
-        w2 = (u - t) * 0.5
+    saturated = (abs(w1) > lim) | (abs(w2) > lim)
+    u_c, tau_c = _translation_first(u, tau, L, lim)  # selected, not branched on: the law's loop runs in SIMD lanes
+    t_c = tau_c / L
+    w1 = (u_c + t_c) * 0.5 if translation_first else w1
+    w2 = (u_c - t_c) * 0.5 if translation_first else w2
     # In translation_first, rounding may leave a wheel an ulp above the limit: clipped as in "clip".
     return _minimum(_maximum(w1, -lim), lim), _minimum(_maximum(w2, -lim), lim), saturated
 
@@ -166,49 +166,115 @@ def _add_forces(force, owner, K, diff, dist, tanh_q, k, part):
     return k + total
 
 
+# Rows of the law's block (_law): a block of BLOCK robots' inputs, intermediates and results, all in one array.
+_FX, _FY, _ANGLE, _THETA, _SIN, _COS, _V, _OMEGA, _E, _TURN, _PHI, _HELD, _TRACKED, _DPHI0, _DDPHI0 = range(15)
+_GAINS = (HOLD, DPHI_ALPHA, NEG_DPHI_LIMIT, DPHI_LIMIT, DDPHI_ALPHA, NEG_DDPHI_LIMIT, DDPHI_LIMIT, K_V, INERTIA,
+          NEG_K_P, K_D, WHEEL_BASE, LIMIT)  # the gains rows the law reads, copied into the block's rows _HOLD ...
+_G = 15
+(_HOLD, _DPHI_ALPHA, _NEG_DPHI_LIMIT, _DPHI_LIMIT, _DDPHI_ALPHA, _NEG_DDPHI_LIMIT, _DDPHI_LIMIT, _K_V, _INERTIA,
+ _NEG_K_P, _K_D, _WHEEL_BASE, _LIMIT) = range(_G, _G + len(_GAINS))
+_DPHI, _DDPHI, _U, _TAU, _W1, _W2, _SATURATED = range(_G + len(_GAINS), _G + len(_GAINS) + 7)
+_ROWS = _SATURATED + 1
+_MEMORY, _REMEMBERED = (PHI, DPHI, DDPHI), (_PHI, _DPHI0, _DDPHI0)  # the memory's rows, and the block's
+_OUTS, _RESULTS = (PHI, DPHI, DDPHI, E, U, TAU, F1, F2), (_PHI, _DPHI, _DDPHI, _E, _U, _TAU, _W1, _W2)
+_FOUR_PI = 4.0 * math.pi
+
+
 @njit(inline="always")
+def _wrap_near(a: float) -> float:
+    """_wrap where |pi - a| < 4 pi, without a branch: fmod(x, 2 pi) is x - 2 pi or x + 2 pi there, exactly
+    (Sterbenz: x within a factor of two of 2 pi), so the same bits; elsewhere (and NaN) the law calls _wrap."""
+    x = _PI - a
+    m = x if abs(x) < _TWO_PI else (x - _TWO_PI if x > 0.0 else x + _TWO_PI)
+    m = (m + _TWO_PI if m < 0.0 else m) if m != 0.0 else 0.0
+    return _PI - m
+
+
+@njit(nogil=True, error_model="numpy")  # its own function, not inlined: numba's inlining of a loop slowed it 2x
 def _law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, dt, out, flags):
     """Every robot's heading estimate, Eq. 13-14 and wheel forces, from its synthesized force.
 
     Below the hold force the angle of F is noise: phi is held (the heading where none was
     known yet) and its derivatives restart at zero; dphi and ddphi are low-passed, clipped
-    differences (issue 1's gating, NOTES.md). The loop over the robots is here, not in the
-    callers: numba's code for this body inlined once per robot took 2.3x the time. The angles
-    of F and the sines and cosines of theta of BLOCK robots come first, in vectorized passes
-    (agent.trig).
+    differences (issue 1's gating, NOTES.md). BLOCK robots at a time, in SIMD lanes: their
+    inputs and gains copied into one block array, the angles of F and the sines and cosines
+    of theta in vectorized passes (agent.trig), then phi and the angle errors, then the rest
+    of the law, each a loop over that one array (over a few dozen arrays LLVM would need a
+    run-time overlap check for each pair, and leaves such a loop scalar: 2.2x the time), and
+    the results copied out. The options selected rather than branched on; the angles whose
+    wrap needs fmod (|pi - a| >= 4 pi, NaN) wrapped again by _wrap. The same bits as the
+    scalar loop it replaced (tests/test_control_reference.py).
     """
     b = len(state)
-    block = np.empty((6, BLOCK))  # F's x, y and angle, theta and its sine and cosine: contiguous, for SIMD
-    fx_, fy_, angle, theta_, theta_sin, theta_cos = block[0], block[1], block[2], block[3], block[4], block[5]
-    for start in range(0, b, BLOCK):
-        m = min(BLOCK, b - start)
-        for k in range(m):
-            fx_[k], fy_[k], theta_[k] = force[start + k, 0], force[start + k, 1], state[start + k, 2]
-        atan2_into(fy_[:m], fx_[:m], angle)
-        sincos_into(theta_[:m], theta_sin, theta_cos)
+    blk = np.empty(_ROWS * BLOCK)
+    st, fo = state.reshape(-1), force.reshape(-1)
+    B = BLOCK
+    for start in range(0, b, B):
+        m = min(B, b - start)
+        end = start + m
         for k in range(m):
             j = start + k
-            fx, fy, theta = fx_[k], fy_[k], theta_[k]
-            held = math.sqrt(fx * fx + fy * fy) < gains[HOLD, j]
-            last_phi = mem[PHI, j]
+            blk[_FX * B + k], blk[_FY * B + k] = fo[2 * j], fo[2 * j + 1]
+            blk[_THETA * B + k], blk[_V * B + k], blk[_OMEGA * B + k] = st[5 * j + 2], st[5 * j + 3], st[5 * j + 4]
+        atan2_into(blk[_FY * B: _FY * B + m], blk[_FX * B: _FX * B + m], blk[_ANGLE * B: _ANGLE * B + B])
+        sincos_into(blk[_THETA * B: _THETA * B + m], blk[_SIN * B: _SIN * B + B], blk[_COS * B: _COS * B + B])
+        # Rows copied by index (_MEMORY, _GAINS, _OUTS): over a tuple of (row, array) pairs, or as slice
+        # assignments, the copies took a third of the law's time.
+        for r in range(len(_MEMORY)):
+            src, row = mem[_MEMORY[r], start: end], _REMEMBERED[r]
+            for k in range(m):
+                blk[row * B + k] = src[k]
+        for r in range(len(_GAINS)):
+            src = gains[_GAINS[r], start: end]
+            for k in range(m):
+                blk[(_G + r) * B + k] = src[k]
+        tracked = mem_tracking[start: end]
+        for k in range(m):
+            blk[_TRACKED * B + k] = 1.0 if tracked[k] else 0.0
+        far = 0  # counted, not branched on: a branch would keep the loop scalar
+        for k in range(m):
+            fx, fy, theta = blk[_FX * B + k], blk[_FY * B + k], blk[_THETA * B + k]
+            held = math.sqrt(fx * fx + fy * fy) < blk[_HOLD * B + k]
+            last_phi = blk[_PHI * B + k]
             fallback = theta if last_phi != last_phi else last_phi
-            phi = fallback if held else angle[k]
-            continuing = not held and mem_tracking[j]
-            e = _wrap(theta - phi)
-            last = mem[DPHI, j]
-            dphi = last + gains[DPHI_ALPHA, j] * (_wrap(phi - fallback) / dt - last) if continuing else 0.0
-            dphi = _minimum(_maximum(dphi, gains[NEG_DPHI_LIMIT, j]), gains[DPHI_LIMIT, j])
-            ddphi = 0.0
-            if use_ddphi:
-                last_dd = mem[DDPHI, j]
-                ddphi = last_dd + gains[DDPHI_ALPHA, j] * ((dphi - last) / dt - last_dd) if continuing else 0.0
-                ddphi = _minimum(_maximum(ddphi, gains[NEG_DDPHI_LIMIT, j]), gains[DDPHI_LIMIT, j])
-            u = fx * theta_cos[k] + fy * theta_sin[k] - gains[K_V, j] * state[j, 3]
-            tau = gains[INERTIA, j] * (gains[NEG_K_P, j] * e - gains[K_D, j] * (state[j, 4] - dphi) + ddphi)
-            f1, f2, saturated = _wheels(u, tau, gains[WHEEL_BASE, j], gains[LIMIT, j], translation_first)
-            out[PHI, j], out[DPHI, j], out[DDPHI, j], out[E, j] = phi, dphi, ddphi, e
-            out[U, j], out[TAU, j], out[F1, j], out[F2, j] = u, tau, f1, f2
-            flags[HELD, j], flags[SATURATED, j], flags[TRACKING, j] = held, saturated, not held
+            phi = fallback if held else blk[_ANGLE * B + k]
+            blk[_E * B + k] = _wrap_near(theta - phi)
+            blk[_TURN * B + k] = _wrap_near(phi - fallback)
+            far += 0 if (abs(_PI - (theta - phi)) < _FOUR_PI and abs(_PI - (phi - fallback)) < _FOUR_PI) else 1
+            blk[_PHI * B + k], blk[_ANGLE * B + k], blk[_HELD * B + k] = phi, fallback, 1.0 if held else 0.0
+        if far:
+            for k in range(m):
+                blk[_E * B + k] = _wrap(blk[_THETA * B + k] - blk[_PHI * B + k])
+                blk[_TURN * B + k] = _wrap(blk[_PHI * B + k] - blk[_ANGLE * B + k])
+        for k in range(m):
+            held = blk[_HELD * B + k] != 0.0
+            continuing = (not held) & (blk[_TRACKED * B + k] != 0.0)
+            e, last = blk[_E * B + k], blk[_DPHI0 * B + k]
+            dphi = last + blk[_DPHI_ALPHA * B + k] * (blk[_TURN * B + k] / dt - last)
+            dphi = _minimum(_maximum(dphi if continuing else 0.0, blk[_NEG_DPHI_LIMIT * B + k]),
+                            blk[_DPHI_LIMIT * B + k])
+            last_dd = blk[_DDPHI0 * B + k]
+            ddphi = last_dd + blk[_DDPHI_ALPHA * B + k] * ((dphi - last) / dt - last_dd)
+            ddphi = _minimum(_maximum(ddphi if continuing else 0.0, blk[_NEG_DDPHI_LIMIT * B + k]),
+                             blk[_DDPHI_LIMIT * B + k])
+            ddphi = ddphi if use_ddphi else 0.0
+            u = (blk[_FX * B + k] * blk[_COS * B + k] + blk[_FY * B + k] * blk[_SIN * B + k]
+                 - blk[_K_V * B + k] * blk[_V * B + k])
+            tau = blk[_INERTIA * B + k] * (blk[_NEG_K_P * B + k] * e - blk[_K_D * B + k] * (
+                blk[_OMEGA * B + k] - dphi) + ddphi)
+            f1, f2, saturated = _wheels(u, tau, blk[_WHEEL_BASE * B + k], blk[_LIMIT * B + k], translation_first)
+            blk[_DPHI * B + k], blk[_DDPHI * B + k], blk[_U * B + k], blk[_TAU * B + k] = dphi, ddphi, u, tau
+            blk[_W1 * B + k], blk[_W2 * B + k], blk[_SATURATED * B + k] = f1, f2, 1.0 if saturated else 0.0
+        for r in range(len(_OUTS)):
+            dst, row = out[_OUTS[r], start: end], _RESULTS[r]
+            for k in range(m):
+                dst[k] = blk[row * B + k]
+        held_, saturated_, tracking_ = (flags[HELD, start: end], flags[SATURATED, start: end],
+                                        flags[TRACKING, start: end])
+        for k in range(m):
+            held_[k] = blk[_HELD * B + k] != 0.0
+            tracking_[k] = blk[_HELD * B + k] == 0.0
+            saturated_[k] = blk[_SATURATED * B + k] != 0.0
 
 
 @njit(inline="always")
@@ -386,11 +452,11 @@ def translation_first(u, tau, wheel_base, limit, u_c, tau_c):
 # The entry points and the one set of argument types each is compiled for (agent.compiled).
 SIGNATURES = {
     "edge_errors": _sig(_C2, _CI1, _C2, _C1, _CI1, _C2, _C1, _CI1, _C2, _C1, _OC2, _OC1, _OC1),
-    "control": _sig(_F2, _CI1, _C1, _CI1, _C1, _CI1, _C1, _C2, _C1, _C1, _F2, _B1, _F2, _BOOL, _BOOL, _BOOL, _BOOL,
-                    _FLOAT, _OC2, _OF2, _OB2),
+    "control": _sig(_C2, _CI1, _C1, _CI1, _C1, _CI1, _C1, _C2, _C1, _C1, _C2, _CB1, _C2, _BOOL, _BOOL, _BOOL, _BOOL,
+                    _FLOAT, _OC2, _OC2, _OCB2),
     "pick_linked": types.intp(_F1, _F1, _F1, _F1, _OF1),
     "put_linked": _sig(_OF1, _F1, _F1, _F1, _F1),
-    "law": _sig(_F2, _F2, _F2, _B1, _F2, _BOOL, _BOOL, _FLOAT, _OF2, _OB2),
+    "law": _sig(_C2, _C2, _C2, _CB1, _C2, _BOOL, _BOOL, _FLOAT, _OC2, _OCB2),
     "take_two": _sig(_C1, _C1, _CI1, _OC1, _OC1),
     "wheels": _sig(_F1, _F1, _F1, _F1, _BOOL, _OF1, _OF1, _OB1),
     "translation_first": _sig(_F1, _F1, _F1, _F1, _OF1, _OF1),

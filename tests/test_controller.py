@@ -104,8 +104,9 @@ def test_the_kernels_force_sums_are_numpys_in_edge_order_for_owners_in_any_order
         diff[: n // 3] = 0.0  # coincident points
     K, t = (data.draw(hnp.arrays(np.float64, n, elements=real)) for _ in range(2))
     dist = np.hypot(diff[:, 0], diff[:, 1])
-    s = np.where(dist > 0.0, t * K / np.where(dist > 0.0, dist, 1.0), 0.0)
-    want = np.stack([np.bincount(owner, diff[:, c] * s, minlength=b) for c in range(2)], axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):  # the kernel's quotients overflow as numpy's do
+        s = np.where(dist > 0.0, t * K / np.where(dist > 0.0, dist, 1.0), 0.0)
+        want = np.stack([np.bincount(owner, diff[:, c] * s, minlength=b) for c in range(2)], axis=1)
     state, none, gains = np.zeros((b, 5)), np.zeros(0, dtype=np.intp), np.ones((26, b))
     force, out, flags = np.empty((b, 2)), np.empty((OUTPUTS, b)), np.empty((FLAGS, b), dtype=bool)
     mem, tracking = np.zeros((MEMORY, b)), np.zeros(b, dtype=bool)

@@ -106,11 +106,14 @@ def test_no_robot_and_one_robot_without_neighbours(kernel, n: int) -> None:
 @settings(max_examples=100, deadline=None)
 @given(data=st.data(), n=st.integers(1, 20))
 def test_the_kernels_wrap_is_numpys_for_any_heading(kernel, data, n: int) -> None:
-    """e = wrap(theta - phi) of the law (agent.kernel._wrap, fmod skipped where |x| < 2 pi) against wrap_angle."""
+    """e = wrap(theta - phi) of the law against wrap_angle: agent.kernel._wrap_near where |pi - (theta - phi)| < 4 pi
+    (fmod as x -+ 2 pi), _wrap (fmod skipped where |x| < 2 pi) beyond, both in one block of robots."""
     sc = make_scenario("lattice", formation={"lattice": {"spacing": 1.0, "kind": "square", "count": n}})
     cfg = ControllerConfig.from_scenario(sc)
-    angles = st.one_of(st.floats(-1e6, 1e6), st.sampled_from([0.0, -0.0, np.pi, -np.pi, 2 * np.pi, -2 * np.pi,
-                                                             3 * np.pi, np.nextafter(2 * np.pi, 0), np.inf, np.nan]))
+    edges = [k * np.pi + d for k in (-5, -4, -3, -2, -1, 1, 2, 3, 4, 5) for d in (0.0, 1e-15, -1e-15, 1e-9, -1e-9)]
+    angles = st.one_of(st.floats(-1e6, 1e6), st.floats(-20.0, 20.0), st.sampled_from(
+        [0.0, -0.0, np.pi, -np.pi, 2 * np.pi, -2 * np.pi, 3 * np.pi, np.nextafter(2 * np.pi, 0),
+         np.nextafter(4 * np.pi, 0), np.nextafter(-4 * np.pi, 0), np.inf, np.nan, *edges]))
     state = np.zeros((n, 5))
     state[:, 2] = data.draw(hnp.arrays(np.float64, n, elements=angles))
     force = data.draw(hnp.arrays(np.float64, (n, 2), elements=st.floats(-5, 5)))
