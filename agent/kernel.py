@@ -200,8 +200,8 @@ def _law(state, force, mem, mem_tracking, gains, use_ddphi, translation_first, d
     inputs and gains copied into one block array, the angles of F and the sines and cosines
     of theta in vectorized passes (agent.trig), then phi and the angle errors, then the rest
     of the law, each a loop over that one array (over a few dozen arrays LLVM would need a
-    run-time overlap check for each pair, and leaves such a loop scalar: 2.2x the time), and
-    the results copied out. The options selected rather than branched on; the angles whose
+    run-time overlap check for each pair, and left such a test loop scalar: 2.3x the time),
+    and the results copied out. The options selected rather than branched on; the angles whose
     wrap needs fmod (|pi - a| >= 4 pi, NaN) wrapped again by _wrap. The same bits as the
     scalar loop it replaced (tests/test_control_reference.py).
     """
