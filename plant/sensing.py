@@ -13,6 +13,7 @@ from ..agent.potential import FloatArray, IntArray
 
 DENSE_LIMIT = 64  # below this many robots all pairs are cheaper than a k-d tree
 GRID_CELLS = 4  # cells per robot up to which grid_pairs bins the robots (beyond, a k-d tree: no empty cells to scan)
+GRID_SIDE = 2 ** 22  # cells a side up to which the grid's rounding is covered (grid_pairs); beyond, the k-d tree
 SKIN = 0.1  # share of the radius added to the cached candidate pairs of NeighbourSearch
 BANDS = 8  # bands of distance from the reach the candidates are kept in (NeighbourSearch)
 _NONE = np.zeros(0, dtype=bool)
@@ -68,10 +69,13 @@ def grid_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray, Floa
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty, np.zeros(0)
     x0, y0 = float(x.min()), float(y.min())
-    width = radius * (1.0 + 1e-9)  # rounding in the cell of x - x0 is ~1e-16 of it: no pair within radius spans 3
+    # Cells 1e-8 wider than the radius. A robot's cell coordinate (x - x0) / width is off by up to ~3.3e-16 of it:
+    # up to GRID_SIDE cells a side, two robots' by less than 3e-9 of a cell together, so no pair within the radius
+    # (at most 1 - 1e-8 cells apart) falls 2 cells apart.
+    width = radius * (1.0 + 1e-8)
     if 0.0 < width < math.inf:
         span_x, span_y = (float(x.max()) - x0) / width, (float(y.max()) - y0) / width  # NaN or inf if a robot is
-        if (span_x + 1.0) * (span_y + 1.0) <= GRID_CELLS * n + 64:  # never so for NaN
+        if (span_x + 1.0) * (span_y + 1.0) <= GRID_CELLS * n + 64 and max(span_x, span_y) < GRID_SIDE:  # not NaN
             ncx, ncy = int(span_x) + 1, int(span_y) + 1
             return _grid(x, y, x0, y0, 1.0 / width, ncx, ncy, radius * radius)
     i, j = _kd_tree_pairs(pos, radius)

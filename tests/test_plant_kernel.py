@@ -295,6 +295,10 @@ def test_grid_pairs_of_a_lattice_and_the_fleets_the_grid_leaves_to_the_tree(kern
         m.setattr(sensing, "_kd_tree_pairs", None)  # the grid's own answer
         got = sensing.grid_pairs(pos, 1.65)
     assert all(_bits(a) == _bits(b) for a, b in zip(got, want)) and len(got[0]) > 7 * 3000
+    with monkeypatch.context() as m:  # more cells a side than the grid's rounding margin covers: the tree's
+        m.setattr(sensing, "GRID_SIDE", 20)
+        m.setattr(sensing, "_grid", None)
+        assert all(_bits(a) == _bits(b) for a, b in zip(sensing.grid_pairs(pos, 1.65), want))
     sparse = rng.uniform(-1e9, 1e9, size=(300, 2))
     sparse[1] = sparse[0] + 0.5
     assert [a.tolist() for a in sensing.grid_pairs(sparse, 1.0)[:2]] == [[0, 1], [1, 0]]
