@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import fcntl
 import signal
@@ -17,6 +18,22 @@ from formation.bus.scenario import Scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
+
+
+@contextlib.contextmanager
+def cache_lock(directory: Path) -> Iterator[Path]:
+    """``directory`` (made if missing) held by this process alone, for filling a cache the workers share.
+
+    Without it two xdist workers that found a cold cache filled it at once, and one removed the
+    download the other was unpacking (a fresh machine's CI run: four errors in test_foxglove_app).
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    with open(directory / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield directory
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def scenario_data(name: str) -> dict:

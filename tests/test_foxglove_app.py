@@ -24,7 +24,7 @@ from mcap.reader import make_reader
 
 from formation.tools.cli import main
 
-from conftest import ROOT, SCENARIOS
+from conftest import ROOT, SCENARIOS, cache_lock
 
 STUDIO = "@foxglove/studio-base@1.48.0"
 BASE64 = "@protobufjs/base64@1.1.2"
@@ -45,16 +45,15 @@ def _npm(args: list[str], cwd: Path) -> None:
         _unavailable(f"npm {' '.join(args)} failed: {(r.stdout + r.stderr)[-500:]}")
 
 
-@pytest.fixture(scope="module")
-def parser() -> tuple[Path, Path]:
-    """(the chunk holding the app's parser, a directory whose node_modules has @protobufjs/base64), cached."""
-    if shutil.which("node") is None or shutil.which("npm") is None:
-        _unavailable("no node or npm")
-    cache = Path(os.environ.get("FORMATION_CACHE_DIR") or Path.home() / ".cache" / "formation") / "foxglove-app"
-    cache.mkdir(parents=True, exist_ok=True)
-    chunks = [p for p in sorted((cache / "studio").glob("package/assets/*.js")) if p.stat().st_size < 1_000_000]
-    found = [p for p in chunks if CHUNK_MARK in p.read_text(errors="replace")]
-    if not found:
+def _studio_chunk(cache: Path) -> Path:
+    """The app's chunk with the parser, unpacked from STUDIO's package into ``cache`` if it is not there yet."""
+    def found() -> list[Path]:
+        chunks = [p for p in sorted((cache / "studio").glob("package/assets/*.js")) if p.stat().st_size < 1_000_000]
+        return [p for p in chunks if CHUNK_MARK in p.read_text(errors="replace")]
+
+    if not found():
+        for old in cache.glob("foxglove-studio-base-*.tgz"):  # an interrupted earlier fill's
+            old.unlink()
         _npm(["pack", STUDIO, "--pack-destination", str(cache)], cache)
         tgz = next(cache.glob("foxglove-studio-base-*.tgz"))
         with tarfile.open(tgz) as t:
@@ -62,16 +61,25 @@ def parser() -> tuple[Path, Path]:
                        and m.size < 1_000_000]
             t.extractall(cache / "studio", members=members, filter="data")
         tgz.unlink()
-        chunks = sorted((cache / "studio").glob("package/assets/*.js"))
-        found = [p for p in chunks if CHUNK_MARK in p.read_text(errors="replace")]
-    if not found:
+    chunks = found()
+    if not chunks:
         _unavailable(f"{STUDIO} has no chunk with the parser ({CHUNK_MARK!r})")
-    chunk = found[0]
-    mods = cache / "node"
-    if not (mods / "node_modules" / "@protobufjs" / "base64").exists():
-        mods.mkdir(exist_ok=True)
-        (mods / "package.json").write_text('{"name": "formation-foxglove-app-test", "private": true}\n')
-        _npm(["install", "--no-audit", "--no-fund", BASE64], mods)
+    return chunks[0]
+
+
+@pytest.fixture(scope="module")
+def parser() -> tuple[Path, Path]:
+    """(the chunk holding the app's parser, a directory whose node_modules has @protobufjs/base64), cached."""
+    if shutil.which("node") is None or shutil.which("npm") is None:
+        _unavailable("no node or npm")
+    cache = Path(os.environ.get("FORMATION_CACHE_DIR") or Path.home() / ".cache" / "formation") / "foxglove-app"
+    with cache_lock(cache):
+        chunk = _studio_chunk(cache)
+        mods = cache / "node"
+        if not (mods / "node_modules" / "@protobufjs" / "base64").exists():
+            mods.mkdir(exist_ok=True)
+            (mods / "package.json").write_text('{"name": "formation-foxglove-app-test", "private": true}\n')
+            _npm(["install", "--no-audit", "--no-fund", BASE64], mods)
     return chunk, mods
 
 

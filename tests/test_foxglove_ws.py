@@ -30,7 +30,7 @@ from formation.bus.recording import Recording
 from formation.tools.launch.launcher import free_port
 from formation.tools.foxglove.layout import foxglove_layout, layout_topics, leaves
 
-from conftest import ROOT, SCENARIOS
+from conftest import ROOT, SCENARIOS, cache_lock
 from test_foxglove_app import _check, _harness, _unavailable, parser  # noqa: F401 - parser is a fixture
 
 CLIENT = ROOT / "tests" / "foxglove_app" / "ws_client.js"
@@ -44,14 +44,14 @@ def ws_client() -> Path:
     if shutil.which("node") is None or shutil.which("npm") is None:
         _unavailable("no node or npm")
     mods = Path(os.environ.get("FORMATION_CACHE_DIR") or Path.home() / ".cache" / "formation") / "foxglove-ws"
-    if not (mods / "node_modules" / "@foxglove" / "ws-protocol").exists() or \
-            not (mods / "node_modules" / "ws").exists():
-        mods.mkdir(parents=True, exist_ok=True)
-        (mods / "package.json").write_text('{"name": "formation-foxglove-ws-test", "private": true}\n')
-        r = subprocess.run(["npm", "install", "--no-audit", "--no-fund", *PACKAGES], cwd=mods, capture_output=True,
-                           text=True, timeout=600)
-        if r.returncode != 0:
-            _unavailable(f"npm install {' '.join(PACKAGES)} failed: {(r.stdout + r.stderr)[-500:]}")
+    with cache_lock(mods):
+        if not (mods / "node_modules" / "@foxglove" / "ws-protocol").exists() or \
+                not (mods / "node_modules" / "ws").exists():
+            (mods / "package.json").write_text('{"name": "formation-foxglove-ws-test", "private": true}\n')
+            r = subprocess.run(["npm", "install", "--no-audit", "--no-fund", *PACKAGES], cwd=mods,
+                               capture_output=True, text=True, timeout=600)
+            if r.returncode != 0:
+                _unavailable(f"npm install {' '.join(PACKAGES)} failed: {(r.stdout + r.stderr)[-500:]}")
     return mods / "node_modules"
 
 
