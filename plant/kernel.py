@@ -46,7 +46,10 @@ def _rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
     into one contiguous block, their stage angles formed and their sines and cosines taken in
     one vectorized pass (agent.trig), then the stages summed; every loop over contiguous rows
     of one array runs in SIMD lanes (over the (N, 5) arrays themselves it did not: 13.3 us
-    against 8.1 for 1,000 robots).
+    against 8.1 for 1,000 robots). A block of m robots has its four stage angles m apart, so
+    that the pass takes only theirs: over the whole buffer it also took the sines of what the
+    rest held, uninitialised memory whose NaNs and huge values went to fmod (7 % of a 5-robot
+    plant's CPU).
     """
     half, full, sixth = 0.5 * dt, dt, dt / 6.0
     n = len(state)
@@ -65,10 +68,10 @@ def _rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
             alpha = (base[k] * (w1[k] - w2[k])) / inertia_[k]
             th, om = cols[2 * BLOCK + k], cols[4 * BLOCK + k]
             angle[k] = th
-            angle[BLOCK + k] = th + half * om
-            angle[2 * BLOCK + k] = th + half * (om + half * alpha)
-            angle[3 * BLOCK + k] = th + full * (om + half * alpha)
-        sincos_into(angle, sin, cos)
+            angle[m + k] = th + half * om
+            angle[2 * m + k] = th + half * (om + half * alpha)
+            angle[3 * m + k] = th + full * (om + half * alpha)
+        sincos_into(angle[:4 * m], sin, cos)
         new = dst[5 * start: 5 * (start + m)]
         for k in range(m):
             u = w1[k] + w2[k]
@@ -79,12 +82,12 @@ def _rk4(state, f1, f2, dt, mass, inertia, wheel_base, out):
             v2, om2 = v + half * a, om + half * alpha
             v3, om3 = v + half * a, om + half * alpha
             v4, om4 = v + full * a, om + full * alpha
-            dx = v * cos[k] + (v2 * cos[BLOCK + k]) * 2.0
-            dx = dx + (v3 * cos[2 * BLOCK + k]) * 2.0
-            dx = dx + v4 * cos[3 * BLOCK + k]
-            dy = v * sin[k] + (v2 * sin[BLOCK + k]) * 2.0
-            dy = dy + (v3 * sin[2 * BLOCK + k]) * 2.0
-            dy = dy + v4 * sin[3 * BLOCK + k]
+            dx = v * cos[k] + (v2 * cos[m + k]) * 2.0
+            dx = dx + (v3 * cos[2 * m + k]) * 2.0
+            dx = dx + v4 * cos[3 * m + k]
+            dy = v * sin[k] + (v2 * sin[m + k]) * 2.0
+            dy = dy + (v3 * sin[2 * m + k]) * 2.0
+            dy = dy + v4 * sin[3 * m + k]
             dth = ((om + om2 * 2.0) + om3 * 2.0) + om4
             dv = ((a + a * 2.0) + a * 2.0) + a
             dom = ((alpha + alpha * 2.0) + alpha * 2.0) + alpha
