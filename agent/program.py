@@ -13,7 +13,7 @@ import can
 import numpy as np
 
 from ..bus import schemas
-from ..bus.can_frames import WheelCommand, encode_command
+from ..bus.can_frames import command_frame
 from ..bus.scenario import Scenario
 from ..bus.wire import control_messages, perception_batch
 from .controller import ControlOutput, ControllerConfig, ControllerState, control_step, load_kernel
@@ -22,7 +22,7 @@ from .perception import PerceptionBatch
 
 def wheel_frame(node: int, f1: float, f2: float, step: int, alive: int, enable: bool) -> can.Message:
     """The WheelCommand frame an agent sends: forces in N, step and alive counter wrapped."""
-    return encode_command(WheelCommand(node=node, f1=f1, f2=f2, step=step % 65536, alive=alive, enable=enable))
+    return command_frame(node, f1, f2, step, alive, enable)
 
 
 @dataclass(slots=True)  # not frozen: made every step, and frozen fields cost 0.2 us each to set

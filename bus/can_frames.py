@@ -507,11 +507,6 @@ def _frame(kind: FrameKind, node: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=fid, data=frame, is_extended_id=False, dlc=DLC)
 
 
-def _encode(kind: FrameKind, node: int, values: dict[str, float | int]) -> can.Message:
-    # Callers have clipped and wrapped every value into its signal's range.
-    return _frame(kind, node, codec(kind).encode({**values, "Checksum": 0}))
-
-
 def _forces(f1: float, f2: float) -> tuple[float, float]:
     """Both forces clipped to +-FORCE_MAX, as Python floats (min(max(f, -top), top), its comparisons written out)."""
     if math.isnan(f1) or math.isnan(f2):
@@ -523,9 +518,23 @@ def _forces(f1: float, f2: float) -> tuple[float, float]:
 
 def encode_command(cmd: WheelCommand) -> can.Message:
     """The WheelCommand frame (forces clipped to +-FORCE_MAX, step mod 65536, alive mod 16); ValueError on NaN."""
-    f1, f2 = _forces(cmd.f1, cmd.f2)
-    values = {"F1": f1, "F2": f2, "Step": cmd.step % 65536, "Alive": cmd.alive % 16, "Enable": int(bool(cmd.enable))}
-    return _encode("command", cmd.node, values)
+    return command_frame(cmd.node, cmd.f1, cmd.f2, cmd.step, cmd.alive, cmd.enable)
+
+
+@functools.cache
+def _command_packer() -> Callable[[float, float, int, int, int], int]:
+    """WheelCommand's codec for its forces, Step, Alive and Enable (the Checksum's bits 0 until _frame sets them)."""
+    return codec("command").packer(("F1", "F2", "Step", "Alive", "Enable"))
+
+
+def command_frame(node: int, f1: float, f2: float, step: int, alive: int, enable: bool) -> can.Message:
+    """:func:`encode_command` of the fields, without building a WheelCommand (an agent sends one every step).
+
+    The same bytes as encoding the dict of its signals (the codec's packer, tests/test_can_frames.py).
+    """
+    f1, f2 = _forces(f1, f2)
+    word = _command_packer()(f1, f2, step % 65536, alive % 16, 1 if enable else 0)
+    return _frame("command", node, word.to_bytes(DLC, "little"))
 
 
 def encode_status(st: DriverStatus) -> can.Message:

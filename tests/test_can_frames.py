@@ -218,6 +218,26 @@ def test_the_codec_encodes_and_decodes_as_cantools(data, kind: cf.FrameKind, nod
         {k: float(v) for k, v in message.decode(noise, decode_choices=False).items()}
 
 
+@settings(max_examples=400, deadline=None)
+@given(st.integers(1, cf.NODES), st.floats(-1e6, 1e6), st.floats(-1e6, 1e6), st.integers(0, 1 << 20),
+       st.integers(0, 100), st.booleans())
+def test_the_frames_fields_give_the_bytes_of_the_encoded_dict(node: int, f1: float, f2: float, step: int,
+                                                              alive: int, enable: bool) -> None:
+    """command_frame and status_frame (the packers, no dict) give the bytes of cantools' encode of the signals."""
+    cmd, top = cf.command_frame(node, f1, f2, step, alive, enable), cf.FORCE_MAX
+    g1, g2 = (min(max(f, -top), top) for f in (f1, f2))
+    values = {"F1": g1, "F2": g2, "Step": step % 65536, "Alive": alive % 16, "Enable": int(enable), "Checksum": 0}
+    message = cf.database().get_message_by_frame_id(cmd.arbitration_id)
+    raw = bytearray(message.encode(values, padding=False, strict=False))
+    raw[cf.CHECKSUM_BYTE] = cf.crc8_j1850(cmd.arbitration_id.to_bytes(2, "little") + bytes(raw[:7]))
+    assert bytes(cmd.data) == bytes(raw) and cmd.arbitration_id == cf.COMMAND_BASE + node
+    faults = alive % 256
+    status = cf.status_frame(node, f1, f2, step, alive, faults)
+    decoded = cf.decode_frame(status)
+    assert decoded == DriverStatus(node, cf.decode_frame(cmd).f1, cf.decode_frame(cmd).f2, step % 4096, alive % 16,
+                                   Fault(faults))
+
+
 def test_a_layout_the_codec_cannot_carry_is_refused() -> None:
     db = cantools.database.load_string(
         'VERSION ""\nBU_: A\nBO_ 100 M: 8 A\n SG_ S : 7|16@0+ (1,0) [0|65535] "" A\n', database_format="dbc")
