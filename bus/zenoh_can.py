@@ -362,7 +362,7 @@ class ZenohCanBus(can.BusABC):
         self._rx_thread: threading.Thread | None = None
         self._owns_session = session is None
         self._session = session if session is not None else open_session(zenoh_options or ZenohOptions())
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: dict[tuple[int, bool], zenoh.Publisher] = {}  # by (arbitration id, extended)
         self._subscribers: list[zenoh.Subscriber] = []
         try:
             # Each callback runs on a Python thread of its own (non-daemon: shutdown() must
@@ -519,11 +519,11 @@ class ZenohCanBus(can.BusABC):
                 self._released.set()
 
     def _publisher_for(self, msg: can.Message) -> zenoh.Publisher:
-        key = frame_key(self.key, msg.arbitration_id, msg.is_extended_id)
-        pub = self._publishers.get(key)
+        ident = (msg.arbitration_id, msg.is_extended_id)
+        pub = self._publishers.get(ident)
         if pub is None:
-            pub = self._publishers[key] = self._session.declare_publisher(
-                key,
+            pub = self._publishers[ident] = self._session.declare_publisher(
+                frame_key(self.key, *ident),
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
                 priority=zenoh.Priority.REAL_TIME,
