@@ -137,6 +137,21 @@ def clip_forces(f1, f2, limit, o1, o2):
         o2[i] = _clipped(f2[i], limit[i])
 
 
+def drivers_apply(forces, received, enable, limit, now, watchdog, events, codes, f1, f2, faults):
+    """plant.motor.DriverBank.applied: each driver's forces at ``now`` (its last command's within +-limit while
+    fresh and enabled, else 0) into f1, f2, and its Fault bits (``events`` | ``codes`` of fresh, enabled, beyond
+    the limit) into faults. One call where a dozen numpy calls for a fleet of a few robots took 35 us a step."""
+    for i in range(len(limit)):
+        lim = limit[i]
+        a1, a2 = forces[0, i], forces[1, i]
+        fresh = now - received[i] <= watchdog
+        on = fresh and enable[i]
+        f1[i] = _clipped(a1 if on else 0.0, lim)
+        f2[i] = _clipped(a2 if on else 0.0, lim)
+        beyond = abs(a1) > lim or abs(a2) > lim
+        faults[i] = events[i] | codes[(1 if fresh else 0) + (2 if enable[i] else 0) + (4 if beyond else 0)]
+
+
 def drive(c1, c2, offset, scale, low, top, limit, state, dt, mass, inertia, wheel_base, integrate, f1, f2, out):
     """The commanded wheel forces c1, c2 as their CAN frame carries them and the drivers apply them, into f1, f2
     (quantize, then clip_forces); then, if ``integrate``, rk4 under them into ``out``. One call for the three:
@@ -294,6 +309,7 @@ SIGNATURES = {
     "rk4": types.void(_C2, _C1, _C1, types.float64, _C1, _C1, _C1, _OC2),
     "quantize": types.void(_F1, types.float64, types.float64, types.float64, types.float64, _OF1),
     "clip_forces": types.void(_F1, _F1, _F1, _OF1, _OF1),
+    "drivers_apply": types.void(_C2, _C1, _CB1, _C1, types.float64, types.float64, _CI1, _CI1, _OC1, _OC1, _OCI1),
     "drive": types.void(_C1, _C1, types.float64, types.float64, types.float64, types.float64, _C1, _C2, types.float64,
                         _C1, _C1, _C1, types.boolean, _OC1, _OC1, _OC2),
     "moved_sq": types.float64(_F2, _F2),

@@ -86,7 +86,7 @@ class DriverBank:
         self.rejections = rejections
         self.force_limit = np.broadcast_to(np.asarray(force_limit, dtype=np.float64), (n,)).copy()
         self.watchdog = watchdog
-        self._forces = np.zeros((2, n))  # f1 and f2 below are its rows: one numpy call for both in `applied`
+        self._forces = np.zeros((2, n))  # f1 and f2 below are its rows: one array for the kernel in `applied`
         self.f1, self.f2 = self._forces
         self.enable = np.zeros(n, dtype=bool)
         self.received = np.full(n, -np.inf)  # receive time of the latest valid command, -inf before the first
@@ -156,17 +156,17 @@ class DriverBank:
         return {kind: c for kind, c in self.counts.items() if kind != "alive_skip"}
 
     def applied(self, now: float) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
-        """Forces the drivers apply at `now` and each robot's Fault bits (DriverStatus layout)."""
-        code = np.empty((3, self.n), dtype=bool)  # per robot the bits of a _FAULT_CODES index
-        fresh = np.less_equal(now - self.received, self.watchdog, out=code[0])
-        code[1] = self.enable
-        on = fresh & self.enable
-        limit = self.force_limit
-        live = np.where(on, self._forces, 0.0)
-        f1, f2 = apply(live[0], live[1], limit)
-        beyond = np.abs(self._forces) > limit
-        np.logical_or(beyond[0], beyond[1], out=code[2])
-        faults = self.events | _FAULT_CODES.take(np.packbits(code, axis=0, bitorder="little")[0])
+        """Forces the drivers apply at `now` and each robot's Fault bits (DriverStatus layout).
+
+        A command applies while fresh (received within the watchdog) and enabled, clipped to
+        the limit (plant.kernel's clip, as `apply`); else the wheel gets 0. The Fault bits are
+        the errors seen since the last status and those of _FAULT_CODES.
+        """
+        n = self.n
+        f1, f2, faults = np.empty(n), np.empty(n), np.empty(n, dtype=np.int64)
+        (controller._kernel or controller.load_kernel()).drivers_apply(
+            self._forces, self.received, self.enable, self.force_limit, float(now), float(self.watchdog),
+            self.events, _FAULT_CODES, f1, f2, faults)
         return f1, f2, faults
 
     def snapshot(self, now: float) -> Applied:

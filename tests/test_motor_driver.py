@@ -180,3 +180,33 @@ def test_last_step_and_rejected_counts() -> None:
     b.accept(frame(1, step=70_003, alive=3), 0.02)
     assert b.last_step(0) == 70_002 % 65536 and b.last_step(1) is None
     assert b.rejected_counts() == {"alive_repeat": 1} and b.counts["alive_skip"] == 1
+
+
+def _applied_reference(b: DriverBank, now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """DriverBank.applied as numpy calls (as it was written before plant.kernel.drivers_apply)."""
+    fresh = now - b.received <= b.watchdog
+    on = fresh & b.enable
+    live = np.where(on, np.stack([b.f1, b.f2]), 0.0)
+    f1, f2 = motor.apply(live[0], live[1], b.force_limit)
+    beyond = (np.abs(b.f1) > b.force_limit) | (np.abs(b.f2) > b.force_limit)
+    code = fresh.astype(int) + 2 * b.enable.astype(int) + 4 * beyond.astype(int)
+    return f1, f2, b.events | motor._FAULT_CODES[code]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 9).flatmap(lambda n: st.tuples(
+    st.lists(st.floats(-40.0, 40.0), min_size=2 * n, max_size=2 * n),
+    st.lists(st.sampled_from([-np.inf, 0.0, 0.95, 0.999, 1.0, 1.05]), min_size=n, max_size=n),
+    st.lists(st.booleans(), min_size=n, max_size=n),
+    st.lists(st.integers(0, 255), min_size=n, max_size=n),
+    st.lists(st.floats(0.5, 30.0), min_size=n, max_size=n))), st.sampled_from([0.0, 0.05, 1.0]))
+def test_applied_equals_its_numpy_reference(drivers, watchdog: float) -> None:
+    """The kernel's forces and Fault bits are the numpy formulation's, bit for bit: stale, disabled, beyond the limit."""
+    forces, received, enable, events, limit = drivers
+    n = len(received)
+    b = DriverBank(n, np.array(limit), watchdog=watchdog)
+    b.f1[:], b.f2[:] = forces[:n], forces[n:]
+    b.received[:], b.enable[:], b.events[:] = received, enable, events
+    got, want = b.applied(1.0), _applied_reference(b, 1.0)
+    for g, w in zip(got, want):
+        assert g.dtype == w.dtype and g.tobytes() == w.tobytes()
