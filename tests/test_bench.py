@@ -242,6 +242,10 @@ def test_bench_lockstep_quick_measures_rate_cpu_and_start_up_against_the_bare_ro
     assert 0.5 < figures["start-up, launcher to first step, 2 agents"]["value"] < 60
     detail = figures["lockstep CPU per step, all processes, 2 agents"]["detail"]
     assert detail["pairs"] == 1 and detail["total_all"] == [cpu["total"]] and len(detail["ratio_all"]) == 1
+    # Every process wakes at least once a step (its perception, its frames, the recorder's polls)
+    switches, bare = detail["switches_per_step"], detail["bare_switches_per_step"]
+    assert set(switches) == {"plant", "recorder", "agents", "total"} and all(v >= 1 for v in switches.values())
+    assert set(bare) == {"driver", "echoes", "total"} and all(v >= 1 for v in bare.values())
     # Forked from the fork server, the run's processes skip their imports: less CPU than fresh interpreters
     # (measured 0.38x for 5 agents), whatever the machine's load does to the times.
     whole = figures["CPU of a 1 s run, start to exit, all processes, 2 agents forked"]

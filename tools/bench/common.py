@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..launch.launcher import cpu_seconds
+from ..launch.launcher import context_switches, cpu_seconds
 
 
 ITEMS = ("lockstep", "realtime", "live", "recording", "scale", "can")
@@ -114,14 +114,15 @@ def _percentiles(values_ms: list[float]) -> tuple[float | None, float | None, fl
     return float(p50), float(p99), float(top)
 
 
-def cpu_per_step(cpu_s: dict[str, float | None], steps: int) -> dict[str, float]:
-    """CPU ms per step by role (agent-N and echo-N summed as agents/echoes), and in all."""
+def cpu_per_step(cpu_s: dict[str, float | int | None], steps: int, scale: float = 1e3) -> dict[str, float]:
+    """CPU ms (``scale`` 1e3; 1: a count such as context switches) per step by role (agent-N and echo-N summed as
+    agents/echoes), and in all."""
     out: dict[str, float] = {}
     for name, sec in cpu_s.items():
         if sec is None:
             continue
         role = "agents" if name.startswith("agent-") else "echoes" if name.startswith("echo-") else name
-        out[role] = out.get(role, 0.0) + 1e3 * sec / max(1, steps)
+        out[role] = out.get(role, 0.0) + scale * sec / max(1, steps)
     out["total"] = sum(out.values())
     return out
 
@@ -178,16 +179,18 @@ class Children:
 
 
 class CpuSampler:
-    """CPU time of a run's processes between two marks (the plant's running and finished states)."""
+    """CPU time and context switches of a run's processes between two marks (the plant's running and finished
+    states)."""
 
     def __init__(self, pids: Callable[[], dict[str, int]]) -> None:
         self.pids = pids
-        self.start: dict[str, float] | None = None
-        self.end: dict[str, float] | None = None
+        self.start: dict[str, tuple[float, int | None]] | None = None
+        self.end: dict[str, tuple[float, int | None]] | None = None
         self.t_start = self.t_end = 0.0
 
-    def _now(self) -> dict[str, float]:
-        return {name: cpu for name, pid in self.pids().items() if (cpu := cpu_seconds(pid)) is not None}
+    def _now(self) -> dict[str, tuple[float, int | None]]:
+        return {name: (cpu, context_switches(pid)) for name, pid in self.pids().items()
+                if (cpu := cpu_seconds(pid)) is not None}
 
     def on_state(self, state: str) -> None:
         """Mark on the plant's first ``running`` status and on its end."""
@@ -200,7 +203,17 @@ class CpuSampler:
         """CPU seconds per process between the marks."""
         if self.start is None or self.end is None:
             return {}
-        return {k: self.end[k] - self.start.get(k, 0.0) for k in self.end}
+        return {k: self.end[k][0] - self.start.get(k, (0.0, 0))[0] for k in self.end}
+
+    def switches(self) -> dict[str, int | None]:
+        """Context switches per process between the marks (None where /proc could not tell)."""
+        if self.start is None or self.end is None:
+            return {}
+        out: dict[str, int | None] = {}
+        for k, (_, end) in self.end.items():
+            start = self.start.get(k, (0.0, 0))[1]
+            out[k] = None if end is None or start is None else end - start
+        return out
 
 
 def _median_by_key(rows: list[dict[str, float]]) -> dict[str, float]:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..launch.forkserver import cli_argv
+from ..launch.launcher import context_switches
 from ..launch.priority import DEFAULT_RT_PRIORITY, realtime_permitted, set_realtime
 from ..launch.signals import stop_on_signals
 
@@ -61,7 +62,7 @@ def echo(connect: str, run: str, rid: int, bitrate: int = 500_000, rt_priority: 
     sub = session.declare_subscriber(_ping_key(run), lambda s: inbox.put(s.payload.to_bytes()))
     pong = NumberedPublisher(session, f"{keys.root}/bench/pong/{rid}")
     token = session.liveliness().declare_token(keys.alive("agent", rid))
-    cpu0 = None
+    cpu0 = sw0 = None
     try:
         while not stop.is_set():
             try:
@@ -74,17 +75,19 @@ def echo(connect: str, run: str, rid: int, bitrate: int = 500_000, rt_priority: 
                 break
             step = struct.unpack_from("<I", payload)[0]
             if cpu0 is None and step == 0:
-                cpu0 = time.process_time()
+                cpu0, sw0 = time.process_time(), context_switches()
             bus.send(can.Message(arbitration_id=0x200 + rid, is_extended_id=False,
                                  data=struct.pack("<IHH", step, rid, 0)))
             pong.put(payload[:16])
     finally:
         cpu = time.process_time() - cpu0 if cpu0 is not None else None
+        sw = context_switches()
+        switches = sw - sw0 if sw is not None and sw0 is not None else None
         token.undeclare()
         sub.undeclare()
         bus.shutdown()
         session.close()
-    print(json.dumps({"echo": rid, "cpu_s": cpu}), flush=True)
+    print(json.dumps({"echo": rid, "cpu_s": cpu, "switches": switches}), flush=True)
     return 0
 
 
@@ -147,7 +150,7 @@ def bare_driver(listen: str, run: str, robots: int, steps: int, mode: str, dt: f
                 raise TimeoutError("the echo processes do not answer")
         first = time.time()  # the first round trip through every echo: the bare start-up ends here
         timeouts = missed = 0
-        cpu0 = time.process_time()
+        cpu0, sw0 = time.process_time(), context_switches()
         t0 = time.monotonic()
         for k in range(steps):
             if mode == "lockstep":
@@ -172,6 +175,7 @@ def bare_driver(listen: str, run: str, robots: int, steps: int, mode: str, dt: f
                 missed += robots - len(got.get(steps - 1, ()))
         wall = time.monotonic() - t0
         cpu = time.process_time() - cpu0
+        sw = context_switches()
         ping.put(b"stop")
         time.sleep(0.2)
     finally:
@@ -182,6 +186,7 @@ def bare_driver(listen: str, run: str, robots: int, steps: int, mode: str, dt: f
     per_robot = [_percentiles(lat) for lat in latency]
     return {"mode": mode, "robots": robots, "steps": steps, "wall_s": wall, "steps_per_s": steps / wall,
             "timeouts": timeouts, "missed": missed, "cpu_s": {"driver": cpu}, "first_round_trip": first,
+            "switches": {"driver": sw - sw0 if sw is not None and sw0 is not None else None},
             "latency_ms": [{"p50": a, "p99": b, "max": c} for a, b, c in per_robot]}
 
 
@@ -296,7 +301,8 @@ class LockstepBench(BenchBase):
         if stats is None:
             raise RuntimeError(f"{run_dir}: no plant/stats in the recording")
         first = next(iter(recording.raw_messages([TRUTH_TOPIC])), None)
-        out = {"stats": stats, "cpu_s": sampler.used(), "cpu_wall_s": sampler.t_end - sampler.t_start,
+        out = {"stats": stats, "cpu_s": sampler.used(), "switches": sampler.switches(),
+               "cpu_wall_s": sampler.t_end - sampler.t_start,
                "wall_s": wall, "cpu_all_s": cpu_all, "run_dir": str(run_dir), "rt_priority": launcher.rt_priority,
                "startup_s": None if first is None else first[2].log_time / 1e9 - started, "live": counts}
         if profile:
@@ -330,7 +336,9 @@ class LockstepBench(BenchBase):
             kids.stop()
         for i in range(1, n + 1):
             try:
-                result["cpu_s"][f"echo-{i}"] = _json_line(kids.tail(f"echo-{i}", 3))["cpu_s"]
+                line = _json_line(kids.tail(f"echo-{i}", 3))
+                result["cpu_s"][f"echo-{i}"] = line["cpu_s"]
+                result["switches"][f"echo-{i}"] = line.get("switches")
             except (RuntimeError, ValueError, KeyError):
                 pass
         result["startup_s"] = result["first_round_trip"] - started
@@ -356,6 +364,8 @@ class LockstepBench(BenchBase):
             bare_cpus = [cpu_per_step(bare["cpu_s"], bare["steps"]) for bare in bares]
             rate, bare_rate = float(np.median(rates)), float(np.median(bare_rates))
             cpu, bare_cpu = _median_by_key(cpus), _median_by_key(bare_cpus)
+            switches = _median_by_key([cpu_per_step(run["switches"], st.steps, 1.0) for run, st in zip(runs, stats)])
+            bare_switches = _median_by_key([cpu_per_step(bare["switches"], bare["steps"], 1.0) for bare in bares])
             self.figures.append(Figure(
                 "lockstep", f"lockstep steps/s, {n} agents", rate, "steps/s",
                 f"bare Zenoh put -> {n} echo processes -> message + CAN frame", bare_rate,
@@ -375,7 +385,8 @@ class LockstepBench(BenchBase):
                 detail={"by_process": cpu, "bare_by_process": bare_cpu, "pairs": pairs,
                         "total_all": [c["total"] for c in cpus], "bare_total_all": [c["total"] for c in bare_cpus],
                         "ratio_all": [a["total"] / b["total"] for a, b in zip(cpus, bare_cpus)],
-                        "budget_x_bare": {"recorder": 0.4, "plant": 0.5, "one agent": 0.2}}))
+                        "budget_x_bare": {"recorder": 0.4, "plant": 0.5, "one agent": 0.2},
+                        "switches_per_step": switches, "bare_switches_per_step": bare_switches}))
             starts = [run["startup_s"] for run in runs if run["startup_s"] is not None]
             if starts:
                 self.figures.append(Figure(

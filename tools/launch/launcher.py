@@ -78,6 +78,26 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def context_switches(pid: int | str = "self") -> int | None:
+    """Context switches, voluntary and not, of every thread of a live local process so far (None once it is gone).
+
+    A lockstep step's cost on a VM is its wake-ups as much as its work (docs/bench.md): the bench
+    reports these per step beside the CPU.
+    """
+    total = 0
+    try:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            try:
+                for line in (task / "status").read_text().splitlines():
+                    if line.startswith(("voluntary_ctxt_switches", "nonvoluntary_ctxt_switches")):
+                        total += int(line.split()[1])
+            except OSError:  # a thread that ended meanwhile: its switches are gone with it
+                continue
+    except OSError:
+        return None
+    return total
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
