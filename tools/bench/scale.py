@@ -229,7 +229,9 @@ class ScaleBench(BenchBase):
     def item_scale(self) -> None:
         sizes = sorted(self.sizes)
         repeats = self._steps(5, 3)
-        steps = {n: self._steps(*((400, 100) if n <= 100 else (200, 50) if n <= 1000 else (40, 10))) for n in sizes}
+        # 200 steps above 100 robots: a lattice's Verlet list is rebuilt about every 50 steps, and a rate without
+        # rebuilds (40 steps held none at 10,000 and 100,000 robots) leaves out a few per cent of a step's cost.
+        steps = {n: self._steps(*((400, 100) if n <= 100 else (200, 50) if n <= 1000 else (200, 10))) for n in sizes}
         runs = []
         for n in sizes:
             self.progress("scale", f"formation sim, {n} robots, {repeats} x {steps[n]} steps")
