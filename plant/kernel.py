@@ -247,14 +247,15 @@ def grid_cells(x, y, x0, y0, inv_w, ncy, cell, start, order, xs, ys):
 
 # grid_count and grid_fill scan the 3 x 3 cells around a point with the loop written out in each: as an inlined
 # helper the same loop took twice as long (numba's inlining; 1.2 against 0.6 ms for 10,000 robots).
-def grid_count(x, y, r2, ncy, cell, start, xs, ys, counts):
-    """``counts[i]``: the points j != i with dx^2 + dy^2 <= r2 from point i (after grid_cells); their total.
+def grid_count(x, y, r2, ncy, cell, start, xs, ys, a, b, counts):
+    """``counts[i]``: the points j != i with dx^2 + dy^2 <= r2 from point i (after grid_cells), for the points
+    a <= i < b; their total.
 
     The 3 x 3 cells around a point's: each column's three cells are one run of the cell order.
     """
     ncx = (len(start) - 1) // ncy
     total = 0
-    for i in range(len(x)):
+    for i in range(a, b):
         cx, cy = cell[i] // ncy, cell[i] % ncy
         lo_y, hi_y = max(cy - 1, 0), min(cy + 2, ncy)
         xi, yi = x[i], y[i]
@@ -269,13 +270,13 @@ def grid_count(x, y, r2, ncy, cell, start, xs, ys, counts):
     return total
 
 
-def grid_fill(x, y, r2, ncy, cell, start, order, xs, ys, room, ci, cj, d2):
-    """The pairs grid_count counted, sorted by (i, j), into ``ci``, ``cj``, with their dx^2 + dy^2 (dx = x[j] -
-    x[i]) into ``d2``; ``room``: the most points in any 3 x 3 cells (each is written, kept or not)."""
+def grid_fill(x, y, r2, ncy, cell, start, order, xs, ys, room, a, b, e, ci, cj, d2):
+    """The pairs grid_count counted for the points a <= i < b, sorted by (i, j), into ``ci``, ``cj`` from ``e``
+    on, with their dx^2 + dy^2 (dx = x[j] - x[i]) into ``d2``; ``room``: the most points in any 3 x 3 cells (each
+    is written, kept or not)."""
     ncx = (len(start) - 1) // ncy
     buf = np.empty(room + 1, dtype=np.intp)
-    e = 0
-    for i in range(len(x)):
+    for i in range(a, b):
         cx, cy = cell[i] // ncy, cell[i] % ncy
         lo_y, hi_y = max(cy - 1, 0), min(cy + 2, ncy)
         xi, yi = x[i], y[i]
@@ -286,15 +287,15 @@ def grid_fill(x, y, r2, ncy, cell, start, order, xs, ys, room, ci, cj, d2):
                 dy = ys[t] - yi
                 buf[m] = order[t]
                 m += dx * dx + dy * dy <= r2
-        for a in range(1, m):  # insertion sort: a few tens of neighbours
-            v = buf[a]
-            b = a - 1
-            while b >= 0 and buf[b] > v:
-                buf[b + 1] = buf[b]
-                b -= 1
-            buf[b + 1] = v
-        for a in range(m):
-            j = buf[a]
+        for u in range(1, m):  # insertion sort: a few tens of neighbours
+            v = buf[u]
+            w = u - 1
+            while w >= 0 and buf[w] > v:
+                buf[w + 1] = buf[w]
+                w -= 1
+            buf[w + 1] = v
+        for u in range(m):
+            j = buf[u]
             if j != i:
                 dx = x[j] - xi
                 dy = y[j] - yi
@@ -318,7 +319,8 @@ SIGNATURES = {
     "gather_rows": types.void(_F2, _I1, _OF2),
     "grid_cells": types.void(_C1, _C1, types.float64, types.float64, types.float64, types.intp, _OCI1, _OCI1, _OCI1,
                              _OC1, _OC1),
-    "grid_count": types.intp(_C1, _C1, types.float64, types.intp, _CI1, _CI1, _C1, _C1, _OCI1),
-    "grid_fill": types.void(_C1, _C1, types.float64, types.intp, _CI1, _CI1, _CI1, _C1, _C1, types.intp, _OCI1,
-                            _OCI1, _OC1),
+    "grid_count": types.intp(_C1, _C1, types.float64, types.intp, _CI1, _CI1, _C1, _C1, types.intp, types.intp,
+                             _OCI1),
+    "grid_fill": types.void(_C1, _C1, types.float64, types.intp, _CI1, _CI1, _CI1, _C1, _C1, types.intp, types.intp,
+                            types.intp, types.intp, _OCI1, _OCI1, _OC1),
 }

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +19,9 @@ GRID_CELLS = 4  # cells per robot up to which grid_pairs bins the robots (beyond
 GRID_SIDE = 2 ** 22  # cells a side up to which the grid's rounding is covered (grid_pairs); beyond, the k-d tree
 SKIN = 0.1  # share of the radius added to the cached candidate pairs of NeighbourSearch
 BANDS = 8  # bands of distance from the reach the candidates are kept in (NeighbourSearch)
+# Robots a thread takes at least of grid_pairs' count and fill (below, one thread: a hand-off costs about 0.1 ms,
+# a 10,000-robot rebuild about 4 ms).
+GRID_PART_ROBOTS = 5000
 _NONE = np.zeros(0, dtype=bool)
 
 
@@ -54,14 +60,16 @@ def _pairs_within(dist: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     return (dist <= radius).nonzero()
 
 
-def grid_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray, FloatArray]:
+def grid_pairs(pos: FloatArray, radius: float, threads: int = 1) -> tuple[IntArray, IntArray, FloatArray]:
     """Ordered pairs (i, j), i != j, with dx^2 + dy^2 <= radius^2, sorted by (i, j), and each pair's dx^2 + dy^2
     (those of :func:`_squared_distances`, bit for bit): :func:`close_pairs` above DENSE_LIMIT robots.
 
     The robots in square cells a little wider than ``radius``, so that a pair within it is in one
     cell or two that touch: plant.kernel's grid_cells, grid_count and grid_fill, 2-4 times faster
     than the k-d tree for a lattice (docs/bench.md, issue 19 eleventh session). Robots spread over
-    more than GRID_CELLS cells per robot (or positions that are not finite) go to the k-d tree.
+    more than GRID_CELLS cells per robot (or positions that are not finite) go to the k-d tree. On
+    ``threads`` threads the robots' rows are counted and filled in parts of at least GRID_PART_ROBOTS, the same
+    pairs in the same places.
     """
     n = len(pos)
     x, y = np.ascontiguousarray(pos[:, 0], dtype=np.float64), np.ascontiguousarray(pos[:, 1], dtype=np.float64)
@@ -77,25 +85,48 @@ def grid_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray, Floa
         span_x, span_y = (float(x.max()) - x0) / width, (float(y.max()) - y0) / width  # NaN or inf if a robot is
         if (span_x + 1.0) * (span_y + 1.0) <= GRID_CELLS * n + 64 and max(span_x, span_y) < GRID_SIDE:  # not NaN
             ncx, ncy = int(span_x) + 1, int(span_y) + 1
-            return _grid(x, y, x0, y0, 1.0 / width, ncx, ncy, radius * radius)
+            return _grid(x, y, x0, y0, 1.0 / width, ncx, ncy, radius * radius, threads)
     i, j = _kd_tree_pairs(pos, radius)
     return i, j, _squared_distances(pos, i, j)
 
 
 def _grid(x: FloatArray, y: FloatArray, x0: float, y0: float, inv_w: float, ncx: int, ncy: int,
-          r2: float) -> tuple[IntArray, IntArray, FloatArray]:
-    """grid_pairs in ncx x ncy cells of width 1 / inv_w from (x0, y0)."""
+          r2: float, threads: int = 1) -> tuple[IntArray, IntArray, FloatArray]:
+    """grid_pairs in ncx x ncy cells of width 1 / inv_w from (x0, y0), rows in parts on ``threads`` threads."""
     k = _kernel()
     n = len(x)
     cell, order, counts = np.empty(n, dtype=np.intp), np.empty(n, dtype=np.intp), np.empty(n, dtype=np.intp)
     xs, ys = np.empty(n), np.empty(n)
     start = np.empty(ncx * ncy + 1, dtype=np.intp)
     k.grid_cells(x, y, x0, y0, inv_w, ncy, cell, start, order, xs, ys)
-    total = k.grid_count(x, y, r2, ncy, cell, start, xs, ys, counts)
-    ci, cj, d2 = np.empty(total, dtype=np.intp), np.empty(total, dtype=np.intp), np.empty(total)
+    parts = max(1, min(threads, n // GRID_PART_ROBOTS))
+    bounds = [round(p * n / parts) for p in range(parts + 1)]
+    totals = _in_parts(bounds, lambda a, b, _: k.grid_count(x, y, r2, ncy, cell, start, xs, ys, a, b, counts))
+    firsts = np.concatenate([[0], np.cumsum(totals)]).tolist()  # where each part's pairs begin
+    ci, cj, d2 = np.empty(firsts[-1], dtype=np.intp), np.empty(firsts[-1], dtype=np.intp), np.empty(firsts[-1])
     room = 9 * int(np.diff(start).max())  # the most robots 3 x 3 cells can hold
-    k.grid_fill(x, y, r2, ncy, cell, start, order, xs, ys, room, ci, cj, d2)
+    _in_parts(bounds, lambda a, b, p: k.grid_fill(x, y, r2, ncy, cell, start, order, xs, ys, room, a, b, firsts[p],
+                                                  ci, cj, d2))
     return ci, cj, d2
+
+
+def _in_parts(bounds: list[int], work: Callable[[int, int, int], object]) -> list:
+    """``work(a, b, p)`` of each part p, rows [a, b) = bounds[p:p + 2]: the first on this thread, the others on
+    the pool's at once (the kernels let the GIL go); their results in order, once all are done."""
+    if len(bounds) <= 2:
+        return [work(bounds[0], bounds[-1], 0)]
+    others = [_pool().submit(work, a, b, p) for p, (a, b) in enumerate(zip(bounds[1:-1], bounds[2:]), start=1)]
+    try:
+        first = work(bounds[0], bounds[1], 0)
+    finally:
+        results = [f.result() for f in others]  # every part done (or raised) before the arrays are handed on
+    return [first, *results]
+
+
+@functools.cache
+def _pool() -> ThreadPoolExecutor:
+    """The threads grid_pairs' parts run on (started as needed, idle between rebuilds)."""
+    return ThreadPoolExecutor(max_workers=64, thread_name_prefix="grid")
 
 
 def _kd_tree_pairs(pos: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
@@ -225,6 +256,7 @@ class NeighbourSearch:
         self.radius = float(radius)
         self.skin = SKIN * self.radius if skin is None else float(skin)
         self.rebuilds = 0
+        self.threads = 1  # a rebuild's (grid_pairs): those a big fleet steps on (tools.shards.Fleet)
         self._ref: FloatArray | None = None
         self._moved = 0.0  # largest distance a robot has moved since the rebuild (at the last update)
         empty = np.zeros(0, dtype=np.intp)
@@ -240,7 +272,7 @@ class NeighbourSearch:
             if moved2 <= (0.49 * self.skin) ** 2:
                 self._moved = moved2 ** 0.5
                 return False
-        ci, cj, d2 = grid_pairs(pos, self.radius + self.skin)
+        ci, cj, d2 = grid_pairs(pos, self.radius + self.skin, self.threads)
         self._ref = pos.copy()
         self._moved = 0.0
         self._all = _Candidates(ci, cj, d2, ci, self.skin)

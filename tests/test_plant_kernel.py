@@ -282,6 +282,29 @@ def test_grid_pairs_are_the_k_d_trees(kernel, data, n: int, radius: float) -> No
         assert _bits(g) == _bits(w)
 
 
+def test_grid_pairs_in_parts_on_threads_are_the_same_bits(kernel, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A rebuild's rows counted and filled in parts on threads (NeighbourSearch.threads, set by tools.shards.Fleet)
+    lists the same pairs in the same places as one thread: a moved lattice, a bunched random fleet, parts of one
+    robot and more threads than rows."""
+    rng = np.random.default_rng(11)
+    g = np.arange(3000)
+    lattice = np.stack([g % 55, g // 55], axis=1) + rng.normal(scale=0.05, size=(3000, 2))
+    bunched = rng.normal(scale=2.0, size=(400, 2))
+    bunched[5:9] = bunched[4]
+    for pos, radius in ((lattice, 1.65), (bunched, 0.7), (lattice[:6], 1.65)):
+        want = sensing.grid_pairs(pos, radius)
+        assert len(want[0]) and all(_bits(a) == _bits(b) for a, b in zip(want, _tree(pos, radius)))
+        for part, threads in ((1000, 2), (7, 3), (1, 5), (1, 64)):
+            monkeypatch.setattr(sensing, "GRID_PART_ROBOTS", part)
+            got = sensing.grid_pairs(pos, radius, threads)
+            assert all(_bits(a) == _bits(b) for a, b in zip(got, want)), (len(pos), part, threads)
+    search = sensing.NeighbourSearch(1.5)
+    search.threads = 3
+    monkeypatch.setattr(sensing, "GRID_PART_ROBOTS", 100)
+    assert search.update(lattice) and all(_bits(a) == _bits(b) for a, b in
+                                          zip(search.pairs(lattice), sensing.close_pairs(lattice, 1.5)))
+
+
 def test_grid_pairs_of_a_lattice_and_the_fleets_the_grid_leaves_to_the_tree(kernel,
                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """A 3,000-robot lattice moved a little (in the grid, not the tree); robots spread over far more cells than

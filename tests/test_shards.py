@@ -11,6 +11,7 @@ import pytest
 from formation.agent.controller import load_kernel
 from formation.bus.recording import TRUTH_TOPIC, Recording
 from formation.bus.scenario import read_scenario
+from formation.plant import sensing
 from formation.plant.world import World
 from formation.tools import shards
 from formation.tools.cli import main
@@ -77,15 +78,18 @@ def test_shards_sensing_their_own_robots_give_the_bits_of_one_batch(sets: list[s
 @pytest.mark.parametrize("record", ["truth", "all"])
 def test_each_thread_stepping_several_shards_gives_the_bits_of_one_batch(threads: int, record: str, tmp_path: Path,
                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
-    """A thread takes its robots SHARD_ROBOTS at a time (its shards in turn); perceptions and controls recorded
-    (``all``: the fleet sensed whole, then split) or each shard sensing its own robots (``truth``)."""
+    """A thread takes its robots SHARD_ROBOTS at a time (its shards in turn), the Verlet rebuilds in parts on the
+    threads; perceptions and controls recorded (``all``: the fleet sensed whole, then split) or each shard sensing
+    its own robots (``truth``)."""
     path = tmp_path / "lattice.toml"
     path.write_text(LATTICE_WITH_AN_OBSTACLE)
     sc, _ = read_scenario(path, ["formation.lattice.count=300", "duration=1"])
     one = run_sim(sc, tmp_path / "one.mcap", threads=1, record=record)
     monkeypatch.setattr(shards, "SHARD_ROBOTS", 40)
+    monkeypatch.setattr(sensing, "GRID_PART_ROBOTS", 50)  # the Verlet rebuilds in parts on the threads too
     fleet = Fleet(sc, World(sc), threads)
     fleet.close()
+    assert fleet.world.search.threads == threads
     assert len(fleet.shards) == threads * (8 // threads)  # 300 robots: ceil(300 / (threads * 40)) shards a thread
     assert [s.a for s in fleet.shards[1:]] == [s.b for s in fleet.shards[:-1]] and fleet.shards[-1].b == 300
     many = run_sim(sc, tmp_path / "many.mcap", threads=threads, record=record)

@@ -140,6 +140,7 @@ class Fleet:
         self.world = world
         self.shards = [_Shard(sc, a, b, whole=parts == 1) for a, b in zip(bounds, bounds[1:])]
         self.threads = threads
+        world.search.threads = threads  # the Verlet rebuild, a serial part of each step it comes in, on as many
         self._per = per
         self._job: tuple | None = None
         self._outputs: list[ControlOutput | None] = [None] * parts
