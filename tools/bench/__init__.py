@@ -20,9 +20,10 @@ the same machine, and the ratio is the result. The items (``--only``):
   perceptions) against a bare subscriber that only counts them, and the recorder's CPU
   share during a realtime run with the largest N.
 - ``scale``: ``formation sim`` of lattice formations of 100, 1,000 and 10,000 robots with
-  a finite sensing radius, nothing recorded: steps/s and peak RSS, one subprocess per N,
-  against a bare numpy pass over the same robots and edges; the exponent of cost in N;
-  a cProfile excerpt of the largest N.
+  a finite sensing radius, nothing recorded (``--sizes`` for others): steps/s and peak RSS,
+  one subprocess per N, runs of 200 steps or more (they hold the Verlet rebuilds), against
+  the compiled minimum pass over the same robots and edges (and the numpy pass before it);
+  the exponent of cost in N; a cProfile excerpt of the largest N.
 - ``can``: frames/s through the Zenoh CAN transport against python-can's ``virtual`` bus
   in the same process, through ``vcan`` inside user-mode Linux (optional), and the bus
   load of each configuration at 500 kbit/s and 1 Mbit/s.
