@@ -194,12 +194,16 @@ def test_sim_record_modes(tmp_path: Path, capsys) -> None:
     assert main(["sim", str(LATTICE), "--record-every", "3", "-o", str(tmp_path / "bad"), "-q"]) == 2
 
 
-def test_bench_scale_quick_writes_figures_with_baselines(tmp_path: Path) -> None:
+def test_bench_scale_quick_writes_figures_with_baselines(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "bench.json"
+    # A Zenoh runtime setting is said in the machine's record (the sim opens no session: it changes nothing here).
+    monkeypatch.setenv("ZENOH_RUNTIME", "(rx: (handover: app))")
     assert main(["bench", "--only", "scale", "--quick", "--sizes", "30,80,2000", "-o", str(out), "-q"]) == 0
     result = json.loads(out.read_text())
     assert result["items"] == ["scale"] and result["errors"] == {}
-    assert len(result["machine"]["loadavg_before"]) == 3
+    machine = result["machine"]
+    assert len(machine["loadavg_before"]) == 3 and machine["zenoh_runtime"] == "(rx: (handover: app))"
+    assert machine["zenoh"].split(".")[0].isdigit()
     figures = result["figures"]
     assert {f["item"] for f in figures} == {"scale"} and len(figures) >= 7
     for f in figures:

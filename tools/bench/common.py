@@ -14,6 +14,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -340,8 +341,11 @@ class BenchBase:
             "version": project_version(), "quick": self.opts.quick, "items": list(self.opts.only),
             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                        "numpy": np.__version__, "loadavg_before": list(self.load_before),
-                        "loadavg_after": list(os.getloadavg())},
+                        "numpy": np.__version__, "zenoh": metadata.version("eclipse-zenoh"),
+                        # zenoh-runtime's thread settings, read from the environment by every process (docs/bench.md,
+                        # issue 15 thirteenth session): None when unset, as shipped
+                        "zenoh_runtime": os.environ.get("ZENOH_RUNTIME"),
+                        "loadavg_before": list(self.load_before), "loadavg_after": list(os.getloadavg())},
             "figures": [asdict(f) for f in self.figures],
             "extra": self.extra, "errors": self.errors,
         }
