@@ -29,6 +29,7 @@ _OI1 = types.Array(types.intp, 1, "A")
 # only over them (select: 8.2 us against 17.6 for 13,800 candidates).
 _CB1, _CI1 = types.Array(types.boolean, 1, "C", readonly=True), types.Array(types.intp, 1, "C", readonly=True)
 _OCI1, _OCB1 = types.Array(types.intp, 1, "C"), types.Array(types.boolean, 1, "C")
+_CI8, _OCI8 = types.Array(types.int8, 1, "C", readonly=True), types.Array(types.int8, 1, "C")
 # RK4 and the drivers take C-contiguous arrays (plant.dynamics and plant.world hand them such): their loops
 # run in SIMD lanes over them and not over any-layout ones. The module does not check: a strided array is
 # read wrong.
@@ -212,6 +213,37 @@ def select(inside, ci, cj, keep, i, j):
         m += 1 if inside[t] else 0
 
 
+def band_count(d2, reach, inv_width, bands, band, inside, counts):
+    """NeighbourSearch's bands of a rebuild's candidates (plant.sensing._Bands): for each candidate of squared
+    distance ``d2`` its band, floor(|sqrt(d2) - reach| * inv_width), or ``bands`` from there on (and for NaN:
+    never checked), and whether it is within the reach; ``counts`` (``bands`` + 1 long, zeros) the candidates of
+    each band and, last, beyond. numpy's np.minimum(np.floor(gap * inv_width), bands) and d2 <= reach^2, the same
+    bits. The first loop has no branch and no scatter, so that it runs in SIMD lanes (8 -> ns a candidate)."""
+    reach_sq = reach * reach
+    top = float(bands)
+    for t in range(len(d2)):
+        q = d2[t]
+        b = np.floor(abs(math.sqrt(q) - reach) * inv_width)
+        band[t] = np.int8(b if b < top else top)
+        inside[t] = q <= reach_sq
+    for t in range(len(band)):
+        counts[band[t]] += 1
+
+
+def band_fill(band, ci, cj, starts, index, i, j):
+    """The candidates of band_count's bands, band by band and in index order within one (a stable sort by band;
+    ``starts``: where each band begins, consumed), into ``index`` and their pairs into ``i``, ``j``."""
+    bands = len(starts)
+    for t in range(len(band)):
+        k = band[t]
+        if k < bands:
+            e = starts[k]
+            index[e] = t
+            i[e] = ci[t]
+            j[e] = cj[t]
+            starts[k] = e + 1
+
+
 def gather_rows(pos, index, out):
     """out[t] = pos[index[t]] of an (N, 2) array (numpy's pos.take(index, axis=0))."""
     for t in range(len(index)):
@@ -316,6 +348,8 @@ SIGNATURES = {
     "moved_sq": types.float64(_F2, _F2),
     "verlet_inside": types.boolean(_F2, _CI1, _CI1, _CI1, types.intp, types.float64, _CB1, _CB1, _OCB1),
     "select": types.void(_CB1, _CI1, _CI1, _OCI1, _OCI1, _OCI1),
+    "band_count": types.void(_C1, types.float64, types.float64, types.intp, _OCI8, _OCB1, _OCI1),
+    "band_fill": types.void(_CI8, _CI1, _CI1, _OCI1, _OCI1, _OCI1, _OCI1),
     "gather_rows": types.void(_F2, _I1, _OF2),
     "grid_cells": types.void(_C1, _C1, types.float64, types.float64, types.float64, types.intp, _OCI1, _OCI1, _OCI1,
                              _OC1, _OC1),

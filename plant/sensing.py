@@ -173,15 +173,18 @@ class _Bands:
 
     @classmethod
     def of(cls, d2: FloatArray, reach: float, skin: float, ci: IntArray, cj: IntArray) -> "_Bands":
-        gap = np.abs(np.sqrt(d2) - reach)
         width = skin / BANDS
-        # floor(gap / width) as a product (numpy's // is 7x slower): where rounding puts a candidate one band
-        # higher, the margin of _inside's reach (1e-9 of it) still takes that band in.
-        band = np.minimum(np.floor(gap * (1.0 / width)), BANDS).astype(np.int8)  # BANDS: beyond the skin, never in
-        order = np.argsort(band, kind="stable")
-        ends = np.searchsorted(band[order], np.arange(1, BANDS + 1))
-        index = order[: ends[-1]]
-        return cls(d2 <= reach * reach, index, ci.take(index), cj.take(index), ends, width)
+        c = len(d2)
+        band, inside, counts = np.empty(c, dtype=np.int8), np.empty(c, dtype=bool), np.zeros(BANDS + 1, dtype=np.intp)
+        k = _kernel()
+        # floor(gap / width) as a product: where rounding puts a candidate one band higher, the margin of _inside's
+        # reach (1e-9 of it) still takes that band in. Band BANDS: beyond the skin, never checked.
+        k.band_count(np.ascontiguousarray(d2, dtype=np.float64), reach, 1.0 / width, BANDS, band, inside, counts)
+        counts = counts[:BANDS]
+        ends = np.cumsum(counts)
+        index, i, j = (np.empty(int(ends[-1]), dtype=np.intp) for _ in range(3))
+        k.band_fill(band, np.ascontiguousarray(ci), np.ascontiguousarray(cj), ends - counts, index, i, j)
+        return cls(inside, index, i, j, ends, width)
 
     def reaching(self, gap: float) -> int:
         """How many of ``index`` to check so that every candidate within ``gap`` of the reach is."""

@@ -231,6 +231,35 @@ def test_verlet_inside_is_the_numpy_distance_test(kernel, n: int, data, reach: f
         assert same == (len(last) == c and np.array_equal(last, want))
 
 
+def _numpy_bands(d2: np.ndarray, reach: float, skin: float, ci: np.ndarray, cj: np.ndarray) -> tuple:
+    """plant.sensing._Bands.of as numpy did it before the band kernels: a stable argsort by band."""
+    width = skin / sensing.BANDS
+    band = np.minimum(np.floor(np.abs(np.sqrt(d2) - reach) * (1.0 / width)), sensing.BANDS).astype(np.int8)
+    order = np.argsort(band, kind="stable")
+    ends = np.searchsorted(band[order], np.arange(1, sensing.BANDS + 1))
+    index = order[: ends[-1]]
+    return d2 <= reach * reach, index, ci.take(index), cj.take(index), ends
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data(), c=st.integers(0, 300), reach=st.sampled_from([0.0, 0.5, 1.0, 2.0]),
+       skin=st.sampled_from([0.05, 0.1, 0.2]))
+def test_bands_are_numpys_stable_sort_by_band(kernel, data, c: int, reach: float, skin: float) -> None:
+    """A rebuild's bands (plant.sensing._Bands.of: band_count, band_fill) on squared distances at the reach, at
+    band edges, at zero, beyond the skin and random: the same bands, order and ends as the numpy code."""
+    width = skin / sensing.BANDS
+    edges = st.integers(0, sensing.BANDS + 2).map(lambda k: (reach + k * width) ** 2)
+    inner = st.integers(0, sensing.BANDS + 2).map(lambda k: max(reach - k * width, 0.0) ** 2)
+    d2 = data.draw(hnp.arrays(np.float64, c, elements=st.one_of(edges, inner, st.floats(0.0, 9.0))))
+    ci = np.array(data.draw(st.lists(st.integers(0, 50), min_size=c, max_size=c)), dtype=np.intp)
+    cj = (ci + 1 + np.arange(c)) % 97
+    got = sensing._Bands.of(d2, reach, skin, ci, cj)
+    inside, index, i, j, ends = _numpy_bands(d2, reach, skin, ci, cj)
+    assert np.array_equal(got.inside, inside) and np.array_equal(got.index, index)
+    assert np.array_equal(got.i, i) and np.array_equal(got.j, j) and np.array_equal(got.ends, ends)
+    assert got.index.dtype == got.i.dtype == got.j.dtype == np.intp
+
+
 @pytest.mark.parametrize("n", [65, 300])
 def test_neighbour_search_equals_close_pairs_at_the_radius_and_at_one_point(kernel, n: int) -> None:
     """Robots on a unit grid sensing 2.0 (pairs exactly at the radius), some at one point, moving a little."""
