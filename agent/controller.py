@@ -93,7 +93,7 @@ class _Derived:
                    np.ascontiguousarray(cfg.K_target[lead], dtype=float), gains, cfg.saturation != "clip")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: made whenever a perception's edges change, and frozen fields cost 0.2 us each
 class _Edges:
     """A perception's edge constants: d_ij, K_ij of its neighbours, and the target and obstacle edges as groups.
 
@@ -223,12 +223,18 @@ class ControllerConfig:
         """
         bufs = self._last[3]
         if bufs is None:
-            bufs = self._last[3] = [None, None]  # two float sets
+            bufs = self._last[3] = [None, None]  # two float sets: (arrays, n, their first n) each
         buf = bufs[slot]
-        if buf is None or len(buf[1]) < n:
+        if buf is not None and buf[1] == n:
+            return buf[2]  # the views of the last step's n (edges change less often than steps come)
+        if buf is None or len(buf[0][1]) < n:
             cap = max(n, 16) + n // 4
-            buf = bufs[slot] = (np.empty((cap, 2)), np.empty(cap), np.empty(cap))
-        return buf[0][:n], buf[1][:n], buf[2][:n]
+            arrays = (np.empty((cap, 2)), np.empty(cap), np.empty(cap))
+        else:
+            arrays = buf[0]
+        views = (arrays[0][:n], arrays[1][:n], arrays[2][:n])
+        bufs[slot] = (arrays, n, views)
+        return views
 
     def tiled(self, copies: int) -> "ControllerConfig":
         """The configuration of ``copies`` independent copies of this batch: row c*B + r is row r of copy c.
@@ -332,29 +338,48 @@ class ControllerState:
         return cls(values, np.zeros(size, dtype=bool))
 
 
-@dataclass(slots=True)  # not frozen: made every step, and frozen fields cost 0.2 us each to set
-class ControlOutput:
-    """Everything the control law computed at one step, per robot."""
+def _row(block: str, row: int, doc: str) -> property:
+    """A ControlOutput field: row ``row`` of its ``block``, a view made when it is read."""
+    return property(lambda self: getattr(self, block)[row], doc=doc)
 
-    force: FloatArray         # (B, 2) synthesized force F
-    phi: FloatArray
-    phi_held: np.ndarray      # bool: |F| below phi_hold_force, phi kept from before
-    dphi: FloatArray
-    ddphi: FloatArray
-    e: FloatArray
-    u: FloatArray
-    tau: FloatArray
-    f1: FloatArray            # commanded wheel forces after clipping
-    f2: FloatArray
-    saturated: np.ndarray     # bool: a wheel force was clipped
-    escaping: np.ndarray      # bool: leaving a local minimum (controller option escape)
+
+class ControlOutput:
+    """Everything the control law computed at one step, per robot: the kernel's blocks, each field a row of one.
+
+    The rows are views made when a field is read, not at every step (a big fleet's sim reads f1 and
+    f2 only, and each view costs as much as a field of a dataclass to set).
+    """
+
+    __slots__ = ("force", "values", "flags")
+    FIELDS = ("force", "phi", "phi_held", "dphi", "ddphi", "e", "u", "tau", "f1", "f2", "saturated", "escaping")
+
+    def __init__(self, force: FloatArray, values: FloatArray, flags: np.ndarray) -> None:
+        self.force = force    # (B, 2) synthesized force F
+        self.values = values  # (OUTPUTS, B) rows PHI ... F2 (agent.kernel)
+        self.flags = flags    # (FLAGS, B) bool rows HELD ... ESCAPING
+
+    phi = _row("values", PHI, "desired heading, the angle of F (held where F is small)")
+    phi_held = _row("flags", HELD, "bool: |F| below phi_hold_force, phi kept from before")
+    dphi = _row("values", DPHI, "estimate of dphi/dt")
+    ddphi = _row("values", DDPHI, "estimate of d2phi/dt2")
+    e = _row("values", E, "heading error")
+    u = _row("values", U, "translational force (Eq. 13)")
+    tau = _row("values", TAU, "torque (Eq. 14)")
+    f1 = _row("values", F1, "commanded wheel forces after clipping")
+    f2 = _row("values", F2, "commanded wheel forces after clipping")
+    saturated = _row("flags", SATURATED, "bool: a wheel force was clipped")
+    escaping = _row("flags", ESCAPING, "bool: leaving a local minimum (controller option escape)")
+
+    @classmethod
+    def joined(cls, outputs: "list[ControlOutput]") -> "ControlOutput":
+        """The outputs of consecutive batches as one, row after row."""
+        return cls(np.concatenate([o.force for o in outputs]), np.concatenate([o.values for o in outputs], axis=1),
+                   np.concatenate([o.flags for o in outputs], axis=1))
 
 
 def _output(force: FloatArray, out: FloatArray, flags: np.ndarray) -> tuple[ControlOutput, ControllerState]:
-    """The output and the next state of the kernels' blocks (their rows, no copies)."""
-    return (ControlOutput(force, out[PHI], flags[HELD], out[DPHI], out[DDPHI], out[E], out[U], out[TAU], out[F1],
-                          out[F2], flags[SATURATED], flags[ESCAPING]),
-            ControllerState(out, flags[TRACKING]))
+    """The output and the next state of the kernels' blocks (no copies)."""
+    return ControlOutput(force, out, flags), ControllerState(out, flags[TRACKING])
 
 
 def control_step(cfg: ControllerConfig, mem: ControllerState,

@@ -17,7 +17,7 @@ from .potential import FloatArray, IntArray
 X, Y, THETA, V, OMEGA = range(5)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: made whenever the pairs in range change, and frozen fields cost 0.2 us each
 class EdgeSubset:
     """Neighbour edges given as part of a longer candidate list: ``owner, robot = cand_owner[keep], cand_robot[keep]``.
 

@@ -25,6 +25,15 @@ GRID_PART_ROBOTS = 5000
 _NONE = np.zeros(0, dtype=bool)
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+# obstacle_points' answer without obstacles, read-only: (robot, obstacle) pairs and projections, none
+_NO_OBSTACLES = (_frozen(np.zeros(0, dtype=np.intp)), _frozen(np.zeros(0, dtype=np.intp)), _frozen(np.zeros((0, 2))))
+
+
 def _kernel():
     """The compiled kernels (plant.kernel's with agent.kernel's, agent.compiled)."""
     return controller._kernel or controller.load_kernel()
@@ -362,7 +371,13 @@ def obstacle_points(pos: FloatArray, radius: float, centers: FloatArray,
         proj, gap = obstacle_projections(pos, centers, radii)
         ob_owner, ob_id = (gap <= radius).nonzero()  # intp, fresh
         return ob_owner, ob_id, proj[ob_owner, ob_id]
-    return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp), np.zeros((0, 2))
+    return _NO_OBSTACLES  # the same arrays every step: the controller keeps its edge constants by them
+
+
+@functools.lru_cache(maxsize=64)
+def _robots(a: int, b: int) -> IntArray:
+    """Robot indices a .. b-1, read-only: made once, not every step."""
+    return _frozen(np.arange(a, b, dtype=np.intp))
 
 
 def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArray,
@@ -381,7 +396,7 @@ def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArr
         subset = search.subset(radius) if search.covers(n, radius) else None
     ob_owner, ob_id, ob_pos = obstacle_points(pos, radius, centers, radii)
     return PerceptionBatch(
-        robots=np.arange(n, dtype=np.intp),
+        robots=_robots(0, n),
         state=state.copy(),
         nb_owner=owner,
         nb_robot=nb,
@@ -404,6 +419,6 @@ def sense_rows(state: FloatArray, radius: float, centers: FloatArray, radii: Flo
     part = search.part(a, b)
     owner, nb = part.within(pos, radius, search.gap())
     ob_owner, ob_id, ob_pos = obstacle_points(pos[a:b], radius, centers, radii)
-    return PerceptionBatch(robots=np.arange(a, b, dtype=np.intp), state=state[a:b].copy(), nb_owner=owner,
+    return PerceptionBatch(robots=_robots(a, b), state=state[a:b].copy(), nb_owner=owner,
                            nb_robot=nb, nb_pos=_rows(pos, nb), ob_owner=ob_owner, ob_obstacle=ob_id, ob_pos=ob_pos,
                            nb_subset=part.subset(radius))

@@ -28,6 +28,7 @@ class World:
         self.radius = sc.robot_param("radius")
         self.contact_reach = 2.0 * float(self.radius.max()) if len(self.radius) else 0.0  # robots closer may touch
         self.force_limit = sc.robot_param("force_limit")
+        self._kept_constants: dict[tuple, tuple] = {}  # per rows: see _constants
         self.sensing_radius = float(sc.sensing.radius)
         self.search = sensing.NeighbourSearch(self.sensing_radius)
         self.obstacle_centers = np.array([o.center for o in sc.obstacles], dtype=float).reshape(-1, 2)
@@ -92,6 +93,7 @@ class World:
         c = np.ascontiguousarray  # the kernel reads C-contiguous arrays only (plant.kernel): else a copy
         state = c(self.state[rows])
         n = len(state)
+        limit, mass, inertia, wheel_base = self._constants(rows)
         into = state if out is None else out[rows]  # not written where out is None (nothing integrated)
         if not (len(c1) == len(c2) == len(f1) == len(f2) == n and into.shape == state.shape):
             # the kernel checks no bounds
@@ -99,8 +101,22 @@ class World:
         if not (f1.flags.c_contiguous and f2.flags.c_contiguous and into.flags.c_contiguous):
             raise ValueError("drive: f1, f2 and out must be C-contiguous arrays (the kernel writes them as such)")
         (controller._kernel or controller.load_kernel()).drive(
-            c(c1), c(c2), offset, scale, low, top, c(self.force_limit[rows]), state, self.dt, c(self.mass[rows]),
-            c(self.inertia[rows]), c(self.wheel_base[rows]), out is not None, f1, f2, into)
+            c(c1), c(c2), offset, scale, low, top, limit, state, self.dt, mass, inertia, wheel_base, out is not None,
+            f1, f2, into)
+
+    def _constants(self, rows: slice) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Force limit, mass, inertia and wheel base of robots ``rows`` as the kernel reads them (C-contiguous), made
+        once per rows while those arrays are the same (a step's drive takes the same rows every step)."""
+        key = (rows.start, rows.stop, rows.step)
+        kept = self._kept_constants.get(key)
+        if kept is not None:
+            limit, mass, inertia, wheel_base = kept[0]
+            if (limit is self.force_limit and mass is self.mass and inertia is self.inertia
+                    and wheel_base is self.wheel_base):
+                return kept[1]
+        source = (self.force_limit, self.mass, self.inertia, self.wheel_base)
+        kept = self._kept_constants[key] = (source, tuple(np.ascontiguousarray(a[rows]) for a in source))
+        return kept[1]
 
     def commit(self, state: FloatArray) -> None:
         """Move to the next step, whose state :meth:`integrate` wrote into ``state``."""

@@ -7,13 +7,13 @@ runs skip superseded perceptions, so only the perceptions the agent acted on are
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
 import pytest
 
 from formation.agent import program
+from formation.agent.controller import F1, ControlOutput
 from formation.agent.program import RobotProgram, wheel_frame
 from formation.bus import schemas
 from formation.bus.can_frames import describe_frame
@@ -87,7 +87,9 @@ def test_changed_controller_code_fails(sim_run: Path, monkeypatch: pytest.Monkey
 
     def scaled(cfg, mem, p):  # a "regression": 1 % more force on wheel 1
         out, mem = original(cfg, mem, p)
-        return dataclasses.replace(out, f1=out.f1 * 1.01), mem
+        values = out.values.copy()  # the output's rows (ControlOutput), not the memory's: mem keeps its own
+        values[F1] *= 1.01
+        return ControlOutput(out.force, values, out.flags), mem
 
     monkeypatch.setattr(program, "control_step", scaled)
     result = verify_recording(sim_run)

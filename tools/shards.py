@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -142,6 +142,7 @@ class Fleet:
         self.threads = threads
         world.search.threads = threads  # the Verlet rebuild, a serial part of each step it comes in, on as many
         self._per = per
+        self._single = self.shards[0] if parts == 1 else None
         self._job: tuple | None = None
         self._outputs: list[ControlOutput | None] = [None] * parts
         self._errors: list[BaseException | None] = [None] * threads
@@ -177,10 +178,14 @@ class Fleet:
         """
         if self._closed:
             raise RuntimeError("the fleet's threads are closed")
+        world = self.world
         if p is None:
-            p = (self.world.sensing_by_rows() if len(self.shards) > 1 else None) or self.world.sense()
-        n = len(self.world.state)
-        res = StepResult(np.empty(n), np.empty(n), None, np.empty_like(self.world.state) if integrate else None)
+            p = (world.sensing_by_rows() if len(self.shards) > 1 else None) or world.sense()
+        n = len(world.state)
+        res = StepResult(np.empty(n), np.empty(n), None, np.empty_like(world.state) if integrate else None)
+        if self._single is not None:  # one shard, this thread: nothing to hand out or wait for
+            res.output = self._single.step(world, p, res, keep_output)
+            return res
         self._job = (p, res, keep_output)
         for go in self._go[1:]:
             go.release()
@@ -195,7 +200,7 @@ class Fleet:
                 self._errors[i] = None
                 raise err
         if keep_output:
-            res.output = self._outputs[0] if len(self._outputs) == 1 else _joined(self._outputs)
+            res.output = self._outputs[0] if len(self._outputs) == 1 else ControlOutput.joined(self._outputs)
         return res
 
     def _run(self, i: int, p: PerceptionBatch | Callable[[int, int], PerceptionBatch], res: StepResult,
@@ -220,10 +225,3 @@ class Fleet:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _joined(outputs: list[ControlOutput | None]) -> ControlOutput:
-    """The shards' outputs as the whole fleet's, row after row."""
-    first = outputs[0]
-    assert first is not None
-    return ControlOutput(**{f.name: np.concatenate([getattr(o, f.name) for o in outputs]) for f in fields(first)})

@@ -72,14 +72,15 @@ def run_sim(sc: Scenario, mcap_path: Path | None, *, source_text: str | None = N
             me = describe("sim", "sim", options=options, mode="sim")
             rec.add_metadata(METADATA_PREFIX + "sim/sim", me)
             rec.add_attachment(CONFIG_ATTACHMENT, "application/json", config_json({"sim/sim": me}))
-        for k in range(sc.steps + 1):
+        steps = sc.steps
+        for k in range(steps + 1):
             t = world.time
             log_ns = start_ns + k * dt_ns
             p = world.sense() if viz is not None else None  # None: the fleet's shards sense their own robots
             # Each robot's control, what its CAN frame carries, what its motor drivers apply, its next state.
-            res = fleet.step(p, integrate=k < sc.steps, keep_output=viz is not None)
+            res = fleet.step(p, integrate=k < steps, keep_output=viz is not None)
             f1, f2, out = res.f1, res.f2, res.output
-            if rec is not None and (k % record_every == 0 or k == sc.steps):
+            if rec is not None and (k % record_every == 0 or k == steps):
                 truth = truth_message(k, t, world.state, f1, f2, world.contacts())
                 rec.write(TRUTH_TOPIC, truth, log_ns)
             if fleet_viz is not None:
