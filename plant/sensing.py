@@ -179,6 +179,7 @@ class _Bands:
     j: IntArray
     ends: IntArray          # (BANDS,) end of each band in ``index``
     width: float            # of a band
+    limits: tuple[int, ...]  # ends as Python ints (read every step, where a numpy scalar costs more)
 
     @classmethod
     def of(cls, d2: FloatArray, reach: float, skin: float, ci: IntArray, cj: IntArray) -> "_Bands":
@@ -193,12 +194,11 @@ class _Bands:
         ends = np.cumsum(counts)
         index, i, j = (np.empty(int(ends[-1]), dtype=np.intp) for _ in range(3))
         k.band_fill(band, np.ascontiguousarray(ci), np.ascontiguousarray(cj), ends - counts, index, i, j)
-        return cls(inside, index, i, j, ends, width)
+        return cls(inside, index, i, j, ends, width, tuple(ends.tolist()))
 
     def reaching(self, gap: float) -> int:
         """How many of ``index`` to check so that every candidate within ``gap`` of the reach is."""
-        b = int(gap // self.width)
-        return int(self.ends[min(b, BANDS - 1)])
+        return self.limits[min(int(gap // self.width), BANDS - 1)]
 
 
 class _Candidates:
@@ -211,6 +211,7 @@ class _Candidates:
         self.owner = owner  # ci as the answers name it: fleet indices, or rows of a part
         self._bands: dict[float, _Bands] = {}  # per reach
         self._kept: dict[float, tuple[np.ndarray, IntArray, IntArray, EdgeSubset]] = {}  # per reach: the last answer
+        self._spare: dict[float, np.ndarray] = {}  # per reach: an inside array no answer holds (answer)
 
     def _bands_of(self, reach: float) -> _Bands:
         bands = self._bands.get(reach)
@@ -218,27 +219,35 @@ class _Candidates:
             bands = self._bands[reach] = _Bands.of(self.ref_d2, reach, self.skin, self.ci, self.cj)
         return bands
 
-    def _inside(self, pos: FloatArray, reach: float, gap: float, last: np.ndarray) -> tuple[np.ndarray, bool]:
-        """Which candidates are within ``reach`` (<= radius) at ``pos``, and whether that is ``last``; those within
-        ``gap`` of the reach at the rebuild are checked (NeighbourSearch.gap)."""
-        bands = self._bands_of(reach)
-        k = bands.reaching(gap)
-        inside = np.empty_like(bands.inside)
+    def answer(self, pos: FloatArray, reach: float, gap: float) -> tuple[IntArray, IntArray, EdgeSubset]:
+        """The candidates within ``reach`` (<= radius) at ``pos`` as (owner, j), sorted, and which of the candidates
+        they are; the same arrays while they are the same. Those within ``gap`` of the reach at the rebuild are
+        checked (NeighbourSearch.gap)."""
+        last = self._kept.get(reach)
+        bands = self._bands.get(reach) or self._bands_of(reach)
+        inside = self._spare.pop(reach, None)  # the array of a step whose answer was the one before it
+        if inside is None:
+            inside = np.empty_like(bands.inside)
         # inside = the rebuild's, the first k of the bands checked again: dx^2 + dy^2 <= reach^2 (_squared_distances)
-        same = _kernel().verlet_inside(pos, bands.i, bands.j, bands.index, k, reach * reach, bands.inside, last, inside)
-        return inside, same
+        kernel = _kernel()
+        k = bands.limits[min(int(gap // bands.width), BANDS - 1)]  # those within gap of the reach (_Bands.reaching)
+        if kernel.verlet_inside(pos, bands.i, bands.j, bands.index, k, reach * reach, bands.inside,
+                                _NONE if last is None else last[0], inside):
+            self._spare[reach] = inside
+            return last[1], last[2], last[3]  # the same pairs as before: the same arrays (callers cache by them)
+        if last is not None:
+            self._spare[reach] = last[0]
+        count = int(np.count_nonzero(inside))
+        out = np.empty((3, count + 1), dtype=np.intp)  # one more: kernel.select writes before it counts
+        kernel.select(inside, self.owner, self.cj, out[0], out[1], out[2])  # flatnonzero(inside), owner, cj by it
+        keep, i, j = out[0, :count], out[1, :count], out[2, :count]
+        subset = EdgeSubset(self.owner, self.cj, keep)
+        self._kept[reach] = (inside, i, j, subset)
+        return i, j, subset
 
     def within(self, pos: FloatArray, reach: float, gap: float) -> tuple[IntArray, IntArray]:
         """The candidates within ``reach`` at ``pos`` as (owner, j), sorted; the same arrays while they are the same."""
-        last = self._kept.get(reach)
-        inside, same = self._inside(pos, reach, gap, _NONE if last is None else last[0])
-        if same:
-            return last[1], last[2]  # the same pairs as before: the same arrays (callers cache by them)
-        count = int(np.count_nonzero(inside))
-        out = np.empty((3, count + 1), dtype=np.intp)  # one more: kernel.select writes before it counts
-        _kernel().select(inside, self.owner, self.cj, out[0], out[1], out[2])  # flatnonzero(inside), owner, cj by it
-        keep, i, j = out[0, :count], out[1, :count], out[2, :count]
-        self._kept[reach] = (inside, i, j, EdgeSubset(self.owner, self.cj, keep))
+        i, j, _ = self.answer(pos, reach, gap)
         return i, j
 
     def subset(self, reach: float) -> EdgeSubset | None:
@@ -300,6 +309,14 @@ class NeighbourSearch:
     def within(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
         """Ordered pairs (i, j) with |r_i - r_j| <= reach (<= radius), sorted; after :meth:`update`."""
         return self._all.within(pos, reach, self.gap())
+
+    def sensed(self, pos: FloatArray) -> tuple[IntArray, IntArray, EdgeSubset | None]:
+        """:meth:`pairs` and, where they are from the candidates (:meth:`covers`), which of them (:meth:`subset`)."""
+        if len(pos) <= DENSE_LIMIT or not math.isfinite(self.radius):
+            i, j = self.near(pos, self.radius)
+            return i, j, None
+        self.update(pos)
+        return self._all.answer(pos, self.radius, self.gap())
 
     def subset(self, reach: float) -> EdgeSubset | None:
         """Which candidates the last :meth:`within` for ``reach`` kept (None before one)."""
@@ -392,8 +409,7 @@ def sense(state: FloatArray, radius: float, centers: FloatArray, radii: FloatArr
         owner, nb = close_pairs(pos, radius)
         subset = None
     else:
-        owner, nb = search.pairs(pos)
-        subset = search.subset(radius) if search.covers(n, radius) else None
+        owner, nb, subset = search.sensed(pos)
     ob_owner, ob_id, ob_pos = obstacle_points(pos, radius, centers, radii)
     return PerceptionBatch(
         robots=_robots(0, n),
@@ -416,9 +432,8 @@ def sense_rows(state: FloatArray, radius: float, centers: FloatArray, radii: Flo
     radius); parts of a fleet can be sensed so at once, on threads (tools.shards).
     """
     pos = state[:, :2]
-    part = search.part(a, b)
-    owner, nb = part.within(pos, radius, search.gap())
+    owner, nb, subset = search.part(a, b).answer(pos, radius, search.gap())
     ob_owner, ob_id, ob_pos = obstacle_points(pos[a:b], radius, centers, radii)
     return PerceptionBatch(robots=_robots(a, b), state=state[a:b].copy(), nb_owner=owner,
                            nb_robot=nb, nb_pos=_rows(pos, nb), ob_owner=ob_owner, ob_obstacle=ob_id, ob_pos=ob_pos,
-                           nb_subset=part.subset(radius))
+                           nb_subset=subset)
