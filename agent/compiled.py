@@ -51,7 +51,7 @@ log = logging.getLogger("formation.kernel")
 KERNELS = {"..agent.trig": ("sin_cos", "arctan2"),
            "..agent.kernel": ("edge_errors", "pick_linked", "put_linked", "control", "law",
                                "wheels", "translation_first", "take_two"),
-           "..plant.kernel": ("rk4", "quantize", "clip_forces", "drivers_apply", "drive", "moved_sq", "verlet_inside",
+           "..plant.kernel": ("rk4", "quantize", "clip_forces", "drivers_apply", "drive", "moved_sq", "verlet_update",
                               "select", "band_count", "band_fill", "gather_rows", "grid_cells", "grid_count",
                               "grid_fill")}
 ENTRY_POINTS = tuple(e for entries in KERNELS.values() for e in entries)

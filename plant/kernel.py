@@ -179,23 +179,26 @@ def moved_sq(pos, ref):
     return top
 
 
-def verlet_inside(pos, i, j, index, count, reach_sq, base, last, out):
-    """``out`` = ``base`` with ``out[index[t]]`` = (|pos[j[t]] - pos[i[t]]|^2 <= reach_sq) for t < count;
-    whether ``out`` equals ``last`` (of the same length). All but ``pos`` contiguous (the copy and the comparison
-    then run in SIMD lanes; NeighbourSearch's arrays are)."""
-    n = len(base)
-    for t in range(n):
-        out[t] = base[t]
+def verlet_update(pos, i, j, index, count, checked, reach_sq, base, inside):
+    """``inside``, the last answer (``base`` with the first ``checked`` of ``index`` tested), made ``base`` with the
+    first ``count`` tested at ``pos``: inside[index[t]] = (|pos[j[t]] - pos[i[t]]|^2 <= reach_sq) for t < count,
+    and base's again for count <= t < checked; whether any changed. Only those are touched, not every candidate
+    (NeighbourSearch's arrays, all but ``pos`` contiguous)."""
+    changed = False
     for t in range(count):
         dx = pos[j[t], 0] - pos[i[t], 0]
         dy = pos[j[t], 1] - pos[i[t], 1]
-        out[index[t]] = dx * dx + dy * dy <= reach_sq
-    if len(last) != n:
-        return False
-    for t in range(n):
-        if out[t] != last[t]:
-            return False
-    return True
+        now = dx * dx + dy * dy <= reach_sq
+        r = index[t]
+        if inside[r] != now:
+            inside[r] = now
+            changed = True
+    for t in range(count, checked):
+        r = index[t]
+        if inside[r] != base[r]:
+            inside[r] = base[r]
+            changed = True
+    return changed
 
 
 def select(inside, ci, cj, keep, i, j):
@@ -346,7 +349,7 @@ SIGNATURES = {
     "drive": types.void(_C1, _C1, types.float64, types.float64, types.float64, types.float64, _C1, _C2, types.float64,
                         _C1, _C1, _C1, types.boolean, _OC1, _OC1, _OC2),
     "moved_sq": types.float64(_F2, _F2),
-    "verlet_inside": types.boolean(_F2, _CI1, _CI1, _CI1, types.intp, types.float64, _CB1, _CB1, _OCB1),
+    "verlet_update": types.boolean(_F2, _CI1, _CI1, _CI1, types.intp, types.intp, types.float64, _CB1, _OCB1),
     "select": types.void(_CB1, _CI1, _CI1, _OCI1, _OCI1, _OCI1),
     "band_count": types.void(_C1, types.float64, types.float64, types.intp, _OCI8, _OCB1, _OCI1),
     "band_fill": types.void(_CI8, _CI1, _CI1, _OCI1, _OCI1, _OCI1, _OCI1),

@@ -22,7 +22,6 @@ BANDS = 8  # bands of distance from the reach the candidates are kept in (Neighb
 # Robots a thread takes at least of grid_pairs' count and fill (below, one thread: a hand-off costs about 0.1 ms,
 # a 10,000-robot rebuild about 4 ms).
 GRID_PART_ROBOTS = 5000
-_NONE = np.zeros(0, dtype=bool)
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -210,8 +209,8 @@ class _Candidates:
         self.skin = skin
         self.owner = owner  # ci as the answers name it: fleet indices, or rows of a part
         self._bands: dict[float, _Bands] = {}  # per reach
-        self._kept: dict[float, tuple[np.ndarray, IntArray, IntArray, EdgeSubset]] = {}  # per reach: the last answer
-        self._spare: dict[float, np.ndarray] = {}  # per reach: an inside array no answer holds (answer)
+        # per reach, the last answer: which candidates are inside, their pairs, their subset, how many were checked
+        self._kept: dict[float, list] = {}
 
     def _bands_of(self, reach: float) -> _Bands:
         bands = self._bands.get(reach)
@@ -222,27 +221,28 @@ class _Candidates:
     def answer(self, pos: FloatArray, reach: float, gap: float) -> tuple[IntArray, IntArray, EdgeSubset]:
         """The candidates within ``reach`` (<= radius) at ``pos`` as (owner, j), sorted, and which of the candidates
         they are; the same arrays while they are the same. Those within ``gap`` of the reach at the rebuild are
-        checked (NeighbourSearch.gap)."""
+        checked (NeighbourSearch.gap): the others are as they were at the rebuild."""
         last = self._kept.get(reach)
         bands = self._bands.get(reach) or self._bands_of(reach)
-        inside = self._spare.pop(reach, None)  # the array of a step whose answer was the one before it
-        if inside is None:
-            inside = np.empty_like(bands.inside)
-        # inside = the rebuild's, the first k of the bands checked again: dx^2 + dy^2 <= reach^2 (_squared_distances)
         kernel = _kernel()
         k = bands.limits[min(int(gap // bands.width), BANDS - 1)]  # those within gap of the reach (_Bands.reaching)
-        if kernel.verlet_inside(pos, bands.i, bands.j, bands.index, k, reach * reach, bands.inside,
-                                _NONE if last is None else last[0], inside):
-            self._spare[reach] = inside
-            return last[1], last[2], last[3]  # the same pairs as before: the same arrays (callers cache by them)
-        if last is not None:
-            self._spare[reach] = last[0]
+        # inside = the rebuild's, the first k of the bands checked again: dx^2 + dy^2 <= reach^2 (_squared_distances)
+        if last is None:
+            inside = bands.inside.copy()
+            kernel.verlet_update(pos, bands.i, bands.j, bands.index, k, 0, reach * reach, bands.inside, inside)
+        else:
+            inside = last[0]  # updated where it changes: only the last answer reads it
+            changed = kernel.verlet_update(pos, bands.i, bands.j, bands.index, k, last[4], reach * reach,
+                                           bands.inside, inside)
+            last[4] = k  # (beyond the checked ones the flags are the rebuild's: this keeps the next reset short)
+            if not changed:
+                return last[1], last[2], last[3]  # the same pairs as before: the same arrays (callers cache by them)
         count = int(np.count_nonzero(inside))
         out = np.empty((3, count + 1), dtype=np.intp)  # one more: kernel.select writes before it counts
         kernel.select(inside, self.owner, self.cj, out[0], out[1], out[2])  # flatnonzero(inside), owner, cj by it
         keep, i, j = out[0, :count], out[1, :count], out[2, :count]
         subset = EdgeSubset(self.owner, self.cj, keep)
-        self._kept[reach] = (inside, i, j, subset)
+        self._kept[reach] = [inside, i, j, subset, k]
         return i, j, subset
 
     def within(self, pos: FloatArray, reach: float, gap: float) -> tuple[IntArray, IntArray]:

@@ -210,7 +210,9 @@ def test_moved_sq_is_numpys_largest_displacement(kernel, n: int, data, nan: bool
 
 @settings(max_examples=200, deadline=None)
 @given(n=st.integers(1, 25), data=st.data(), reach=st.sampled_from([0.0, 0.5, 1.0, 2.0]))
-def test_verlet_inside_is_the_numpy_distance_test(kernel, n: int, data, reach: float) -> None:
+def test_verlet_update_is_the_numpy_distance_test(kernel, n: int, data, reach: float) -> None:
+    """verlet_update makes the last answer (the rebuild's flags, the first ``checked`` candidates tested when) the
+    rebuild's with the first ``count`` tested now, more or fewer than before, and says whether it changed."""
     # positions on a 0.5 grid: robots at the same point and exactly at the reach, besides random ones
     grid = st.integers(-4, 4).map(lambda k: 0.5 * k)
     pos = data.draw(hnp.arrays(np.float64, (n, 2), elements=st.one_of(grid, finite.map(lambda x: x / 300.0))))
@@ -220,15 +222,36 @@ def test_verlet_inside_is_the_numpy_distance_test(kernel, n: int, data, reach: f
     c = len(ci)
     base = data.draw(hnp.arrays(np.bool_, c))
     order = np.array(data.draw(st.permutations(range(c))), dtype=np.intp).reshape(-1)
-    count = data.draw(st.integers(0, c))
+    count, checked = data.draw(st.integers(0, c)), data.draw(st.integers(0, c))
     i, j = ci.take(order), cj.take(order)
     want = base.copy()
     want[order[:count]] = sensing._squared_distances(pos, i[:count], j[:count]) <= reach * reach
-    for last in (want.copy(), ~want, np.zeros(0, dtype=bool)):
-        out = np.empty(c, dtype=bool)
-        same = kernel.verlet_inside(pos, i, j, order, count, reach * reach, base, last, out)
-        assert np.array_equal(out, want)
-        assert same == (len(last) == c and np.array_equal(last, want))
+    last = base.copy()
+    last[order[:checked]] = data.draw(hnp.arrays(np.bool_, checked))  # what they were when last tested
+    inside = last.copy()
+    changed = kernel.verlet_update(pos, i, j, order, count, checked, reach * reach, base, inside)
+    assert np.array_equal(inside, want)
+    assert changed == (not np.array_equal(last, want))
+
+
+@pytest.mark.parametrize("n", [65, 300])
+def test_neighbour_search_after_robots_move_back(kernel, n: int) -> None:
+    """Robots that move away and come back (fewer candidates checked than at the last step): the pairs are
+    close_pairs' at every step, the same arrays while they are the same pairs."""
+    rng = np.random.default_rng(n)
+    start = rng.uniform(0.0, 0.8 * np.sqrt(n), size=(n, 2))  # pairs at every distance from the reach
+    search = sensing.NeighbourSearch(1.0)  # skin 0.1: rebuilt when a robot has moved 0.049
+    push = rng.uniform(-0.7, 0.7, size=start.shape) * (np.arange(n) % 4 == 0)[:, None]  # |push| < 1
+    last = None
+    for step, a in enumerate([0.0, 0.02, 0.045, 0.01, 0.0, 0.03, 0.0, 0.0]):  # out, back, out, back
+        pos = start + a * push
+        i, j = search.pairs(pos)
+        want = sensing.close_pairs(pos, 1.0)
+        assert np.array_equal(i, want[0]) and np.array_equal(j, want[1]), step
+        if last is not None and np.array_equal(last[0], i) and np.array_equal(last[1], j):
+            assert i is last[0] and j is last[1], step
+        last = (i, j)
+    assert search.rebuilds == 1  # every step within the skin of the first: the bands did the work
 
 
 def _numpy_bands(d2: np.ndarray, reach: float, skin: float, ci: np.ndarray, cj: np.ndarray) -> tuple:
