@@ -351,7 +351,6 @@ class ControlOutput:
     """
 
     __slots__ = ("force", "values", "flags")
-    FIELDS = ("force", "phi", "phi_held", "dphi", "ddphi", "e", "u", "tau", "f1", "f2", "saturated", "escaping")
 
     def __init__(self, force: FloatArray, values: FloatArray, flags: np.ndarray) -> None:
         self.force = force    # (B, 2) synthesized force F

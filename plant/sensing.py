@@ -223,9 +223,9 @@ class _Candidates:
         they are; the same arrays while they are the same. Those within ``gap`` of the reach at the rebuild are
         checked (NeighbourSearch.gap): the others are as they were at the rebuild."""
         last = self._kept.get(reach)
-        bands = self._bands.get(reach) or self._bands_of(reach)
+        bands = self._bands_of(reach)
         kernel = _kernel()
-        k = bands.limits[min(int(gap // bands.width), BANDS - 1)]  # those within gap of the reach (_Bands.reaching)
+        k = bands.reaching(gap)
         # inside = the rebuild's, the first k of the bands checked again: dx^2 + dy^2 <= reach^2 (_squared_distances)
         if last is None:
             inside = bands.inside.copy()
@@ -337,10 +337,8 @@ class NeighbourSearch:
 
     def pairs(self, pos: FloatArray) -> tuple[IntArray, IntArray]:
         """What :func:`close_pairs` (pos, radius) gives, sorted by (i, j)."""
-        if len(pos) <= DENSE_LIMIT or not math.isfinite(self.radius):
-            return self.near(pos, self.radius)
-        self.update(pos)
-        return self.within(pos, self.radius)
+        i, j, _ = self.sensed(pos)
+        return i, j
 
     def near(self, pos: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
         """What :func:`close_pairs` (pos, reach) gives; up to DENSE_LIMIT robots from the distances of the

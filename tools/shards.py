@@ -114,14 +114,13 @@ class _Shard:
 
         ``p``: the fleet's perception, or a function that senses robots [a, b) (World.sensing_by_rows).
         """
-        if self.whole:
-            out, self.mem = control_step(self.cfg, self.mem, p if isinstance(p, PerceptionBatch) else p(self.a, self.b))
-            world.drive(out.f1, out.f2, res.f1, res.f2, res.state)
-            return out if keep_output else None
         mine = self.perception(p) if isinstance(p, PerceptionBatch) else p(self.a, self.b)
         out, self.mem = control_step(self.cfg, self.mem, mine)
-        rows = self.rows
-        world.drive(out.f1, out.f2, res.f1[rows], res.f2[rows], res.state, rows)
+        if self.whole:  # the step's arrays themselves, not views of all their rows
+            world.drive(out.f1, out.f2, res.f1, res.f2, res.state)
+        else:
+            rows = self.rows
+            world.drive(out.f1, out.f2, res.f1[rows], res.f2[rows], res.state, rows)
         return out if keep_output else None
 
 
